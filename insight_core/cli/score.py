@@ -1,0 +1,49 @@
+"""`insight score --model CKPT --features FILE.npz`: offline scoring, one JSON line per step."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from insight_core.errors import InsightError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("score", help="score steps' features offline with a checkpoint")
+    p.add_argument("--model", required=True, help="checkpoint folder")
+    p.add_argument("--features", required=True,
+                   help=".npz with one [T, 4] float array per step (trimmed features), in file order")
+    p.set_defaults(func=_score)
+
+
+def load_feature_steps(path: str) -> list[tuple[str, object]]:
+    """The steps of a features .npz, in file order (never unpickles)."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return [(key, npz[key]) for key in npz.files]
+    except (OSError, ValueError) as e:
+        raise InsightError("--features", "an .npz file of numeric arrays", str(e)) from None
+
+
+def _score(args: argparse.Namespace) -> int:
+    from insight_core.scoring import Scorer
+
+    scorer = Scorer.from_checkpoint(args.model)
+    steps = load_feature_steps(args.features)
+    if not steps:
+        raise InsightError("--features", "at least one step array", "an empty .npz")
+    scores = scorer.score([arr for _, arr in steps])
+    for i, (key, _) in enumerate(steps):
+        print(json.dumps({
+            "step": i,
+            "key": key,
+            "logit": float(scores.logits[i]),
+            "probability": float(scores.probabilities[i]),
+            "help": bool(scores.help[i]),
+            "threshold": scorer.meta.threshold.value,
+            "threshold_applies_to": scorer.meta.threshold.applies_to,
+            "model_version": scorer.version,
+        }))
+    return 0

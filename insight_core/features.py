@@ -1,0 +1,262 @@
+"""INSIGHT's per-token uncertainty features `[AU, EU, entropy, logp]` (pure numpy/scipy).
+
+Every payload form goes through one path: the distribution behind each generated token is
+summarised as `TokenStats` (its top-K logits, and where known the full-vocabulary log-normaliser,
+entropy and the generated token's logit), the contract's head/tail trim is applied, and
+`features_from_stats` computes the four features. Full-vocabulary logits are summarised by
+`token_stats` (numpy) or `insight_core.features_torch.token_stats_torch` (torch, on the logits'
+own device), so only K + 3 floats per token ever need to leave the policy's device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import digamma
+
+from insight_core.contract import FeatureContract
+from insight_core.errors import InsightError
+
+# Slack for range checks of precomputed features (float32 round-off).
+_RANGE_SLACK = 1e-4
+
+
+@dataclass(frozen=True)
+class TokenStats:
+    """What INSIGHT needs of each generated token's distribution. All arrays float64."""
+
+    top_k: np.ndarray  # (T, K) the K largest logits, descending
+    chosen_logit: np.ndarray  # (T,) logit of the token actually generated
+    log_normalizer: np.ndarray | None = None  # (T,) logsumexp over the full vocabulary
+    entropy: np.ndarray | None = None  # (T,) Shannon entropy (nats) over the full vocabulary
+
+    @property
+    def n_tokens(self) -> int:
+        return self.top_k.shape[0]
+
+    def trimmed(self, contract: FeatureContract) -> TokenStats:
+        """Drop the contract's head and tail tokens."""
+        t = self.n_tokens
+        keep = t - contract.head_trim - contract.tail_trim
+        if keep < 1:
+            raise InsightError(
+                "tokens",
+                f"more than head_trim + tail_trim = {contract.head_trim + contract.tail_trim} "
+                "generated tokens (none left after trimming)",
+                f"{t} tokens",
+            )
+        if keep > contract.max_tokens:
+            raise InsightError(
+                "tokens", f"at most max_tokens = {contract.max_tokens} after trimming", keep
+            )
+        sl = slice(contract.head_trim, contract.head_trim + keep)
+
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[sl]
+
+        return TokenStats(self.top_k[sl], self.chosen_logit[sl], cut(self.log_normalizer), cut(self.entropy))
+
+
+@dataclass(frozen=True)
+class Features:
+    """A step's features after trimming, in the contract's order."""
+
+    values: np.ndarray  # (T, 4) float32: [AU, EU, entropy, logp]
+    approximate: bool  # True when entropy and/or logp were estimated from the top-K alone
+
+
+def _as_float(a: object, field: str, rank: int) -> np.ndarray:
+    arr = np.asarray(a)
+    if arr.dtype.kind not in "fiu" and arr.dtype.name != "bfloat16":
+        raise InsightError(field, "a real-valued array", f"dtype {arr.dtype}")
+    if arr.ndim != rank:
+        raise InsightError(field, f"a rank-{rank} array", f"shape {tuple(arr.shape)}")
+    arr = arr.astype(np.float64)
+    if np.isnan(arr).any():
+        raise InsightError(field, "no NaN values", f"NaN at index {_first(np.isnan(arr))}")
+    if np.isposinf(arr).any():
+        raise InsightError(field, "no +inf values", f"+inf at index {_first(np.isposinf(arr))}")
+    return arr
+
+
+def _first(mask: np.ndarray) -> tuple[int, ...] | int:
+    idx = tuple(int(i) for i in np.argwhere(mask)[0])
+    return idx[0] if len(idx) == 1 else idx
+
+
+def _finite(arr: np.ndarray, field: str) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise InsightError(field, "finite values", f"{arr[bad][0]} at index {_first(bad)}")
+
+
+def token_stats(
+    logits: object, chosen: object | None = None, top_k: int = 30
+) -> TokenStats:
+    """Summarise full-vocabulary logits `(T, V)` (any float dtype; -inf marks masked ids).
+
+    `chosen` holds the generated token ids `(T,)`; default greedy (argmax).
+    """
+    z = _as_float(logits, "logits", 2)
+    t, v = z.shape
+    if t == 0:
+        raise InsightError("logits", "at least one token", "shape (0, V)")
+    if v < top_k:
+        raise InsightError("logits", f"a vocabulary of at least top_k = {top_k}", f"V = {v}")
+    zmax = z.max(axis=1)
+    if np.isneginf(zmax).any():
+        raise InsightError("logits", "at least one finite logit per token",
+                           f"all -inf at token {int(np.argmax(np.isneginf(zmax)))}")
+    shifted = z - zmax[:, None]
+    sumexp = np.exp(shifted).sum(axis=1)
+    lse = zmax + np.log(sumexp)
+    logp_all = z - lse[:, None]
+    p = np.exp(logp_all)
+    entropy = -np.where(p > 0, p * np.where(np.isfinite(logp_all), logp_all, 0.0), 0.0).sum(axis=1)
+    part = np.partition(z, v - top_k, axis=1)[:, v - top_k:]
+    topk = -np.sort(-part, axis=1)
+    if chosen is None:
+        chosen_logit = zmax
+    else:
+        ids = np.asarray(chosen)
+        if ids.dtype.kind not in "iu" or ids.shape != (t,):
+            raise InsightError("chosen", f"integer token ids of shape ({t},)",
+                               f"dtype {ids.dtype}, shape {tuple(ids.shape)}")
+        if ((ids < 0) | (ids >= v)).any():
+            raise InsightError("chosen", f"ids in [0, {v})", f"{ids[(ids < 0) | (ids >= v)][0]}")
+        chosen_logit = z[np.arange(t), ids]
+        if np.isneginf(chosen_logit).any():
+            raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)",
+                               f"-inf at token {int(np.argmax(np.isneginf(chosen_logit)))}")
+    return TokenStats(topk, chosen_logit, lse, np.maximum(entropy, 0.0))
+
+
+def stats_from_topk(
+    top_k: object,
+    log_normalizer: object | None = None,
+    entropy: object | None = None,
+    chosen_logit: object | None = None,
+) -> TokenStats:
+    """Check and wrap a top-K payload: logits `(T, K)` descending, optional per-token arrays.
+
+    Without `log_normalizer` and `entropy` the features are approximate (see `features_from_stats`).
+    `chosen_logit` defaults to the largest logit (greedy decoding).
+    """
+    z = _as_float(top_k, "top_k_logits", 2)
+    t, k = z.shape
+    if t == 0 or k == 0:
+        raise InsightError("top_k_logits", "a non-empty (T, K) array", f"shape {z.shape}")
+    if np.isneginf(z[:, 0]).any():
+        raise InsightError("top_k_logits", "a finite largest logit per token",
+                           f"-inf at token {int(np.argmax(np.isneginf(z[:, 0])))}")
+    descending = z[:, 1:] <= z[:, :-1]
+    if not descending.all():
+        row, col = np.argwhere(~descending)[0]
+        raise InsightError("top_k_logits", "logits sorted in descending order per token",
+                           f"an increase at token {row}, position {col + 1}")
+
+    def per_token(a: object | None, field: str) -> np.ndarray | None:
+        if a is None:
+            return None
+        arr = _as_float(a, field, 1)
+        if arr.shape != (t,):
+            raise InsightError(field, f"shape ({t},) (one value per token)", f"shape {arr.shape}")
+        _finite(arr, field)
+        return arr
+
+    lse = per_token(log_normalizer, "log_normalizer")
+    ent = per_token(entropy, "entropy")
+    chosen = per_token(chosen_logit, "chosen_logit")
+    if (lse is None) != (ent is None):
+        raise InsightError("log_normalizer", "log_normalizer and entropy given together",
+                           "only one of them")
+    if lse is not None and (lse < z[:, 0] - 1e-6).any():
+        raise InsightError("log_normalizer", "a value >= the largest logit of each token "
+                           "(it is the logsumexp over the whole vocabulary)",
+                           f"{lse[lse < z[:, 0] - 1e-6][0]}")
+    if ent is not None and (ent < -1e-6).any():
+        raise InsightError("entropy", "values >= 0", f"{ent[ent < -1e-6][0]}")
+    return TokenStats(z, z[:, 0].copy() if chosen is None else chosen, lse,
+                      None if ent is None else np.maximum(ent, 0.0))
+
+
+def dirichlet_uncertainty(top_k: np.ndarray, evidence_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Aleatoric and epistemic uncertainty `(T,)` of top-K logits `(T, K)` (LogTokU, ReLU evidence)."""
+    alpha = np.maximum(top_k, 0.0) + evidence_floor  # (T, K); -inf -> floor
+    alpha0 = alpha.sum(axis=1, keepdims=True)  # (T, 1)
+    au = -((alpha / alpha0) * (digamma(alpha + 1.0) - digamma(alpha0 + 1.0))).sum(axis=1)
+    eu = top_k.shape[1] / (alpha0[:, 0] + top_k.shape[1])
+    return au, eu
+
+
+def _renormalised(top_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """logsumexp and entropy of the softmax over the top-K logits alone."""
+    zmax = top_k[:, :1]
+    lse = zmax[:, 0] + np.log(np.exp(top_k - zmax).sum(axis=1))
+    logp = top_k - lse[:, None]
+    p = np.exp(logp)
+    ent = -np.where(p > 0, p * np.where(np.isfinite(logp), logp, 0.0), 0.0).sum(axis=1)
+    return lse, np.maximum(ent, 0.0)
+
+
+def features_from_stats(stats: TokenStats, contract: FeatureContract) -> Features:
+    """Trim per the contract, then compute `[AU, EU, entropy, logp]` per remaining token."""
+    k = stats.top_k.shape[1]
+    if k < contract.top_k:
+        raise InsightError("top_k", f">= {contract.top_k} logits per token for this contract", k)
+    s = stats.trimmed(contract)
+    topk = s.top_k[:, : contract.top_k]  # (T, K)
+    au, eu = dirichlet_uncertainty(topk, contract.evidence_floor)
+    approx = s.log_normalizer is None
+    if approx:
+        lse, ent = _renormalised(s.top_k)
+    else:
+        lse, ent = s.log_normalizer, s.entropy
+    if contract.entropy_vocab == "top_k":
+        ent = _renormalised(topk)[1]
+    logp = np.minimum(s.chosen_logit - lse, 0.0)
+    values = np.stack([au, eu, ent, logp], axis=1).astype(np.float32)  # (T, 4)
+    return Features(values, approximate=approx)
+
+
+def features_from_logits(
+    logits: object, contract: FeatureContract, chosen: object | None = None
+) -> Features:
+    """Exact features of full-vocabulary logits `(T, V)` for the generated tokens (greedy by default)."""
+    return features_from_stats(token_stats(logits, chosen, contract.top_k), contract)
+
+
+def features_from_topk(
+    top_k: object,
+    contract: FeatureContract,
+    log_normalizer: object | None = None,
+    entropy: object | None = None,
+    chosen_logit: object | None = None,
+) -> Features:
+    """Features of a top-K payload: exact with the normaliser and entropy, approximate without."""
+    return features_from_stats(stats_from_topk(top_k, log_normalizer, entropy, chosen_logit), contract)
+
+
+def validate_features(values: object, contract: FeatureContract, field: str = "features") -> np.ndarray:
+    """Check precomputed (already trimmed) features `(T, 4)`; return them as float32."""
+    x = _as_float(values, field, 2)
+    if x.shape[1] != contract.n_features:
+        raise InsightError(field, f"shape (T, {contract.n_features}) {list(contract.feature_names)}",
+                           f"shape {x.shape}")
+    if not 1 <= x.shape[0] <= contract.max_tokens:
+        raise InsightError(field, f"1 to max_tokens = {contract.max_tokens} tokens", x.shape[0])
+    _finite(x, field)
+    au, eu, ent, logp = x.T
+    checks = (
+        ("au", au >= -_RANGE_SLACK, ">= 0"),
+        ("eu", (eu > 0) & (eu <= 1 + _RANGE_SLACK), "in (0, 1]"),
+        ("entropy", ent >= -_RANGE_SLACK, ">= 0"),
+        ("logp", logp <= _RANGE_SLACK, "<= 0"),
+    )
+    for name, ok, expected in checks:
+        if not ok.all():
+            row = int(np.argmax(~ok))
+            col = contract.feature_names.index(name)
+            raise InsightError(f"{field}[{row}, {col}] ({name})", expected, float(x[row, col]))
+    return x.astype(np.float32)

@@ -1,0 +1,190 @@
+"""INSIGHT's help-trigger classifiers, built exactly as the official release builds them.
+
+Strong model (`StepScorer`, keys `proj.*`, `pos.pe`, `enc.layers.0.*`, `v.*`, `w.weight`,
+`head.0.*`, `head.2.*`; 285,697 parameters at the defaults): one step's token features -> one
+logit. Weak model (`EpisodeScorer`, keys `token_enc.*` and `head.*`): the same encoder and head per
+step, step logits pooled into an episode logit (multiple-instance learning).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from insight_core.errors import InsightError
+
+MODEL_KINDS = ("strong", "weak")
+POOLINGS = ("lse", "max", "noisy_or")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Hyperparameters of both models; defaults are the official release's."""
+
+    # "strong" (step labels, StepScorer) or "weak" (episode outcomes, EpisodeScorer).
+    kind: str = "strong"
+    # Features per token ([AU, EU, entropy, logp]).
+    n_features: int = 4
+    # Width of the token encoder.
+    d_model: int = 64
+    # Attention heads of each encoder layer.
+    n_heads: int = 4
+    # Encoder layers.
+    n_layers: int = 1
+    # Feed-forward width of each encoder layer (PyTorch's default).
+    d_ff: int = 2048
+    # Dropout inside the encoder layers (PyTorch's default).
+    dropout: float = 0.1
+    # Hidden width of the additive attention pooling, score = w(tanh(v(z))).
+    pool_hidden: int = 32
+    # Hidden width of the head Linear(d, h) -> ReLU -> Linear(h, 1).
+    head_hidden: int = 32
+    # Rows of the sinusoidal positional table (bounds tokens per step).
+    max_positions: int = 4096
+    # Weak model only: how step logits become an episode logit.
+    pooling: str = "lse"
+    # Weak model only: temperature of log-sum-exp pooling, logsumexp(lambda * l) / lambda.
+    lse_lambda: float = 6.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise InsightError("kind", f"one of {list(MODEL_KINDS)}", self.kind)
+        if self.pooling not in POOLINGS:
+            raise InsightError("pooling", f"one of {list(POOLINGS)}", self.pooling)
+        for name in ("n_features", "d_model", "n_heads", "n_layers", "d_ff", "pool_hidden",
+                     "head_hidden", "max_positions"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InsightError(name, "an integer >= 1", value)
+        if self.d_model % self.n_heads or self.d_model % 2:
+            raise InsightError("d_model", f"an even multiple of n_heads = {self.n_heads}", self.d_model)
+        if not 0 <= self.dropout < 1:
+            raise InsightError("dropout", "a number in [0, 1)", self.dropout)
+        if not self.lse_lambda > 0:
+            raise InsightError("lse_lambda", "a number > 0", self.lse_lambda)
+
+
+class SinusoidalPositions(nn.Module):
+    """Fixed sin/cos positional encoding, stored as the buffer `pe` of shape (1, P, D)."""
+
+    def __init__(self, d_model: int, max_positions: int):
+        super().__init__()
+        pos = torch.arange(max_positions, dtype=torch.float32)[:, None]  # (P, 1)
+        freq = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model))
+        pe = torch.zeros(max_positions, d_model)  # (P, D)
+        pe[:, 0::2] = torch.sin(pos * freq)
+        pe[:, 1::2] = torch.cos(pos * freq)
+        self.register_buffer("pe", pe[None])  # (1, P, D)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return h + self.pe[:, : h.shape[1]]  # (N, T, D)
+
+
+def _head(config: ModelConfig) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(config.d_model, config.head_hidden), nn.ReLU(), nn.Linear(config.head_hidden, 1)
+    )
+
+
+class TokenEncoder(nn.Module):
+    """Token features (N, T, F) -> one pooled step embedding (N, D)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.proj = nn.Linear(config.n_features, config.d_model)
+        self.pos = SinusoidalPositions(config.d_model, config.max_positions)
+        layer = nn.TransformerEncoderLayer(
+            config.d_model, config.n_heads, config.d_ff, config.dropout, batch_first=True
+        )
+        # No nested-tensor fast path: padded and unpadded steps give the same numbers.
+        self.enc = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        self.v = nn.Linear(config.d_model, config.pool_hidden)
+        self.w = nn.Linear(config.pool_hidden, 1, bias=False)
+
+    def encode(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (N, T, F) float, mask (N, T) bool with True on real tokens -> (N, D)."""
+        h = self.pos(self.proj(x))  # (N, T, D)
+        h = self.enc(h, src_key_padding_mask=~mask)  # (N, T, D)
+        score = self.w(torch.tanh(self.v(h)))[..., 0]  # (N, T)
+        attn = torch.softmax(score.masked_fill(~mask, float("-inf")), dim=1)  # (N, T)
+        return (attn[..., None] * h).sum(dim=1)  # (N, D)
+
+
+class StepScorer(TokenEncoder):
+    """Strong model: one help logit per step."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__(config)
+        self.head = _head(config)
+
+    def step_logits(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encode(x, mask))[:, 0]  # (N,)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.step_logits(x, mask)
+
+
+class EpisodeScorer(nn.Module):
+    """Weak model: step logits from the shared encoder and head, pooled per episode."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        self.token_enc = TokenEncoder(config)
+        self.head = _head(config)
+
+    def step_logits(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Step-level logits before pooling: x (N, T, F), mask (N, T) -> (N,)."""
+        return self.head(self.token_enc.encode(x, mask))[:, 0]
+
+    def forward(
+        self, x: torch.Tensor, token_mask: torch.Tensor, step_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, S, T, F), token_mask (B, S, T), step_mask (B, S) -> episode (B,), steps (B, S)."""
+        b, s, t, f = x.shape
+        flat = step_mask.reshape(b * s)  # (B*S,)
+        logits = x.new_zeros(b * s)
+        logits[flat] = self.step_logits(x.reshape(b * s, t, f)[flat], token_mask.reshape(b * s, t)[flat])
+        steps = logits.reshape(b, s)  # (B, S)
+        return pool_episode(steps, step_mask, self.config), steps
+
+
+def pool_episode(step_logits: torch.Tensor, step_mask: torch.Tensor, config: ModelConfig) -> torch.Tensor:
+    """Episode logit (B,) from step logits (B, S) over the steps where step_mask is True."""
+    if config.pooling == "lse":
+        lam = config.lse_lambda
+        masked = (lam * step_logits).masked_fill(~step_mask, float("-inf"))
+        return torch.logsumexp(masked, dim=1) / lam
+    if config.pooling == "max":
+        return step_logits.masked_fill(~step_mask, float("-inf")).amax(dim=1)
+    # noisy-OR: P(episode) = 1 - prod(1 - sigmoid(l)); returned as a logit, stably.
+    log_none = -(nn.functional.softplus(step_logits) * step_mask).sum(dim=1)  # log prod(1 - p)
+    log_none = log_none.clamp(max=-1e-7)
+    return torch.log(-torch.expm1(log_none)) - log_none
+
+
+def build_model(config: ModelConfig) -> StepScorer | EpisodeScorer:
+    return StepScorer(config) if config.kind == "strong" else EpisodeScorer(config)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def pad_steps(steps: Sequence[np.ndarray], n_features: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """Variable-length steps [(T_i, F)] -> padded x (N, T_max, F) float32 and mask (N, T_max)."""
+    if not steps:
+        raise InsightError("steps", "at least one step", "none")
+    t_max = max(s.shape[0] for s in steps)
+    x = np.zeros((len(steps), t_max, n_features), dtype=np.float32)
+    mask = np.zeros((len(steps), t_max), dtype=bool)
+    for i, s in enumerate(steps):
+        x[i, : s.shape[0]] = s
+        mask[i, : s.shape[0]] = True
+    return torch.from_numpy(x), torch.from_numpy(mask)

@@ -1,0 +1,62 @@
+"""`Scorer`: a loaded checkpoint that turns steps' features into help logits and decisions.
+
+The one object the CLI, the sidecar's transports, the benchmarks and the tests all score with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from insight_core.checkpoint import CheckpointMeta, load_checkpoint, read_meta
+from insight_core.contract import FeatureContract
+from insight_core.features import validate_features
+from insight_core.models import EpisodeScorer, StepScorer, pad_steps
+
+
+@dataclass(frozen=True)
+class StepScores:
+    """Scores of a batch of steps, in input order."""
+
+    logits: np.ndarray  # (N,) float64
+    probabilities: np.ndarray  # (N,) float64
+    help: np.ndarray  # (N,) bool: the threshold was reached
+
+
+class Scorer:
+    """A model in eval mode with its contract and threshold."""
+
+    def __init__(self, model: StepScorer | EpisodeScorer, meta: CheckpointMeta, version: str):
+        self.model = model.eval()
+        self.meta = meta
+        self.version = version
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path) -> Scorer:
+        model, meta = load_checkpoint(path)
+        _, sha = read_meta(path)
+        return cls(model, meta, version=f"{meta.model.kind}-{sha[:12]}")
+
+    @property
+    def contract(self) -> FeatureContract:
+        return self.meta.contract
+
+    @property
+    def kind(self) -> str:
+        return self.meta.model.kind
+
+    @torch.inference_mode()
+    def step_logits(self, steps: Sequence[np.ndarray]) -> np.ndarray:
+        """Logits (N,) of already-validated steps [(T_i, 4) float32], scored in one padded batch."""
+        x, mask = pad_steps(steps, self.contract.n_features)
+        return self.model.step_logits(x, mask).double().numpy()
+
+    def score(self, steps: Sequence[object]) -> StepScores:
+        """Validate raw feature arrays, score them, and apply the checkpoint's threshold."""
+        checked = [validate_features(s, self.contract, f"steps[{i}]") for i, s in enumerate(steps)]
+        logits = self.step_logits(checked)
+        return StepScores(logits, 1.0 / (1.0 + np.exp(-logits)), self.meta.threshold.decide(logits))
