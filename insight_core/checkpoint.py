@@ -82,12 +82,15 @@ class CheckpointMeta:
 
     def __post_init__(self) -> None:
         if self.contract.n_features != self.model.n_features:
-            raise InsightError("model.n_features", f"{self.contract.n_features} (the contract's)",
-                               self.model.n_features)
+            raise InsightError(
+                "model.n_features", f"{self.contract.n_features} (the contract's)", self.model.n_features
+            )
         if self.contract.max_tokens > self.model.max_positions:
-            raise InsightError("contract.max_tokens",
-                               f"<= model.max_positions = {self.model.max_positions}",
-                               self.contract.max_tokens)
+            raise InsightError(
+                "contract.max_tokens",
+                f"<= model.max_positions = {self.model.max_positions}",
+                self.contract.max_tokens,
+            )
 
 
 def _sha256(path: Path) -> str:
@@ -176,8 +179,11 @@ def load_state(model: torch.nn.Module, state: dict[str, torch.Tensor], where: st
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
-        raise CheckpointError(where, f"the {type(model).__name__} state-dict keys",
-                              f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise CheckpointError(
+            where,
+            f"the {type(model).__name__} state-dict keys",
+            f"missing {missing[:5]}, unexpected {unexpected[:5]}",
+        )
     for key, ref in expected.items():
         t = state[key]
         if not isinstance(t, torch.Tensor) or not t.is_floating_point():

@@ -47,9 +47,7 @@ class TokenStats:
                 f"{t} tokens",
             )
         if keep > contract.max_tokens:
-            raise InsightError(
-                "tokens", f"at most max_tokens = {contract.max_tokens} after trimming", keep
-            )
+            raise InsightError("tokens", f"at most max_tokens = {contract.max_tokens} after trimming", keep)
         sl = slice(contract.head_trim, contract.head_trim + keep)
 
         def cut(a: np.ndarray | None) -> np.ndarray | None:
@@ -91,9 +89,7 @@ def _finite(arr: np.ndarray, field: str) -> None:
         raise InsightError(field, "finite values", f"{arr[bad][0]} at index {_first(bad)}")
 
 
-def token_stats(
-    logits: object, chosen: object | None = None, top_k: int = 30
-) -> TokenStats:
+def token_stats(logits: object, chosen: object | None = None, top_k: int = 30) -> TokenStats:
     """Summarise full-vocabulary logits `(T, V)` (any float dtype; -inf marks masked ids).
 
     `chosen` holds the generated token ids `(T,)`; default greedy (argmax).
@@ -106,29 +102,36 @@ def token_stats(
         raise InsightError("logits", f"a vocabulary of at least top_k = {top_k}", f"V = {v}")
     zmax = z.max(axis=1)
     if np.isneginf(zmax).any():
-        raise InsightError("logits", "at least one finite logit per token",
-                           f"all -inf at token {int(np.argmax(np.isneginf(zmax)))}")
+        raise InsightError(
+            "logits",
+            "at least one finite logit per token",
+            f"all -inf at token {int(np.argmax(np.isneginf(zmax)))}",
+        )
     shifted = z - zmax[:, None]
     sumexp = np.exp(shifted).sum(axis=1)
     lse = zmax + np.log(sumexp)
     logp_all = z - lse[:, None]
     p = np.exp(logp_all)
     entropy = -np.where(p > 0, p * np.where(np.isfinite(logp_all), logp_all, 0.0), 0.0).sum(axis=1)
-    part = np.partition(z, v - top_k, axis=1)[:, v - top_k:]
+    part = np.partition(z, v - top_k, axis=1)[:, v - top_k :]
     topk = -np.sort(-part, axis=1)
     if chosen is None:
         chosen_logit = zmax
     else:
         ids = np.asarray(chosen)
         if ids.dtype.kind not in "iu" or ids.shape != (t,):
-            raise InsightError("chosen", f"integer token ids of shape ({t},)",
-                               f"dtype {ids.dtype}, shape {tuple(ids.shape)}")
+            raise InsightError(
+                "chosen", f"integer token ids of shape ({t},)", f"dtype {ids.dtype}, shape {tuple(ids.shape)}"
+            )
         if ((ids < 0) | (ids >= v)).any():
             raise InsightError("chosen", f"ids in [0, {v})", f"{ids[(ids < 0) | (ids >= v)][0]}")
         chosen_logit = z[np.arange(t), ids]
         if np.isneginf(chosen_logit).any():
-            raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)",
-                               f"-inf at token {int(np.argmax(np.isneginf(chosen_logit)))}")
+            raise InsightError(
+                "chosen",
+                "tokens with a finite logit (a masked id cannot be generated)",
+                f"-inf at token {int(np.argmax(np.isneginf(chosen_logit)))}",
+            )
     return TokenStats(topk, chosen_logit, lse, np.maximum(entropy, 0.0))
 
 
@@ -148,13 +151,19 @@ def stats_from_topk(
     if t == 0 or k == 0:
         raise InsightError("top_k_logits", "a non-empty (T, K) array", f"shape {z.shape}")
     if np.isneginf(z[:, 0]).any():
-        raise InsightError("top_k_logits", "a finite largest logit per token",
-                           f"-inf at token {int(np.argmax(np.isneginf(z[:, 0])))}")
+        raise InsightError(
+            "top_k_logits",
+            "a finite largest logit per token",
+            f"-inf at token {int(np.argmax(np.isneginf(z[:, 0])))}",
+        )
     descending = z[:, 1:] <= z[:, :-1]
     if not descending.all():
         row, col = np.argwhere(~descending)[0]
-        raise InsightError("top_k_logits", "logits sorted in descending order per token",
-                           f"an increase at token {row}, position {col + 1}")
+        raise InsightError(
+            "top_k_logits",
+            "logits sorted in descending order per token",
+            f"an increase at token {row}, position {col + 1}",
+        )
 
     def per_token(a: object | None, field: str) -> np.ndarray | None:
         if a is None:
@@ -169,16 +178,18 @@ def stats_from_topk(
     ent = per_token(entropy, "entropy")
     chosen = per_token(chosen_logit, "chosen_logit")
     if (lse is None) != (ent is None):
-        raise InsightError("log_normalizer", "log_normalizer and entropy given together",
-                           "only one of them")
+        raise InsightError("log_normalizer", "log_normalizer and entropy given together", "only one of them")
     if lse is not None and (lse < z[:, 0] - 1e-6).any():
-        raise InsightError("log_normalizer", "a value >= the largest logit of each token "
-                           "(it is the logsumexp over the whole vocabulary)",
-                           f"{lse[lse < z[:, 0] - 1e-6][0]}")
+        raise InsightError(
+            "log_normalizer",
+            "a value >= the largest logit of each token (it is the logsumexp over the whole vocabulary)",
+            f"{lse[lse < z[:, 0] - 1e-6][0]}",
+        )
     if ent is not None and (ent < -1e-6).any():
         raise InsightError("entropy", "values >= 0", f"{ent[ent < -1e-6][0]}")
-    return TokenStats(z, z[:, 0].copy() if chosen is None else chosen, lse,
-                      None if ent is None else np.maximum(ent, 0.0))
+    return TokenStats(
+        z, z[:, 0].copy() if chosen is None else chosen, lse, None if ent is None else np.maximum(ent, 0.0)
+    )
 
 
 def dirichlet_uncertainty(top_k: np.ndarray, evidence_floor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -220,9 +231,7 @@ def features_from_stats(stats: TokenStats, contract: FeatureContract) -> Feature
     return Features(values, approximate=approx)
 
 
-def features_from_logits(
-    logits: object, contract: FeatureContract, chosen: object | None = None
-) -> Features:
+def features_from_logits(logits: object, contract: FeatureContract, chosen: object | None = None) -> Features:
     """Exact features of full-vocabulary logits `(T, V)` for the generated tokens (greedy by default)."""
     return features_from_stats(token_stats(logits, chosen, contract.top_k), contract)
 
@@ -242,8 +251,9 @@ def validate_features(values: object, contract: FeatureContract, field: str = "f
     """Check precomputed (already trimmed) features `(T, 4)`; return them as float32."""
     x = _as_float(values, field, 2)
     if x.shape[1] != contract.n_features:
-        raise InsightError(field, f"shape (T, {contract.n_features}) {list(contract.feature_names)}",
-                           f"shape {x.shape}")
+        raise InsightError(
+            field, f"shape (T, {contract.n_features}) {list(contract.feature_names)}", f"shape {x.shape}"
+        )
     if not 1 <= x.shape[0] <= contract.max_tokens:
         raise InsightError(field, f"1 to max_tokens = {contract.max_tokens} tokens", x.shape[0])
     _finite(x, field)

@@ -43,8 +43,11 @@ def token_stats_torch(
         chosen_logit = topk[:, 0]
     else:
         if chosen.shape != (t,) or chosen.is_floating_point():
-            raise InsightError("chosen", f"integer token ids of shape ({t},)",
-                               f"dtype {chosen.dtype}, shape {tuple(chosen.shape)}")
+            raise InsightError(
+                "chosen",
+                f"integer token ids of shape ({t},)",
+                f"dtype {chosen.dtype}, shape {tuple(chosen.shape)}",
+            )
         ids = chosen.to(device=z.device, dtype=torch.long)
         if bool(((ids < 0) | (ids >= v)).any()):
             raise InsightError("chosen", f"ids in [0, {v})", "an id out of range")
@@ -52,7 +55,7 @@ def token_stats_torch(
     host = torch.cat([topk, chosen_logit[:, None], lse[:, None], entropy[:, None]], dim=1)
     host = host.to("cpu", torch.float64).numpy()  # (T, K + 3): all that leaves the device
     if np.isneginf(host[:, top_k]).any():
-        raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)",
-                           "-inf")
-    return TokenStats(host[:, :top_k], host[:, top_k], host[:, top_k + 1],
-                      np.maximum(host[:, top_k + 2], 0.0))
+        raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)", "-inf")
+    return TokenStats(
+        host[:, :top_k], host[:, top_k], host[:, top_k + 1], np.maximum(host[:, top_k + 2], 0.0)
+    )

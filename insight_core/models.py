@@ -56,8 +56,16 @@ class ModelConfig:
             raise InsightError("kind", f"one of {list(MODEL_KINDS)}", self.kind)
         if self.pooling not in POOLINGS:
             raise InsightError("pooling", f"one of {list(POOLINGS)}", self.pooling)
-        for name in ("n_features", "d_model", "n_heads", "n_layers", "d_ff", "pool_hidden",
-                     "head_hidden", "max_positions"):
+        for name in (
+            "n_features",
+            "d_model",
+            "n_heads",
+            "n_layers",
+            "d_ff",
+            "pool_hidden",
+            "head_hidden",
+            "max_positions",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InsightError(name, "an integer >= 1", value)

@@ -30,7 +30,9 @@ def _config_from_state(state: dict[str, torch.Tensor], kind: str, n_heads: int) 
         v = state[f"{pre}v.weight"]
         head0 = state["head.0.weight"]
     except KeyError as e:
-        raise CheckpointError("state_dict", f"the official {kind} model's keys", f"no key {e.args[0]!r}") from None
+        raise CheckpointError(
+            "state_dict", f"the official {kind} model's keys", f"no key {e.args[0]!r}"
+        ) from None
     layers = {int(m.group(1)) for k in state if (m := re.match(rf"{re.escape(pre)}enc\.layers\.(\d+)\.", k))}
     return ModelConfig(
         kind=kind,
@@ -50,7 +52,9 @@ def import_official(src: str | Path, kind: str, out: str | Path, n_heads: int = 
     try:
         obj = torch.load(str(src), map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling refused or a corrupt file
-        raise CheckpointError(str(src), "a torch.save'd state dict loadable with weights_only=True", str(e)) from None
+        raise CheckpointError(
+            str(src), "a torch.save'd state dict loadable with weights_only=True", str(e)
+        ) from None
     if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
         obj = obj["state_dict"]
     if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):

@@ -16,14 +16,22 @@ def add_contract_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--top-k", type=int, default=c.top_k, help="logits forming the Dirichlet evidence")
     p.add_argument("--evidence-floor", type=float, default=c.evidence_floor, help="alpha = relu(z) + floor")
     p.add_argument("--max-tokens", type=int, default=c.max_tokens, help="most tokens per step after trimming")
-    p.add_argument("--entropy-vocab", choices=["full", "top_k"], default=c.entropy_vocab,
-                   help="entropy over the full vocabulary or the renormalised top-K")
+    p.add_argument(
+        "--entropy-vocab",
+        choices=["full", "top_k"],
+        default=c.entropy_vocab,
+        help="entropy over the full vocabulary or the renormalised top-K",
+    )
 
 
 def contract_from_args(args: argparse.Namespace):
     return DEFAULT_CONTRACT.replace(
-        head_trim=args.head_trim, tail_trim=args.tail_trim, top_k=args.top_k,
-        evidence_floor=args.evidence_floor, max_tokens=args.max_tokens, entropy_vocab=args.entropy_vocab,
+        head_trim=args.head_trim,
+        tail_trim=args.tail_trim,
+        top_k=args.top_k,
+        evidence_floor=args.evidence_floor,
+        max_tokens=args.max_tokens,
+        entropy_vocab=args.entropy_vocab,
     )
 
 
@@ -51,6 +59,8 @@ def _features(args: argparse.Namespace) -> int:
         raise InsightError("--logits", "an .npz file of numeric arrays", str(e)) from None
     feats = features_from_logits(logits, contract, chosen)
     np.savez(args.out, features=feats.values)
-    print(f"wrote {args.out}: features {feats.values.shape} "
-          f"[{', '.join(contract.feature_names)}] (trim {contract.head_trim}/{contract.tail_trim})")
+    print(
+        f"wrote {args.out}: features {feats.values.shape} "
+        f"[{', '.join(contract.feature_names)}] (trim {contract.head_trim}/{contract.tail_trim})"
+    )
     return 0

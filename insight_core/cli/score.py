@@ -11,8 +11,11 @@ from insight_core.errors import InsightError
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("score", help="score steps' features offline with a checkpoint")
     p.add_argument("--model", required=True, help="checkpoint folder")
-    p.add_argument("--features", required=True,
-                   help=".npz with one [T, 4] float array per step (trimmed features), in file order")
+    p.add_argument(
+        "--features",
+        required=True,
+        help=".npz with one [T, 4] float array per step (trimmed features), in file order",
+    )
     p.set_defaults(func=_score)
 
 
@@ -36,14 +39,18 @@ def _score(args: argparse.Namespace) -> int:
         raise InsightError("--features", "at least one step array", "an empty .npz")
     scores = scorer.score([arr for _, arr in steps])
     for i, (key, _) in enumerate(steps):
-        print(json.dumps({
-            "step": i,
-            "key": key,
-            "logit": float(scores.logits[i]),
-            "probability": float(scores.probabilities[i]),
-            "help": bool(scores.help[i]),
-            "threshold": scorer.meta.threshold.value,
-            "threshold_applies_to": scorer.meta.threshold.applies_to,
-            "model_version": scorer.version,
-        }))
+        print(
+            json.dumps(
+                {
+                    "step": i,
+                    "key": key,
+                    "logit": float(scores.logits[i]),
+                    "probability": float(scores.probabilities[i]),
+                    "help": bool(scores.help[i]),
+                    "threshold": scorer.meta.threshold.value,
+                    "threshold_applies_to": scorer.meta.threshold.applies_to,
+                    "model_version": scorer.version,
+                }
+            )
+        )
     return 0
