@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "insight_core.cli.checkpoint",
     "insight_core.cli.score",
     "insight_core.cli.features",
+    "insight_core.cli.dataset",
 )
 
 

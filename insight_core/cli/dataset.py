@@ -1,0 +1,104 @@
+"""`insight dataset import-npz | export-npz | info`: rollout datasets and their npz interchange."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from insight_core.cli.features import add_contract_args, contract_from_args
+from insight_core.errors import InsightError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dataset", help="rollout datasets: import/export the npz interchange, info")
+    cmds = p.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+
+    imp = cmds.add_parser("import-npz", help="build a Parquet dataset from a folder of episode .npz files")
+    imp.add_argument("dir", help="folder of *.npz episodes (read in file-name order)")
+    imp.add_argument("--out", required=True, help="dataset folder to create")
+    imp.add_argument("--split", default="in_distribution", help="setting tag where a file has no `split`")
+    imp.add_argument("--robot-id", default="", help="robot id where a file has no `robot_id`")
+    imp.add_argument("--policy-id", default="", help="policy id where a file has no `policy_id`")
+    imp.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    add_contract_args(imp)
+    imp.set_defaults(func=_import)
+
+    exp = cmds.add_parser("export-npz", help="write one interchange .npz per episode")
+    exp.add_argument("data", help="dataset folder")
+    exp.add_argument("--out", required=True, help="folder to write the .npz files into")
+    exp.set_defaults(func=_export)
+
+    info = cmds.add_parser("info", help="episodes, steps, labels and outcomes by split")
+    info.add_argument("data", nargs="+", help="dataset folder(s); several are merged")
+    info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    info.set_defaults(func=_info)
+
+
+def _import(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from insight_core.datasets import DatasetWriter
+    from insight_core.npz_io import episode_from_npz
+
+    files = sorted(Path(args.dir).glob("*.npz"))
+    if not files:
+        raise InsightError("dir", "a folder holding *.npz episode files", args.dir)
+    metadata = {"source": f"import-npz:{Path(args.dir).resolve()}"}
+    n_steps = 0
+    with DatasetWriter(args.out, contract_from_args(args), metadata, overwrite=args.overwrite) as w:
+        for f in files:
+            ep = episode_from_npz(f, args.split, args.robot_id, args.policy_id)
+            w.write(ep)
+            n_steps += len(ep.steps)
+    print(f"wrote {args.out}: {len(files)} episodes, {n_steps} steps")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from insight_core.datasets import read_dataset
+    from insight_core.npz_io import episode_to_npz, npz_filename
+
+    ds = read_dataset(args.data)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for i, ep in enumerate(ds.episodes):
+        episode_to_npz(ep, out / npz_filename(i, ep.episode_id))
+    print(f"wrote {len(ds.episodes)} episode files to {out}")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from insight_core.datasets import read_datasets, summarize
+
+    ds = read_datasets(args.data)
+    table = summarize(ds)
+    if args.json:
+        print(
+            json.dumps(
+                {"contract": ds.contract.__dict__, "metadata": ds.metadata, "splits": table},
+                indent=2,
+                default=list,
+            )
+        )
+        return 0
+    cols = [
+        "episodes",
+        "steps",
+        "steps_help",
+        "steps_no_help",
+        "steps_unknown",
+        "decode_failed",
+        "failure",
+        "success",
+        "outcome_unknown",
+    ]
+    print(
+        f"{len(ds.episodes)} episodes, {ds.n_steps} steps; contract: trim "
+        f"{ds.contract.head_trim}/{ds.contract.tail_trim}, top_k {ds.contract.top_k}"
+    )
+    print(" ".join(f"{c:>15}" for c in ["split", *cols]))
+    for split, row in sorted(table.items()):
+        print(" ".join(f"{v:>15}" for v in [split, *(row[c] for c in cols)]))
+    return 0
