@@ -1,0 +1,87 @@
+# Alerts for the INSIGHT sidecar fleet. Every alert has a summary, a description and a runbook
+# line; deploy/prometheus/tests/alerts_test.yml fires and clears each one (promtool test rules).
+groups:
+  - name: insight-alerts
+    interval: 5s
+    rules:
+      - alert: InsightHelpTriggerRateSpike
+        # The last 5 minutes ask for help at more than 3x the rate of the previous 6 hours (and
+        # at least 5% of steps): a policy update, a new site or a sensor fault.
+        expr: >-
+          insight:help_trigger_ratio:rate5m > 0.05
+          and insight:help_trigger_ratio:rate5m
+            > 3 * avg_over_time(insight:help_trigger_ratio:rate5m[6h] offset 10m)
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Help-trigger rate {{ $value | humanizePercentage }} is far above its 6h baseline"
+          description: >-
+            The fleet asks for help on {{ $value | humanizePercentage }} of steps over the last
+            5 minutes, more than three times its average of the previous six hours.
+          runbook: >-
+            Check insight_help_triggers_total by reason: decode_failure points at the policy
+            server, model at the scene or policy version, fail_safe at the sidecar itself; compare
+            with the last deploy of the policy and of the sidecar's model (insight_model_info).
+      - alert: InsightScoreLatencyHigh
+        # The latency objective: p99 of request-to-reply time stays below 5 ms.
+        expr: insight:score_duration_seconds:p99_5m > 0.005
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Sidecar p99 score latency {{ $value | humanizeDuration }} breaches the 5 ms objective"
+          description: >-
+            The 99th percentile of insight_score_duration_seconds over 5 minutes is above 5 ms;
+            robots with tight deadlines fall back to their fail-safe.
+          runbook: >-
+            Look at insight_queue_depth and insight_batch_size: a full queue means add replicas
+            (the HPA) or robots; a large model time (insight_model_duration_seconds) means CPU
+            throttling or a bigger model.
+      - alert: InsightSidecarDown
+        expr: up{job="insight-sidecar"} == 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Sidecar {{ $labels.instance }} is down"
+          description: "Prometheus could not scrape {{ $labels.instance }} for a minute."
+          runbook: >-
+            Robots on this replica are on their fail-safe. Check the pod's events and logs
+            (OOM kill, crash loop, failed model load at start).
+      - alert: InsightSidecarNotServing
+        # Up, but its gRPC health service does not report SERVING (no model, or draining).
+        expr: insight_serving == 0
+        for: 2m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Sidecar {{ $labels.instance }} is not serving"
+          description: >-
+            The process answers scrapes but its health is NOT_SERVING: no model is loaded or it
+            is stuck draining.
+          runbook: >-
+            Check the startup log for the model path and insight_model_reloads_total; a drain
+            that lasts more than the grace period means a stuck request: restart the pod.
+      - alert: InsightRequestsRejected
+        expr: insight:requests_rejected_ratio:rate5m > 0.01
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of sidecar requests are rejected"
+          description: "More than 1% of scoring requests were refused over the last 5 minutes."
+          runbook: >-
+            insight_requests_rejected_total by reason: overload means scale out, invalid_argument
+            means a client sends bad payloads (a policy or client version mismatch).
+      - alert: InsightModelReloadFailed
+        expr: increase(insight_model_reloads_total{result="failure"}[15m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "Model reload failed on {{ $labels.instance }}"
+          description: >-
+            A hot reload was refused (bad file or contract); the previous model is still serving.
+          runbook: >-
+            Run `insight checkpoint info` on the new checkpoint to see which field is wrong, fix
+            it and reload again (SIGHUP).

@@ -1,0 +1,157 @@
+# promtool unit tests: every alert fires on a scenario and clears when it ends.
+# Run: promtool test rules deploy/prometheus/tests/alerts_test.yml
+rule_files:
+  - ../rules/insight-recording.yml
+  - ../rules/insight-alerts.yml
+
+evaluation_interval: 1m
+
+tests:
+  # Six quiet hours at 1% help triggers, then 20 minutes at 30%, then quiet again.
+  - interval: 1m
+    input_series:
+      - series: 'insight_steps_scored_total{transport="grpc", instance="a"}'
+        values: '0+600x480'
+      - series: 'insight_help_triggers_total{reason="model", instance="a"}'
+        values: '0+6x420 2520+180x20 6120+6x40'
+    alert_rule_test:
+      - eval_time: 415m
+        alertname: InsightHelpTriggerRateSpike
+        exp_alerts: []
+      - eval_time: 438m
+        alertname: InsightHelpTriggerRateSpike
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              description: "The fleet asks for help on 30% of steps over the last 5 minutes, more than three times its average of the previous six hours."
+              runbook: "Check insight_help_triggers_total by reason: decode_failure points at the policy server, model at the scene or policy version, fail_safe at the sidecar itself; compare with the last deploy of the policy and of the sidecar's model (insight_model_info)."
+              summary: "Help-trigger rate 30% is far above its 6h baseline"
+      - eval_time: 470m
+        alertname: InsightHelpTriggerRateSpike
+        exp_alerts: []
+
+  # Latency: 99% of requests under 1 ms, then 10 minutes where a fifth take 5-10 ms.
+  - interval: 1m
+    input_series:
+      - series: 'insight_score_duration_seconds_bucket{le="0.001", instance="a"}'
+        values: '0+990x10 9900+800x10 17900+990x15'
+      - series: 'insight_score_duration_seconds_bucket{le="0.005", instance="a"}'
+        values: '0+1000x10 10000+800x10 18000+1000x15'
+      - series: 'insight_score_duration_seconds_bucket{le="0.01", instance="a"}'
+        values: '0+1000x10 10000+1000x10 20000+1000x15'
+      - series: 'insight_score_duration_seconds_bucket{le="+Inf", instance="a"}'
+        values: '0+1000x10 10000+1000x10 20000+1000x15'
+    alert_rule_test:
+      - eval_time: 9m
+        alertname: InsightScoreLatencyHigh
+        exp_alerts: []
+      - eval_time: 19m
+        alertname: InsightScoreLatencyHigh
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              description: "The 99th percentile of insight_score_duration_seconds over 5 minutes is above 5 ms; robots with tight deadlines fall back to their fail-safe."
+              runbook: "Look at insight_queue_depth and insight_batch_size: a full queue means add replicas (the HPA) or robots; a large model time (insight_model_duration_seconds) means CPU throttling or a bigger model."
+              summary: "Sidecar p99 score latency 9.75ms breaches the 5 ms objective"
+      - eval_time: 34m
+        alertname: InsightScoreLatencyHigh
+        exp_alerts: []
+
+  # A replica stops answering scrapes for 5 minutes.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="insight-sidecar", instance="10.0.0.1:9464"}'
+        values: '1 1 0 0 0 0 0 1 1 1'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: InsightSidecarDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-sidecar
+              instance: 10.0.0.1:9464
+            exp_annotations:
+              description: "Prometheus could not scrape 10.0.0.1:9464 for a minute."
+              runbook: "Robots on this replica are on their fail-safe. Check the pod's events and logs (OOM kill, crash loop, failed model load at start)."
+              summary: "Sidecar 10.0.0.1:9464 is down"
+      - eval_time: 8m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+
+  # Health NOT_SERVING for 5 minutes (no model loaded), then SERVING.
+  - interval: 1m
+    input_series:
+      - series: 'insight_serving{job="insight-sidecar", instance="a"}'
+        values: '1 1 0 0 0 0 0 1 1 1'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: InsightSidecarNotServing
+        exp_alerts: []
+      - eval_time: 6m
+        alertname: InsightSidecarNotServing
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-sidecar
+              instance: a
+            exp_annotations:
+              description: "The process answers scrapes but its health is NOT_SERVING: no model is loaded or it is stuck draining."
+              runbook: "Check the startup log for the model path and insight_model_reloads_total; a drain that lasts more than the grace period means a stuck request: restart the pod."
+              summary: "Sidecar a is not serving"
+      - eval_time: 9m
+        alertname: InsightSidecarNotServing
+        exp_alerts: []
+
+  # 5% of requests refused as overloaded for 10 minutes.
+  - interval: 1m
+    input_series:
+      - series: 'insight_steps_scored_total{transport="grpc", instance="a"}'
+        values: '0+1000x40'
+      - series: 'insight_requests_rejected_total{reason="overloaded", instance="a"}'
+        values: '0x10 0+50x10 500x20'
+    alert_rule_test:
+      - eval_time: 9m
+        alertname: InsightRequestsRejected
+        exp_alerts: []
+      - eval_time: 19m
+        alertname: InsightRequestsRejected
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              description: "More than 1% of scoring requests were refused over the last 5 minutes."
+              runbook: "insight_requests_rejected_total by reason: overload means scale out, invalid_argument means a client sends bad payloads (a policy or client version mismatch)."
+              summary: "4.762% of sidecar requests are rejected"
+      - eval_time: 35m
+        alertname: InsightRequestsRejected
+        exp_alerts: []
+
+  # One failed hot reload; the alert clears 15 minutes later.
+  - interval: 1m
+    input_series:
+      - series: 'insight_model_reloads_total{result="failure", job="insight-sidecar", instance="a"}'
+        values: '0 0 0 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 2m
+        alertname: InsightModelReloadFailed
+        exp_alerts: []
+      - eval_time: 4m
+        alertname: InsightModelReloadFailed
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              result: failure
+              job: insight-sidecar
+              instance: a
+            exp_annotations:
+              description: "A hot reload was refused (bad file or contract); the previous model is still serving."
+              runbook: "Run `insight checkpoint info` on the new checkpoint to see which field is wrong, fix it and reload again (SIGHUP)."
+              summary: "Model reload failed on a"
+      - eval_time: 24m
+        alertname: InsightModelReloadFailed
+        exp_alerts: []
