@@ -1,0 +1,93 @@
+"""`insight client score --address ADDR --features FILE.npz [--transport grpc|stream|zenoh]`:
+a smoke-test client (like grpcurl for this service), one JSON object per step on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import uuid
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("client", help="talk to a running sidecar")
+    csub = p.add_subparsers(dest="client_command", required=True, metavar="CLIENT_COMMAND")
+    s = csub.add_parser("score", help="score the steps of a features .npz on a running sidecar")
+    s.add_argument("--address", default="127.0.0.1:50051",
+                   help="host:port for grpc/stream, a Zenoh endpoint (tcp/127.0.0.1:7447) for zenoh")
+    s.add_argument("--features", required=True,
+                   help=".npz with one [T, 4] float array per step (trimmed features), in file order")
+    s.add_argument("--transport", choices=["grpc", "stream", "zenoh"], default="grpc")
+    s.add_argument("--robot-id", default="cli")
+    s.add_argument("--episode-id", default=None, help="default: a fresh random id")
+    s.add_argument("--end", choices=["success", "failure", "unknown"], default=None,
+                   help="end the episode with this outcome afterwards (gRPC only) and print its summary")
+    s.add_argument("--timeout", type=float, default=2.0, help="per-call deadline, seconds")
+    s.set_defaults(func=_score)
+
+
+def _steps(path: str) -> list[tuple[str, object]]:
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as npz:
+        return [(key, npz[key]) for key in npz.files]
+
+
+def reply_json(step: int, key: str, r: object) -> str:
+    from insight_client.proto.insight.v1 import help_pb2 as pb
+
+    ep = r.episode
+    return json.dumps({
+        "step": step, "key": key, "logit": r.logit, "probability": r.probability, "help": r.help,
+        "reason": pb.Reason.Name(r.reason).removeprefix("REASON_").lower(),
+        "threshold": r.threshold, "model_version": r.model_version, "approximate": r.approximate,
+        "episode_flags": ep.flags,
+        "first_help_step": ep.first_help_step if ep.HasField("first_help_step") else None,
+        "server_seconds": r.server_seconds, "replayed": r.replayed,
+    })
+
+
+def _score(args: argparse.Namespace) -> int:
+    import grpc
+
+    from insight_client.payload import features_request
+    from insight_client.zenoh_client import ZenohCallError
+
+    try:
+        steps = _steps(args.features)
+    except (OSError, ValueError) as e:
+        print(f"insight client score: error: --features: {e}", file=sys.stderr)
+        return 2
+    episode = args.episode_id or uuid.uuid4().hex[:12]
+    reqs = [features_request(a, args.robot_id, episode, i) for i, (_, a) in enumerate(steps)]
+    summary = None
+    try:
+        if args.transport == "zenoh":
+            from insight_client.zenoh_client import ZenohClient
+
+            with ZenohClient(args.address, timeout_s=args.timeout) as zc:
+                zc.wait_ready(args.timeout)
+                replies = [zc.score(r) for r in reqs]
+        else:
+            from insight_client.grpc_client import GrpcClient
+
+            with GrpcClient(args.address, timeout_s=args.timeout) as gc:
+                if args.transport == "stream":
+                    replies = list(gc.stream(reqs, timeout_s=args.timeout * max(1, len(reqs))))
+                else:
+                    replies = [gc.score(r) for r in reqs]
+                if args.end:
+                    summary = gc.end_episode(args.robot_id, episode, args.end)
+    except grpc.RpcError as e:
+        print(f"insight client score: {e.code().name}: {e.details()}", file=sys.stderr)
+        return 1
+    except ZenohCallError as e:
+        print(f"insight client score: {e}", file=sys.stderr)
+        return 1
+    for i, (key, _) in enumerate(steps):
+        print(reply_json(i, key, replies[i]))
+    if summary is not None:
+        print(json.dumps({"summary": {"episode_id": episode, "steps": summary.episode.steps,
+                                      "flags": summary.episode.flags, "outcome": args.end}}))
+    return 0

@@ -1,0 +1,1 @@
+"""Generated protobuf code of proto/ (do not edit; `python proto/generate.py`)."""

@@ -1,0 +1,1 @@
+"""Generated: proto package insight.v1 (messages help_pb2, stubs help_pb2_grpc)."""

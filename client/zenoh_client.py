@@ -1,0 +1,105 @@
+"""A small Zenoh client of the sidecar (eclipse-zenoh imported lazily, with an install hint).
+
+`score` sends a StepRequest as a query to `insight/<robot_id>/score`; `publish` puts one on
+`insight/<robot_id>/steps` and `replies(robot_id)` yields what the sidecar publishes on
+`insight/<robot_id>/help`. Answers are ZenohReply messages; an error becomes `ZenohCallError`.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from insight_client.proto.insight.v1 import help_pb2 as pb
+
+
+class ZenohCallError(Exception):
+    """The sidecar answered with an error (or not at all)."""
+
+    def __init__(self, code: str, message: str, reason: str = ""):
+        self.code, self.message, self.reason = code, message, reason
+        super().__init__(f"{code}: {message}")
+
+
+def _zenoh() -> Any:
+    try:
+        import zenoh
+    except ImportError:
+        raise ImportError("the Zenoh transport needs eclipse-zenoh: "
+                          "pip install 'eclipse-zenoh>=1,<2'") from None
+    return zenoh
+
+
+def zenoh_config(listen: Sequence[str], connect: Sequence[str] = ()) -> Any:
+    """A peer-mode zenoh.Config with explicit endpoints and multicast scouting off."""
+    config = _zenoh().Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def unwrap(reply: pb.ZenohReply) -> pb.StepReply:
+    if reply.WhichOneof("result") == "error":
+        raise ZenohCallError(reply.error.code, reply.error.message, reply.error.reason)
+    return reply.reply
+
+
+class ZenohClient:
+    """`ZenohClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
+
+    def __init__(self, endpoint: str, timeout_s: float = 1.0, prefix: str = "insight"):
+        self.timeout_s = timeout_s
+        self.prefix = prefix
+        self.session = _zenoh().open(zenoh_config([], [endpoint]))
+        self._subscribers: list[Any] = []
+
+    def _get(self, key: str, payload: bytes | None) -> bytes:
+        for r in self.session.get(key, payload=payload, timeout=self.timeout_s):
+            if r.ok is not None:
+                return r.ok.payload.to_bytes()
+            raise ZenohCallError("UNKNOWN", r.err.payload.to_bytes().decode(errors="replace"))
+        raise ZenohCallError("UNAVAILABLE", f"no answer on {key} within {self.timeout_s} s")
+
+    def wait_ready(self, timeout_s: float = 5.0) -> None:
+        """Wait until the sidecar answers `insight/health` with SERVING."""
+        end = time.monotonic() + timeout_s
+        while True:
+            try:
+                if self._get(f"{self.prefix}/health", None) == b"SERVING":
+                    return
+            except ZenohCallError:
+                pass
+            if time.monotonic() > end:
+                raise ZenohCallError("UNAVAILABLE", f"no SERVING sidecar within {timeout_s} s")
+            time.sleep(0.05)
+
+    def score(self, request: pb.StepRequest) -> pb.StepReply:
+        data = self._get(f"{self.prefix}/{request.robot_id}/score", request.SerializeToString())
+        return unwrap(pb.ZenohReply.FromString(data))
+
+    def publish(self, request: pb.StepRequest) -> None:
+        self.session.put(f"{self.prefix}/{request.robot_id}/steps", request.SerializeToString())
+
+    def replies(self, robot_id: str) -> queue.Queue:
+        """A queue receiving the ZenohReply messages published for `robot_id`."""
+        q: queue.Queue = queue.Queue(maxsize=1024)
+        self._subscribers.append(self.session.declare_subscriber(
+            f"{self.prefix}/{robot_id}/help",
+            lambda s: q.put_nowait(pb.ZenohReply.FromString(s.payload.to_bytes()))))
+        return q
+
+    def close(self) -> None:
+        for s in self._subscribers:
+            s.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> ZenohClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,143 @@
+"""`insight serve` settings: one frozen dataclass, filled from defaults < TOML file < INSIGHT_*
+environment variables < command-line flags (the flags are generated from the fields).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from insight_core.config_io import from_dict
+from insight_core.errors import InsightError
+
+if typing.TYPE_CHECKING:
+    from insight_server.grpc_server import GrpcOptions
+    from insight_server.service import CoreConfig
+
+DISABLED = "none"
+
+
+def _f(default: Any, help_: str) -> Any:
+    return field(default=default, metadata={"help": help_})
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Every setting of the sidecar; `metadata["help"]` documents each field (and its flag)."""
+
+    model: str | None = _f(None, "checkpoint folder (default: the shipped model, once there is one)")
+    grpc_address: str = _f("127.0.0.1:50051", "gRPC host:port ('none' disables gRPC)")
+    zenoh_endpoint: str = _f("tcp/127.0.0.1:7447", "Zenoh listen endpoint ('none' disables Zenoh)")
+    zenoh_connect: tuple[str, ...] = _f((), "Zenoh router endpoints to connect to (comma-separated)")
+    metrics_address: str = _f("127.0.0.1:9464", "Prometheus /metrics host:port ('none' disables)")
+    max_message_bytes: int = _f(4 * 1024 * 1024, "largest accepted request, bytes")
+    grpc_workers: int = _f(16, "gRPC handler threads (each open stream holds one)")
+    max_concurrent_rpcs: int = _f(64, "gRPC calls in flight; beyond: RESOURCE_EXHAUSTED")
+    keepalive_time_s: float = _f(30.0, "gRPC keepalive ping interval, seconds")
+    keepalive_timeout_s: float = _f(10.0, "gRPC keepalive ping timeout, seconds")
+    max_batch: int = _f(16, "most steps per model forward pass")
+    max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
+    batch_wait_s: float = _f(0.0, "extra time the batcher waits to fill a batch, seconds")
+    max_sessions: int = _f(4096, "open episodes; the least recently used is evicted beyond")
+    session_idle_s: float = _f(300.0, "an episode without steps for this long expires, seconds")
+    retry_window: int = _f(8, "replies kept per episode for idempotent retries")
+    fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
+    request_timeout_s: float = _f(1.0, "deadline of requests that carry none, seconds")
+    robot_label_cap: int = _f(0, "per-robot step counter for the first N robots (0: off)")
+    grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
+    log_level: str = _f("INFO", "DEBUG, INFO, WARNING or ERROR")
+    log_format: str = _f("json", "json (one object per line) or text")
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            _check_type(f.name, getattr(self, f.name), hints[f.name])
+        if self.log_level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+            raise InsightError("log_level", "DEBUG, INFO, WARNING or ERROR", self.log_level)
+        if self.log_format not in ("json", "text"):
+            raise InsightError("log_format", "json or text", self.log_format)
+        if self.robot_label_cap < 0:
+            raise InsightError("robot_label_cap", "an integer >= 0", self.robot_label_cap)
+        for name in ("grpc_address", "metrics_address"):
+            value = getattr(self, name)
+            if value != DISABLED and value.rpartition(":")[2].isdigit() is False:
+                raise InsightError(name, f"host:port or {DISABLED!r}", value)
+        self.core_config()
+        self.grpc_options()
+
+    # The transports' own option classes are imported here, not at module level, so that
+    # `insight --help` works without grpc and torch.
+    def core_config(self) -> CoreConfig:
+        from insight_server.service import CoreConfig
+
+        return CoreConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(CoreConfig)})
+
+    def grpc_options(self) -> GrpcOptions:
+        from insight_server.grpc_server import GrpcOptions
+
+        return GrpcOptions(
+            address=self.grpc_address if self.grpc_address != DISABLED else "127.0.0.1:0",
+            max_message_bytes=self.max_message_bytes, workers=self.grpc_workers,
+            max_concurrent_rpcs=self.max_concurrent_rpcs, keepalive_time_s=self.keepalive_time_s,
+            keepalive_timeout_s=self.keepalive_timeout_s)
+
+
+def _check_type(name: str, value: Any, hint: Any) -> None:
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is tuple:
+        ok = isinstance(value, tuple) and all(isinstance(v, str) for v in value)
+    elif type(None) in args:  # str | None
+        ok = value is None or isinstance(value, str)
+    elif hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, hint)
+    if not ok:
+        raise InsightError(name, f"a value of type {getattr(hint, '__name__', hint)}", repr(value))
+
+
+def parse_text(name: str, text: str, where: str) -> Any:
+    """A setting given as text (environment variable or flag) converted to the field's type."""
+    hint = typing.get_type_hints(ServeConfig)[name]
+    try:
+        if typing.get_origin(hint) is tuple:
+            return tuple(s.strip() for s in text.split(",") if s.strip())
+        if hint is bool:
+            if text.lower() not in ("1", "true", "yes", "0", "false", "no"):
+                raise ValueError(text)
+            return text.lower() in ("1", "true", "yes")
+        if hint in (int, float):
+            return hint(text)
+    except ValueError:
+        raise InsightError(where, f"a value of type {getattr(hint, '__name__', hint)}", repr(text)) from None
+    return text
+
+
+def env_name(name: str) -> str:
+    return f"INSIGHT_{name.upper()}"
+
+
+def load_config(path: str | None = None, env: Mapping[str, str] | None = None,
+                flags: Mapping[str, Any] | None = None) -> ServeConfig:
+    """Defaults < TOML `path` (or $INSIGHT_CONFIG) < INSIGHT_* variables < `flags` (None = unset)."""
+    env = os.environ if env is None else env
+    path = path or env.get("INSIGHT_CONFIG")
+    merged: dict[str, Any] = {}
+    if path:
+        try:
+            with open(path, "rb") as fh:
+                merged.update(tomllib.load(fh))
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise InsightError("--config", "a readable TOML file", f"{path}: {e}") from None
+    for f in dataclasses.fields(ServeConfig):
+        if env_name(f.name) in env:
+            merged[f.name] = parse_text(f.name, env[env_name(f.name)], env_name(f.name))
+    merged.update({k: v for k, v in (flags or {}).items() if v is not None})
+    return from_dict(ServeConfig, merged, "config")

@@ -1,0 +1,79 @@
+"""Service errors and the ONE mapping from any exception to a status code, reason and message.
+
+Both transports call `classify` (through `ScoringCore.failure`, which also counts the reject):
+gRPC aborts with the code, Zenoh answers an `Error` message with it. No traceback ever leaves.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from insight_core.errors import ContractMismatch, InsightError
+
+log = logging.getLogger(__name__)
+
+
+class OutOfOrderStep(InsightError):
+    """A step index at or below the last answered one that is not a stored retry."""
+
+
+class DuplicateStep(InsightError):
+    """A step index already answered, with a different payload."""
+
+
+class UnknownEpisode(InsightError):
+    """No open session for this robot and episode."""
+
+
+class MessageTooLarge(InsightError):
+    """A message over the configured size limit (gRPC's own limit answers the same status)."""
+
+
+class Overloaded(Exception):
+    """The scoring queue is full; the request is refused at once."""
+
+
+class DeadlineExceeded(Exception):
+    """The request's deadline passed before it was scored."""
+
+
+class ShuttingDown(Exception):
+    """The server is draining and takes no new work."""
+
+
+class ModelFailure(Exception):
+    """The model raised while scoring a batch (an internal error, or a fail-safe help)."""
+
+
+@dataclass(frozen=True)
+class Failure:
+    """How a failed request is answered."""
+
+    code: str  # gRPC status code name, e.g. "INVALID_ARGUMENT"
+    reason: str  # the `reason` label of insight_requests_rejected_total
+    message: str  # for the client: "field: expected X, got Y"; never a traceback
+
+
+# Most specific class first: (exception class, status code, reject reason).
+_TABLE: tuple[tuple[type[BaseException], str, str], ...] = (
+    (OutOfOrderStep, "FAILED_PRECONDITION", "out_of_order"),
+    (DuplicateStep, "ALREADY_EXISTS", "duplicate_step"),
+    (UnknownEpisode, "NOT_FOUND", "unknown_episode"),
+    (MessageTooLarge, "RESOURCE_EXHAUSTED", "too_large"),
+    (ContractMismatch, "INVALID_ARGUMENT", "contract"),
+    (InsightError, "INVALID_ARGUMENT", "invalid_argument"),
+    (Overloaded, "RESOURCE_EXHAUSTED", "overload"),
+    (DeadlineExceeded, "DEADLINE_EXCEEDED", "deadline"),
+    (ShuttingDown, "UNAVAILABLE", "shutting_down"),
+)
+REJECT_REASONS = tuple(sorted({reason for _, _, reason in _TABLE} | {"internal"}))
+
+
+def classify(exc: BaseException) -> Failure:
+    """The status, reject reason and client message for `exc`."""
+    for cls, code, reason in _TABLE:
+        if isinstance(exc, cls):
+            return Failure(code, reason, str(exc) or cls.__name__)
+    log.error("internal error while serving a request", exc_info=exc)
+    return Failure("INTERNAL", "internal", "internal error (details in the server log)")

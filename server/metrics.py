@@ -1,0 +1,72 @@
+"""The sidecar's Prometheus metrics, on an injected registry (no global state).
+
+Latency buckets run from 50 us to 100 ms with boundaries at the 1 ms / 2 ms / 5 ms objectives:
+prometheus_client's defaults start at 5 ms, useless for a millisecond service. Label values are
+bounded: transports, reasons and outcomes are fixed sets; per-robot counts are opt-in with a cap.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+
+LATENCY_BUCKETS = (50e-6, 100e-6, 200e-6, 300e-6, 500e-6, 750e-6, 1e-3, 1.5e-3, 2e-3, 3e-3, 5e-3,
+                   7.5e-3, 10e-3, 20e-3, 50e-3, 100e-3)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+STEP_BUCKETS = (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 377)
+TRIGGER_BUCKETS = (0, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89)
+OTHER_ROBOTS = "_other"
+
+
+class Metrics:
+    """Every metric family of the service, registered on `registry`."""
+
+    def __init__(self, registry: CollectorRegistry, robot_label_cap: int = 0):
+        self.registry = registry
+        r = {"registry": registry}
+        self.steps_scored = Counter("insight_steps_scored", "Steps scored, by transport",
+                                    ["transport"], **r)
+        self.help_triggers = Counter("insight_help_triggers", "Steps that asked for help, by reason",
+                                     ["reason"], **r)
+        self.score_duration = Histogram(
+            "insight_score_duration_seconds", "Request received to reply built, by transport",
+            ["transport"], buckets=LATENCY_BUCKETS, **r)
+        self.model_duration = Histogram("insight_model_duration_seconds",
+                                        "Model forward time per batch", buckets=LATENCY_BUCKETS, **r)
+        self.batch_size = Histogram("insight_batch_size", "Steps per model batch",
+                                    buckets=BATCH_BUCKETS, **r)
+        self.episodes = Counter("insight_episodes", "Ended episodes, by outcome", ["outcome"], **r)
+        self.time_to_first_help = Histogram(
+            "insight_time_to_first_help_steps",
+            "1-based count of scored steps up to the first flag, per ended episode with a flag",
+            ["outcome"], buckets=STEP_BUCKETS, **r)
+        self.episode_triggers = Histogram("insight_episode_triggers", "Flags per ended episode",
+                                          ["outcome"], buckets=TRIGGER_BUCKETS, **r)
+        self.active_episodes = Gauge("insight_active_episodes", "Open episode sessions", **r)
+        self.queue_depth = Gauge("insight_queue_depth", "Steps waiting for the model", **r)
+        self.rejected = Counter("insight_requests_rejected", "Refused requests, by reason",
+                                ["reason"], **r)
+        self.model_info = Info("insight_model", "The model serving now", **r)
+        self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result",
+                               ["result"], **r)
+        self._robot_cap = robot_label_cap
+        self._robots: set[str] = set()
+        self._robots_lock = threading.Lock()
+        self.robot_steps = (
+            Counter("insight_robot_steps_scored", f"Steps scored per robot (first {robot_label_cap} "
+                    f"robots; the rest as {OTHER_ROBOTS})", ["robot"], **r)
+            if robot_label_cap > 0 else None)
+
+    def set_model(self, version: str, kind: str) -> None:
+        self.model_info.info({"version": version, "kind": kind})
+
+    def count_robot_step(self, robot_id: str) -> None:
+        """Per-robot count, only when opted in; robots past the cap share one label."""
+        if self.robot_steps is None:
+            return
+        with self._robots_lock:
+            if robot_id not in self._robots and len(self._robots) < self._robot_cap:
+                self._robots.add(robot_id)
+            label = robot_id if robot_id in self._robots else OTHER_ROBOTS
+        self.robot_steps.labels(label).inc()

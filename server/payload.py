@@ -1,0 +1,81 @@
+"""A decoded step, transport-independent: identity, payload form and its arrays -> features.
+
+The transports decode their wire messages into `StepInput` (shapes already checked); everything
+after that (features, batching, sessions) is shared. Feature math is `insight_core.features`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from insight_core.contract import FeatureContract
+from insight_core.errors import InsightError
+from insight_core.features import Features, features_from_topk, validate_features
+
+# The payload forms of ARCHITECTURE.md, with the arrays each may carry (required, optional).
+FORMS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "features": (("values",), ()),
+    "top_k": (("logits", "log_normalizer", "entropy"), ("chosen_logit",)),
+    "top_k_only": (("logits",), ("chosen_logit",)),
+}
+# Robot ids become Zenoh key segments: no '/', '*', '$', '?', '#'.
+_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
+
+
+def check_id(value: str, field: str) -> str:
+    if not _ID.match(value):
+        raise InsightError(field, "1-128 characters of [A-Za-z0-9_.:-]", repr(value[:140]))
+    return value
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """One step as the core sees it."""
+
+    robot_id: str  # who sends it (a Zenoh key segment)
+    episode_id: str  # the robot's episode
+    step_index: int  # 0-based, increasing within the episode
+    task: str  # free-text instruction (not scored)
+    decode_failed: bool  # the action tokens failed to decode: help regardless of the model
+    form: str  # one of FORMS
+    arrays: Mapping[str, np.ndarray]  # the form's arrays by name, float32, shapes as sent
+
+    def __post_init__(self) -> None:
+        check_id(self.robot_id, "robot_id")
+        check_id(self.episode_id, "episode_id")
+        if self.form not in FORMS:
+            raise InsightError("payload", f"one of {list(FORMS)}", self.form)
+        required, optional = FORMS[self.form]
+        missing = [n for n in required if n not in self.arrays]
+        if missing:
+            raise InsightError(f"{self.form}.{missing[0]}", "an array (required by this payload form)",
+                               "nothing")
+        extra = sorted(set(self.arrays) - set(required) - set(optional))
+        if extra:
+            raise InsightError(self.form, f"only the arrays {list(required + optional)}", extra)
+
+    def digest(self) -> bytes:
+        """Identity of the payload, to tell an idempotent retry from a conflicting duplicate."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(f"{self.form}|{self.decode_failed}".encode())
+        for name in sorted(self.arrays):
+            a = self.arrays[name]
+            h.update(f"|{name}{a.shape}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.digest()
+
+
+def step_features(step: StepInput, contract: FeatureContract) -> Features:
+    """The step's trimmed features `(T, 4)` under `contract` (raises InsightError on bad input)."""
+    a = step.arrays
+    if step.form == "features":
+        return Features(validate_features(a["values"], contract, "features.values"), approximate=False)
+    if step.form == "top_k":
+        return features_from_topk(a["logits"], contract, a["log_normalizer"], a["entropy"],
+                                  a.get("chosen_logit"))
+    return features_from_topk(a["logits"], contract, chosen_logit=a.get("chosen_logit"))

@@ -1,0 +1,194 @@
+"""The scoring core both transports share: step -> features -> batcher -> model -> decision ->
+session -> metrics -> result. Transports only translate messages and call `failure` on errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from insight_core.errors import InsightError
+from insight_core.models import pool_episode
+from insight_core.scoring import Scorer
+from insight_server.batcher import MicroBatcher
+from insight_server.errors import Failure, ModelFailure, ShuttingDown, classify
+from insight_server.metrics import Metrics
+from insight_server.models import ModelHolder, ReloadResult
+from insight_server.payload import StepInput, check_id, step_features
+from insight_server.sessions import EpisodeState, PoolFn, Session, SessionTable
+
+log = logging.getLogger(__name__)
+
+OUTCOMES = ("success", "failure", "unknown")
+REASONS = ("model", "decode_failure", "fail_safe")
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Behaviour of the scoring core."""
+
+    max_batch: int = 16  # most steps in one forward pass
+    max_queue: int = 64  # most steps waiting for the model; beyond: RESOURCE_EXHAUSTED
+    batch_wait_s: float = 0.0  # extra time the batcher waits to fill a batch
+    max_sessions: int = 4096  # open episodes; the least recently used is evicted beyond
+    session_idle_s: float = 300.0  # an episode without steps for this long expires
+    retry_window: int = 8  # replies kept per episode for idempotent retries
+    fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
+    request_timeout_s: float = 1.0  # deadline of requests that carry none
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_queue", "max_sessions", "retry_window"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InsightError(name, "an integer >= 1", v)
+        for name in ("batch_wait_s", "session_idle_s", "request_timeout_s"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < math.inf:
+                raise InsightError(name, "a finite number >= 0", v)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The answer to one step (what StepReply carries)."""
+
+    robot_id: str
+    episode_id: str
+    step_index: int
+    probability: float  # sigmoid(logit); NaN for a fail-safe answer
+    logit: float  # NaN for a fail-safe answer
+    help: bool
+    reason: str  # one of REASONS
+    threshold: float
+    threshold_applies_to: str  # "probability" | "logit"
+    model_version: str
+    approximate: bool  # features estimated from the top-K alone
+    episode: EpisodeState
+    server_seconds: float
+    replayed: bool = False  # the stored answer of an identical earlier request
+
+
+@dataclass(frozen=True)
+class EpisodeEnd:
+    robot_id: str
+    episode_id: str
+    outcome: str  # one of OUTCOMES
+    episode: EpisodeState
+
+
+def pool_fn(scorer: Scorer) -> PoolFn | None:
+    """The weak model's running pooling, `pool_episode` over [running, new]; None if strong."""
+    if scorer.kind != "weak":
+        return None
+    config = scorer.meta.model
+
+    def pool(running: float, new: float) -> float:
+        x = torch.tensor([[running, new]], dtype=torch.float64)  # (1, 2)
+        return float(pool_episode(x, torch.ones_like(x, dtype=torch.bool), config)[0])
+
+    return pool
+
+
+class ScoringCore:
+    """Sessions, batching, decisions and metrics around the serving model."""
+
+    def __init__(self, models: ModelHolder, metrics: Metrics, config: CoreConfig = CoreConfig()):
+        self.models = models
+        self.metrics = metrics
+        self.config = config
+        self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s)
+        self.sessions = SessionTable(config.max_sessions, config.session_idle_s, config.retry_window,
+                                     self._closed)
+        self.draining = False
+
+    def score_step(self, step: StepInput, transport: str, received: float,
+                   timeout_s: float | None = None) -> StepResult:
+        """Score one step; `received` is time.perf_counter() when the request arrived."""
+        if self.draining:
+            raise ShuttingDown("server: expected to be serving, got draining (shutting down)")
+        scorer = self.models.current
+        feats = step_features(step, scorer.contract)
+        deadline = time.monotonic() + (self.config.request_timeout_s if timeout_s is None else timeout_s)
+        session = self.sessions.open(step.robot_id, step.episode_id, step.task)
+        digest = step.digest()
+        with session.lock:
+            stored = session.replay(step.step_index, digest)
+            if stored is not None:
+                return dataclasses.replace(stored, replayed=True,
+                                           server_seconds=time.perf_counter() - received)
+            try:
+                logit = self.batcher.score(scorer, feats.values, deadline)
+                reason = "decode_failure" if step.decode_failed else "model"
+                help_ = step.decode_failed or bool(scorer.meta.threshold.decide([logit])[0])
+            except ModelFailure:
+                if not self.config.fail_safe:
+                    raise
+                logit, help_, reason = math.nan, True, "fail_safe"
+            session.record(step.step_index, help_, None if math.isnan(logit) else logit,
+                           pool_fn(scorer))
+            self.metrics.active_episodes.set(len(self.sessions))
+            result = StepResult(
+                step.robot_id, step.episode_id, step.step_index, 1.0 / (1.0 + math.exp(-logit))
+                if not math.isnan(logit) else math.nan, logit, help_, reason,
+                scorer.meta.threshold.value, scorer.meta.threshold.applies_to, scorer.version,
+                feats.approximate, session.state(), time.perf_counter() - received)
+            session.remember(step.step_index, digest, result)
+        self.metrics.steps_scored.labels(transport).inc()
+        self.metrics.count_robot_step(step.robot_id)
+        if help_:
+            self.metrics.help_triggers.labels(reason).inc()
+        self.metrics.score_duration.labels(transport).observe(result.server_seconds)
+        return result
+
+    def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> EpisodeState:
+        session = self.sessions.open(check_id(robot_id, "robot_id"), check_id(episode_id, "episode_id"),
+                                     task)
+        self.metrics.active_episodes.set(len(self.sessions))
+        with session.lock:
+            return session.state()
+
+    def end_episode(self, robot_id: str, episode_id: str, outcome: str = "unknown") -> EpisodeEnd:
+        if outcome not in OUTCOMES:
+            raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
+        session = self.sessions.end(robot_id, episode_id)
+        self._closed(session, outcome)
+        with session.lock:
+            return EpisodeEnd(robot_id, episode_id, outcome, session.state())
+
+    def reload(self) -> ReloadResult:
+        return self.models.reload()
+
+    def failure(self, exc: BaseException) -> Failure:
+        """The one place a failed request is classified and counted."""
+        f = classify(exc)
+        self.metrics.rejected.labels(f.reason).inc()
+        return f
+
+    def sweep(self) -> None:
+        self.sessions.sweep()
+        self.metrics.active_episodes.set(len(self.sessions))
+
+    def drain(self) -> None:
+        """Refuse new steps from now on (UNAVAILABLE)."""
+        self.draining = True
+
+    def close(self) -> None:
+        """Score what is queued and stop the batcher."""
+        self.draining = True
+        self.batcher.stop()
+
+    def _closed(self, session: Session, outcome: str) -> None:
+        with session.lock:
+            state = session.state()
+        m = self.metrics
+        m.episodes.labels(outcome).inc()
+        m.episode_triggers.labels(outcome).observe(state.flags)
+        if state.first_help_ordinal is not None:
+            m.time_to_first_help.labels(outcome).observe(state.first_help_ordinal)
+        m.active_episodes.set(len(self.sessions))
+        log.info("episode closed", extra={"robot_id": session.robot_id, "episode_id": session.episode_id,
+                                          "outcome": outcome, "steps": state.steps, "flags": state.flags})
