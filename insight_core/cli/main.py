@@ -18,6 +18,8 @@ COMMAND_MODULES = (
     "insight_core.cli.score",
     "insight_core.cli.features",
     "insight_core.cli.dataset",
+    "insight_core.cli.train",
+    "insight_core.cli.evaluate",
     "insight_server.cli_serve",
     "insight_client.cli",
 )

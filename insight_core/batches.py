@@ -1,0 +1,96 @@
+"""Training batches: labelled steps for the strong model, episode bags for the weak model.
+
+Weak-model bag augmentation (the release's idea, our parameters): each epoch every training
+episode gives its whole bag plus `augment` extra bags, each a random contiguous sub-sequence of
+at least half its steps. A success's sub-sequence is still a success. A failure's sub-sequence
+always keeps its anchor step, the step with the highest mean token entropy, so the bag keeps
+the evidence that makes it a failure. A test bag is always one whole episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import torch
+
+from insight_core.models import pad_steps
+from insight_core.records import EpisodeRecord
+
+Bag = tuple[EpisodeRecord, np.ndarray]  # an episode and the indices of the steps in the bag
+
+
+def labelled_steps(episodes: Sequence[EpisodeRecord]) -> tuple[list[np.ndarray], np.ndarray]:
+    """Features of the steps with a known strong label, and those labels (N,) float32."""
+    steps = [s for ep in episodes for s in ep.steps if s.label in (0, 1)]
+    return [s.features for s in steps], np.array([s.label for s in steps], dtype=np.float32)
+
+
+def step_batches(
+    features: Sequence[np.ndarray], labels: np.ndarray, batch: int, rng: np.random.Generator | None
+) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """(x (B, T, 4), mask (B, T), y (B,)) batches, shuffled when `rng` is given."""
+    order = rng.permutation(len(features)) if rng is not None else np.arange(len(features))
+    for i in range(0, len(order), batch):
+        idx = order[i : i + batch]
+        x, mask = pad_steps([features[j] for j in idx])
+        yield x, mask, torch.from_numpy(labels[idx])
+
+
+def _anchor(ep: EpisodeRecord) -> int:
+    return int(np.argmax([s.features[:, 2].mean() for s in ep.steps]))
+
+
+def augmented_bags(episodes: Sequence[EpisodeRecord], augment: int, rng: np.random.Generator) -> list[Bag]:
+    """Whole bags of every episode with a known outcome, plus `augment` sub-sequence bags each."""
+    bags: list[Bag] = []
+    for ep in episodes:
+        if ep.outcome not in (0, 1):
+            continue
+        n = len(ep.steps)
+        bags.append((ep, np.arange(n)))
+        for _ in range(augment if n > 1 else 0):
+            length = int(rng.integers(max(1, n // 2), n + 1))
+            if ep.outcome == 1:
+                a = _anchor(ep)
+                start = int(rng.integers(max(0, a - length + 1), min(a, n - length) + 1))
+            else:
+                start = int(rng.integers(0, n - length + 1))
+            bags.append((ep, np.arange(start, start + length)))
+    return bags
+
+
+def pad_bags(bags: Sequence[Bag]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """x (B, S, T, 4), token_mask (B, S, T), step_mask (B, S), episode labels y (B,) float."""
+    s_max = max(idx.size for _, idx in bags)
+    t_max = max(ep.steps[i].n_tokens for ep, idx in bags for i in idx)
+    x = np.zeros((len(bags), s_max, t_max, 4), dtype=np.float32)
+    token_mask = np.zeros((len(bags), s_max, t_max), dtype=bool)
+    step_mask = np.zeros((len(bags), s_max), dtype=bool)
+    for b, (ep, idx) in enumerate(bags):
+        for j, i in enumerate(idx):
+            f = ep.steps[i].features
+            x[b, j, : f.shape[0]] = f
+            token_mask[b, j, : f.shape[0]] = True
+            step_mask[b, j] = True
+    y = torch.tensor([float(ep.outcome) for ep, _ in bags])
+    return torch.from_numpy(x), torch.from_numpy(token_mask), torch.from_numpy(step_mask), y
+
+
+def bag_batches(bags: Sequence[Bag], batch: int, rng: np.random.Generator | None) -> Iterator[tuple]:
+    order = rng.permutation(len(bags)) if rng is not None else np.arange(len(bags))
+    for i in range(0, len(order), batch):
+        yield pad_bags([bags[j] for j in order[i : i + batch]])
+
+
+def chunked_logits(score_fn, steps: Sequence[np.ndarray], chunk: int = 256) -> np.ndarray:
+    """Logits (N,) of `steps` via `score_fn(list of (T, 4)) -> (n,)`, length-sorted in chunks.
+
+    Sorting by token count keeps padding small; results come back in input order.
+    """
+    order = np.argsort([s.shape[0] for s in steps], kind="stable")
+    out = np.empty(len(steps), dtype=np.float64)
+    for i in range(0, len(order), chunk):
+        idx = order[i : i + chunk]
+        out[idx] = np.asarray(score_fn([steps[j] for j in idx]), dtype=np.float64)
+    return out

@@ -1,0 +1,71 @@
+"""`evaluate`: run the protocol and write every artifact into one folder.
+
+OUT/results.json  config, datasets, `rows` (method x test labels: per_fold, mean, std, pooled),
+                  `wilcoxon`, `realtime`, per-fold thresholds and seconds, the timeline episode
+OUT/tables.md     Markdown tables (help detection per test labels, real-time, Wilcoxon)
+OUT/tables.tex    the same as LaTeX (booktabs)
+OUT/boxplot_test_strong.png, OUT/boxplot_test_weak.png, OUT/timeline.png
+OUT/models/fold_<k>/<method>/  checkpoints, with EvalConfig.save_models
+`write_reports` regenerates the tables and figures from results.json alone.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from insight_core import evalstats, plots, report
+from insight_core.config_io import to_dict
+from insight_core.evaluate import EvalConfig, run_folds
+from insight_core.records import RolloutDataset, summarize
+
+
+def evaluate(
+    data: RolloutDataset,
+    config: EvalConfig,
+    out: str | Path,
+    *,
+    test: RolloutDataset | None = None,
+    timeline_episode: str | None = None,
+    sources: dict[str, list[str]] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run all folds, then write results.json, the tables and the figures to `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    folds = run_folds(data, config, test, out, progress)
+    results = {
+        "config": to_dict(config),
+        "data": {
+            "sources": sources or {},
+            "train": summarize(data),
+            "test": summarize(test) if test is not None else None,
+            "mode": "transfer" if test is not None else "cross-validation",
+        },
+        "rows": evalstats.metric_rows(folds, config.methods),
+        "realtime": evalstats.realtime_rows(folds, config.methods),
+        "folds": [
+            {"fold": f.fold, "n_test_episodes": len(f.test), "seconds": f.seconds, "thresholds": f.thresholds}
+            for f in folds
+        ],
+        "timeline": evalstats.timeline(folds, timeline_episode),
+        "seconds": time.perf_counter() - start,
+    }
+    results["wilcoxon"] = evalstats.wilcoxon_tests(results["rows"])
+    results = evalstats.jsonable(results)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    write_reports(results, out)
+    return results
+
+
+def write_reports(results: dict, out: Path) -> list[Path]:
+    """Tables and figures of a results document; returns the files written."""
+    written = [out / "tables.md", out / "tables.tex"]
+    written[0].write_text(report.tables(results, latex=False))
+    written[1].write_text(report.tables(results, latex=True))
+    written += plots.box_plots(results, out)
+    if results.get("timeline"):
+        written.append(plots.timeline(results["timeline"], out / "timeline.png"))
+    return written

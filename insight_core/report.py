@@ -1,0 +1,137 @@
+"""Tables of an evaluation, shaped like the paper's appendix tables: Markdown and LaTeX.
+
+Cells are `mean ± std` over folds; the best mean of each column is bold (lower is better for
+time to first help, flags on successes and the success flag rate; higher elsewhere).
+"""
+
+from __future__ import annotations
+
+import math
+
+NAMES = {
+    "insight-strong": "Strong Superv.",
+    "insight-weak": "Weak Superv.",
+    "cp-s-entropy": "CP-S (entropy)",
+    "cp-s-perplexity": "CP-S (perplex)",
+    "cp-w-entropy": "CP-W (entropy)",
+    "cp-w-perplexity": "CP-W (perplex)",
+}
+HELP_COLUMNS = (
+    ("accuracy", "Acc."),
+    ("precision", "Prec."),
+    ("recall", "Rec."),
+    ("f1", "F1"),
+    ("roc_auc", "ROC-AUC"),
+    ("pr_auc", "PR-AUC"),
+)
+REALTIME_COLUMNS = (
+    ("ttfh", "TTFH (fail)"),
+    ("ttfh_normalized", "TTFH/len (fail)"),
+    ("flags_per_success", "Triggers (succ)"),
+    ("flags_per_failure", "Triggers (fail)"),
+    ("flag_rate_success", "Trigger rate (succ)"),
+    ("flag_rate_failure", "Trigger rate (fail)"),
+    ("success_purity", "Success purity"),
+    ("failure_detection", "Failure detection"),
+)
+LOWER_IS_BETTER = {"ttfh", "ttfh_normalized", "flags_per_success", "flag_rate_success"}
+
+
+def _cell(mean, std, latex: bool) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "--" if latex else "n/a"
+    pm = r" $\pm$ " if latex else " ± "
+    return f"{mean:.3f}{pm}{std or 0.0:.3f}"
+
+
+def _table(rows: list[dict], columns, caption: str, latex: bool) -> str:
+    best = {}
+    for key, _ in columns:
+        values = [r["mean"].get(key) for r in rows if r["mean"].get(key) is not None]
+        values = [v for v in values if not math.isnan(v)]
+        if values:
+            best[key] = min(values) if key in LOWER_IS_BETTER else max(values)
+    lines = []
+    if latex:
+        lines += [
+            r"\begin{table*}[htbp!]",
+            r"\centering",
+            r"\small",
+            r"\begin{tabular}{l" + "c" * len(columns) + "}",
+            r"\toprule",
+            "Method & " + " & ".join(title for _, title in columns) + r" \\",
+            r"\midrule",
+        ]
+    else:
+        lines += [
+            f"**{caption}**",
+            "",
+            "| Method | " + " | ".join(t for _, t in columns) + " |",
+            "|---" * (len(columns) + 1) + "|",
+        ]
+    for r in rows:
+        cells = []
+        for key, _ in columns:
+            m, s = r["mean"].get(key), r["std"].get(key)
+            text = _cell(m, s, latex)
+            if m is not None and best.get(key) is not None and abs(m - best[key]) < 5e-4:
+                text = rf"\textbf{{{text}}}" if latex else f"**{text}**"
+            cells.append(text)
+        name = NAMES.get(r["method"], r["method"])
+        lines.append(
+            f"{name} & " + " & ".join(cells) + r" \\" if latex else f"| {name} | " + " | ".join(cells) + " |"
+        )
+    if latex:
+        lines += [
+            r"\bottomrule",
+            r"\end{tabular}",
+            r"\vspace{3pt}",
+            rf"\caption{{{caption}}}",
+            r"\end{table*}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def tables(results: dict, latex: bool) -> str:
+    """All tables of a results document, in Markdown or LaTeX."""
+    beta = results["config"]["beta"]
+    parts = []
+    for labels in ("strong", "weak"):
+        rows = [r for r in results["rows"] if r["test_labels"] == labels]
+        what = r"\textbf{Test=" + labels.upper() + "}" if latex else f"Test={labels.upper()}"
+        parts.append(
+            _table(
+                rows,
+                HELP_COLUMNS,
+                f"Help detection on {what} labels and CP (beta = {beta:.2f}). Mean ± std over folds.".replace(
+                    "beta", r"$\beta$" if latex else "beta"
+                ).replace("±", r"$\pm$" if latex else "±"),
+                latex,
+            )
+        )
+    parts.append(
+        _table(
+            results["realtime"],
+            REALTIME_COLUMNS,
+            "Real-time early and frequency characteristics (mean ± std across folds).".replace(
+                "±", r"$\pm$" if latex else "±"
+            ),
+            latex,
+        )
+    )
+    sig = [t for t in results["wilcoxon"] if t["metric"] in ("accuracy", "f1")]
+    if sig and not latex:
+        lines = [
+            "**Paired two-sided Wilcoxon across folds (* p < 0.05, ** p < 0.01)**",
+            "",
+            "| Test | Metric | Model | Baseline | p | |",
+            "|---|---|---|---|---|---|",
+        ]
+        for t in sig:
+            p = "n/a" if t["p_value"] is None else f"{t['p_value']:.4f}"
+            lines.append(
+                f"| {t['test_labels']} | {t['metric']} | {NAMES[t['method']]} | "
+                f"{NAMES[t['baseline']]} | {p} | {t['stars']} |"
+            )
+        parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
