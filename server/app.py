@@ -70,7 +70,7 @@ class Sidecar:
         self._stopped.set()
         log.info("sidecar draining")
         if self.grpc is not None:
-            self.grpc.stop(self.config.grace_s)
+            self.grpc.stop(self.config.grace_s, self.config.drain_s)
         if self.zenoh is not None:
             self.zenoh.stop()
         self.core.close()

@@ -49,6 +49,7 @@ class ServeConfig:
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
     request_timeout_s: float = _f(1.0, "deadline of requests that carry none, seconds")
     robot_label_cap: int = _f(0, "per-robot step counter for the first N robots (0: off)")
+    drain_s: float = _f(1.0, "on shutdown, NOT_SERVING this long before the listener closes, seconds")
     grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
     log_level: str = _f("INFO", "DEBUG, INFO, WARNING or ERROR")
     log_format: str = _f("json", "json (one object per line) or text")
@@ -65,7 +66,8 @@ class ServeConfig:
             raise InsightError("robot_label_cap", "an integer >= 0", self.robot_label_cap)
         for name in ("grpc_address", "metrics_address"):
             value = getattr(self, name)
-            if value != DISABLED and value.rpartition(":")[2].isdigit() is False:
+            _, sep, port = value.rpartition(":")
+            if value != DISABLED and not (sep and port.isdigit()):
                 raise InsightError(name, f"host:port or {DISABLED!r}", value)
         self.core_config()
         self.grpc_options()

@@ -120,10 +120,14 @@ class GrpcServer:
         self.health = health_servicer
         self.core = core
 
-    def stop(self, grace_s: float = 5.0) -> None:
-        """NOT_SERVING, refuse new steps, let in-flight calls finish for up to `grace_s`."""
+    def stop(self, grace_s: float = 5.0, drain_s: float = 0.0) -> None:
+        """NOT_SERVING and refuse new steps (UNAVAILABLE) for `drain_s`, so that health checks
+        and load balancers notice; then close the listener and let in-flight calls finish for
+        up to `grace_s`."""
         self.health.enter_graceful_shutdown()
         self.core.drain()
+        if drain_s > 0:
+            time.sleep(drain_s)
         self.server.stop(grace_s).wait()
 
 

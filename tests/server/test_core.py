@@ -1,0 +1,220 @@
+"""The scoring core under load and failure, on real servers: micro-batching, the bounded queue,
+deadlines, fail-safe, hot reload, graceful shutdown; and the session table's bookkeeping."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+
+import grpc
+import numpy as np
+import pytest
+import torch
+from grpc_health.v1 import health_pb2
+
+from insight_client.grpc_client import GrpcClient
+from insight_client.payload import features_request
+from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_core.checkpoint import META_FILE
+from insight_core.models import pad_steps, pool_episode
+from insight_core.scoring import Scorer
+from insight_server.service import CoreConfig
+from insight_server.sessions import SessionTable
+
+from .conftest import make_steps, serve, write_checkpoint
+
+
+class GatedScorer(Scorer):
+    """The real model, held at a gate so tests can fill the queue deterministically
+    (a harness for timing, not a mock: every logit is the real model's)."""
+
+    def __init__(self, inner: Scorer):
+        super().__init__(inner.model, inner.meta, inner.version)
+        self.gate = threading.Event()
+        self.entered = threading.Event()
+        self.batches: list[int] = []
+
+    def step_logits(self, steps):
+        self.entered.set()
+        assert self.gate.wait(10)
+        self.batches.append(len(steps))
+        return super().step_logits(steps)
+
+
+class BrokenScorer(Scorer):
+    """Stands in for a model that fails at run time (cannot be provoked with valid input)."""
+
+    def step_logits(self, steps):
+        raise RuntimeError("CUDA error: an illegal memory access (simulated)")
+
+
+def _call_async(client: GrpcClient, req: pb.StepRequest, out: list, timeout: float = 5.0):
+    def run():
+        try:
+            out.append(client.stub.ScoreStep(req, timeout=timeout))
+        except grpc.RpcError as e:
+            out.append(e)
+    t = threading.Thread(target=run)
+    t.start()
+    return t
+
+
+def test_batching_overload_and_identical_logits(checkpoint):
+    inner = Scorer.from_checkpoint(checkpoint)
+    gated = GatedScorer(inner)
+    steps = make_steps(6, seed=5)
+    s = serve(gated, config=CoreConfig(max_queue=4, max_batch=16))
+    try:
+        with GrpcClient(s.address) as c:
+            out0: list = []
+            threads = [_call_async(c, features_request(steps[0], "b0", "e", 0), out0)]
+            assert gated.entered.wait(5)  # the batcher holds step 0 at the gate
+            outs = [[] for _ in range(4)]
+            threads += [_call_async(c, features_request(steps[i + 1], f"b{i + 1}", "e", 0), outs[i])
+                        for i in range(4)]
+            deadline = time.monotonic() + 5
+            while s.core.metrics.queue_depth._value.get() < 4 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            with pytest.raises(grpc.RpcError) as err:  # queue full: refused at once
+                c.score(features_request(steps[5], "b5", "e", 0))
+            assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert s.counter("insight_requests_rejected_total", reason="overload") == 1
+            gated.gate.set()
+            for t in threads:
+                t.join(10)
+        assert gated.batches == [1, 4]  # the four queued steps went through in one batch
+        got = [out0[0].logit] + [o[0].logit for o in outs]
+        np.testing.assert_allclose(got, inner.step_logits(steps[:5]), atol=1e-5)
+    finally:
+        gated.gate.set()
+        s.stop()
+
+
+def test_deadline_exceeded_while_queued(checkpoint):
+    gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
+    s = serve(gated)
+    try:
+        with GrpcClient(s.address, timeout_s=0.3) as c, pytest.raises(grpc.RpcError) as err:
+            c.score(features_request(make_steps(1)[0], "d", "e", 0))
+        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        gated.gate.set()
+        deadline = time.monotonic() + 5  # the server notices when its wait on the batch ends
+        while s.counter("insight_requests_rejected_total", reason="deadline") < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    finally:
+        gated.gate.set()
+        s.stop()
+
+
+@pytest.mark.parametrize("fail_safe", [False, True])
+def test_model_failure(checkpoint, fail_safe):
+    inner = Scorer.from_checkpoint(checkpoint)
+    s = serve(BrokenScorer(inner.model, inner.meta, inner.version), config=CoreConfig(fail_safe=fail_safe))
+    try:
+        with GrpcClient(s.address) as c:
+            req = features_request(make_steps(1)[0], "f", uuid.uuid4().hex, 0)
+            if fail_safe:
+                r = c.score(req)
+                assert r.help and r.reason == pb.REASON_FAIL_SAFE and np.isnan(r.logit)
+                assert s.counter("insight_help_triggers_total", reason="fail_safe") == 1
+            else:
+                with pytest.raises(grpc.RpcError) as err:
+                    c.score(req)
+                assert err.value.code() == grpc.StatusCode.INTERNAL
+                assert "CUDA" not in err.value.details() and "Traceback" not in err.value.details()
+                assert s.counter("insight_requests_rejected_total", reason="internal") == 1
+    finally:
+        s.stop()
+
+
+def test_hot_reload_good_then_bad(tmp_path):
+    path = write_checkpoint(tmp_path / "ck", seed=1)
+    s = serve(Scorer.from_checkpoint(path), path)
+    step = make_steps(1)[0]
+    try:
+        with GrpcClient(s.address) as c:
+            v1 = c.model_info().version
+            before = c.score(features_request(step, "h", "e1", 0)).logit
+            write_checkpoint(path, seed=2)  # a new model in the same folder
+            r = c.reload_model()
+            assert r.reloaded and r.model_version != v1 and c.model_info().version == r.model_version
+            after = c.score(features_request(step, "h", "e1", 1))
+            assert after.model_version == r.model_version and after.logit != before
+            meta = json.loads((path / META_FILE).read_text())
+            meta["weights_sha256"] = "0" * 64  # the weights no longer match their metadata
+            (path / META_FILE).write_text(json.dumps(meta))
+            bad = c.reload_model()
+            assert not bad.reloaded and bad.model_version == r.model_version and "SHA-256" in bad.error
+            assert c.score(features_request(step, "h", "e1", 2)).model_version == r.model_version
+        assert s.counter("insight_model_reloads_total", result="ok") == 1
+        assert s.counter("insight_model_reloads_total", result="error") == 1
+        assert s.counter("insight_model_info", version=r.model_version, kind="strong") == 1
+    finally:
+        s.stop()
+
+
+def test_graceful_shutdown_finishes_in_flight(checkpoint):
+    gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
+    s = serve(gated)
+    c = GrpcClient(s.address)
+    try:
+        out: list = []
+        t = _call_async(c, features_request(make_steps(1)[0], "g", "e", 0), out)
+        assert gated.entered.wait(5)
+        stopper = threading.Thread(target=s.grpc.stop, args=(5.0, 1.0))
+        stopper.start()
+        deadline = time.monotonic() + 5
+        while s.grpc.health.Check(health_pb2.HealthCheckRequest(service=""), None).status != \
+                health_pb2.HealthCheckResponse.NOT_SERVING:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        with pytest.raises(grpc.RpcError) as err:  # new work is refused while draining
+            c.score(features_request(make_steps(1)[0], "g2", "e", 0))
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE
+        time.sleep(1.2)  # past the drain time: server.stop(grace) has closed the listener
+        gated.gate.set()
+        t.join(5)
+        stopper.join(10)
+        assert isinstance(out[0], pb.StepReply)  # the in-flight call finished normally
+    finally:
+        gated.gate.set()
+        c.close()
+        s.core.close()
+
+
+def test_sessions_expire_and_evict():
+    now = [0.0]
+    closed: list = []
+    table = SessionTable(max_sessions=2, idle_s=10.0, retry_window=4,
+                         on_close=lambda s, outcome: closed.append((s.episode_id, outcome)),
+                         clock=lambda: now[0])
+    table.open("r", "a")
+    table.open("r", "b")
+    table.open("r", "c")  # full: the least recently used ("a") is evicted
+    assert closed == [("a", "evicted")] and len(table) == 2
+    now[0] = 11.0
+    table.sweep()
+    assert sorted(closed[1:]) == [("b", "expired"), ("c", "expired")] and len(table) == 0
+
+
+def test_weak_model_running_pool_matches_episode_forward(tmp_path):
+    path = write_checkpoint(tmp_path / "weak", seed=3, kind="weak")
+    scorer = Scorer.from_checkpoint(path)
+    steps = make_steps(7, seed=9)
+    s = serve(scorer, path)
+    try:
+        with GrpcClient(s.address) as c:
+            replies = [c.score(features_request(x, "w", "ep", i)) for i, x in enumerate(steps)]
+    finally:
+        s.stop()
+    x, mask = pad_steps(steps)  # (S, T, 4), (S, T)
+    with torch.inference_mode():
+        episode, step_logits = scorer.model(x[None], mask[None], torch.ones(1, len(steps), dtype=torch.bool))
+    np.testing.assert_allclose([r.logit for r in replies], step_logits[0].numpy(), atol=1e-5)
+    assert replies[-1].episode.pooled_logit == pytest.approx(float(episode[0]), abs=1e-5)
+    pooled_2 = pool_episode(step_logits[:, :2].double(), torch.ones(1, 2, dtype=torch.bool),
+                            scorer.meta.model)
+    assert replies[1].episode.pooled_logit == pytest.approx(float(pooled_2[0]), abs=1e-5)
