@@ -22,8 +22,9 @@ PROM = DEPLOY / "prometheus"
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "insight-fleet.json"
 DATASOURCE_UID = "insight-prometheus"
 
-needs_promtool = pytest.mark.skipif(shutil.which("promtool") is None,
-                                    reason="promtool not installed (Debian package `prometheus`)")
+needs_promtool = pytest.mark.skipif(
+    shutil.which("promtool") is None, reason="promtool not installed (Debian package `prometheus`)"
+)
 
 
 def run(*cmd: str) -> subprocess.CompletedProcess[str]:
@@ -47,8 +48,11 @@ def test_promtool_check_rules() -> None:
 def test_promtool_unit_tests_fire_and_clear_every_alert() -> None:
     done = run("promtool", "test", "rules", str(PROM / "tests" / "alerts_test.yml"))
     assert done.returncode == 0, done.stdout + done.stderr
-    alerts = {r["alert"] for g in yaml.safe_load((PROM / "rules" / "insight-alerts.yml").read_text())["groups"]
-              for r in g["rules"]}
+    alerts = {
+        r["alert"]
+        for g in yaml.safe_load((PROM / "rules" / "insight-alerts.yml").read_text())["groups"]
+        for r in g["rules"]
+    }
     tests = yaml.safe_load((PROM / "tests" / "alerts_test.yml").read_text())["tests"]
     fired, cleared = set(), set()
     for t in tests:
@@ -68,15 +72,26 @@ def test_dashboard_uses_a_fixed_datasource_uid() -> None:
     text = DASHBOARD.read_text()
     assert "${DS_" not in text
     dash = json.loads(text)
-    refs = [p["datasource"] for p in dash["panels"]] + [t["datasource"] for p in dash["panels"] for t in p["targets"]]
+    refs = [p["datasource"] for p in dash["panels"]] + [
+        t["datasource"] for p in dash["panels"] for t in p["targets"]
+    ]
     refs += [v["datasource"] for v in dash["templating"]["list"] if "datasource" in v]
     assert refs and all(r == {"type": "prometheus", "uid": DATASOURCE_UID} for r in refs)
     provisioned = yaml.safe_load((DEPLOY / "grafana/provisioning/datasources/prometheus.yaml").read_text())
     assert provisioned["datasources"][0]["uid"] == DATASOURCE_UID
     titles = {p["title"] for p in dash["panels"]}
-    for needed in ("Help-trigger rate by reason", "Time to first help (steps, failed episodes)",
-                   "Help requests per episode by outcome", "Episodes by outcome", "Score latency p50 / p99",
-                   "Throughput by transport", "Rejected requests by reason", "Active episodes", "Model version"):
+    for needed in (
+        "Help-trigger rate by reason",
+        "Time to first help (steps, failed episodes)",
+        "Help requests per episode by outcome",
+        "Episodes by outcome",
+        "Score latency p50 / p99",
+        "Throughput by transport",
+        "Rejected requests by reason",
+        "Active episodes",
+        "Model version",
+        "Steps scored per robot",
+    ):
         assert needed in titles
     assert [v["name"] for v in dash["templating"]["list"]] == ["robot"]
     assert len({p["id"] for p in dash["panels"]}) == len(dash["panels"])
@@ -113,8 +128,14 @@ def test_service_monitor_selects_one_service_by_port_name() -> None:
 
 
 def test_compose_file_matches_the_compose_spec() -> None:
-    done = run(sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec",
-               str(DEPLOY / "compose.yaml"))
+    done = run(
+        sys.executable,
+        "-m",
+        "check_jsonschema",
+        "--builtin-schema",
+        "vendor.compose-spec",
+        str(DEPLOY / "compose.yaml"),
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     services = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]
     assert set(services) == {"sidecar", "prometheus", "grafana", "fleet"}

@@ -1,0 +1,370 @@
+"""The fleet simulator: dataset episodes replayed as N robots at a fixed step rate, open loop.
+
+Each robot sends its steps on a fixed schedule (step k is due at t0 + k / rate) whether or not
+the previous reply came back, so a slow sidecar shows up as latency instead of silently lowering
+the offered load. Latency is measured from the intended send time. Every episode is opened with
+StartEpisode and closed with EndEpisode carrying the episode's real outcome. The replayed
+payload is the recorded top-K logits with log-normaliser and entropy (form 2, exact) where the
+dataset has them, else the features (form 1). Bounded: robots, rate and duration are capped and
+only loopback addresses are accepted unless `allow_remote` is set (e.g. inside compose).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import ipaddress
+import time
+from dataclasses import dataclass
+
+import grpc
+import grpc.aio
+import numpy as np
+
+from insight_client import payload
+from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
+from insight_core.datasets import read_dataset
+from insight_core.errors import InsightError
+from insight_core.records import EpisodeRecord
+
+TRANSPORTS = ("grpc", "stream", "zenoh")
+OUTCOMES = {0: pb.OUTCOME_SUCCESS, 1: pb.OUTCOME_FAILURE, -1: pb.OUTCOME_UNKNOWN}
+MAX_ROBOTS, MAX_RATE_HZ, MAX_DURATION_S = 1000, 1000.0, 3600.0
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """One simulated fleet run."""
+
+    # The sidecar: gRPC host:port, or a Zenoh endpoint such as tcp/127.0.0.1:7447 for zenoh.
+    address: str
+    # Rollout dataset (insight_core.datasets) whose episodes are replayed.
+    data: str
+    # Concurrent robots.
+    robots: int = 10
+    # Steps per second per robot.
+    rate_hz: float = 10.0
+    # Length of the run, seconds.
+    duration_s: float = 60.0
+    # grpc (unary ScoreStep), stream (one StreamSteps per robot) or zenoh (queryable).
+    transport: str = "grpc"
+    # Deadline of each call, seconds.
+    timeout_s: float = 1.0
+    # gRPC address for StartEpisode / EndEpisode under zenoh (None: episodes open implicitly and
+    # expire on the sidecar without an outcome).
+    control_address: str | None = None
+    # Accept non-loopback addresses (a compose network, a test host).
+    allow_remote: bool = False
+
+    def __post_init__(self) -> None:
+        if self.transport not in TRANSPORTS:
+            raise InsightError("transport", f"one of {list(TRANSPORTS)}", self.transport)
+        if not 1 <= self.robots <= MAX_ROBOTS:
+            raise InsightError("robots", f"1 to {MAX_ROBOTS}", self.robots)
+        if not 0 < self.rate_hz <= MAX_RATE_HZ:
+            raise InsightError("rate_hz", f"in (0, {MAX_RATE_HZ}]", self.rate_hz)
+        if not 0 < self.duration_s <= MAX_DURATION_S:
+            raise InsightError("duration_s", f"in (0, {MAX_DURATION_S}] seconds", self.duration_s)
+        if not self.timeout_s > 0:
+            raise InsightError("timeout_s", "> 0 seconds", self.timeout_s)
+        if not self.allow_remote:
+            for name in ("address", "control_address"):
+                value = getattr(self, name)
+                if value is not None and not _is_loopback(value):
+                    raise InsightError(name, "a loopback address (or allow_remote)", value)
+
+
+def _is_loopback(address: str) -> bool:
+    host = address.split("/")[-1].rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def step_template(step) -> pb.StepRequest:
+    """The request of one recorded step, without robot / episode ids (filled per send)."""
+    if step.top_k_logits is not None and step.log_normalizer is not None:
+        return payload.top_k_request(
+            step.top_k_logits,
+            step.log_normalizer,
+            step.entropy,
+            "",
+            "",
+            step.index,
+            chosen_logit=step.chosen_logit,
+            decode_failed=step.decode_failed,
+        )
+    return payload.features_request(step.features, "", "", step.index, decode_failed=step.decode_failed)
+
+
+class Recorder:
+    """Latencies from the intended send time, errors by status code, help flags."""
+
+    def __init__(self) -> None:
+        self.latencies: list[float] = []
+        self.errors: collections.Counter[str] = collections.Counter()
+        self.offered = 0
+        self.help = 0
+        self.episodes: collections.Counter[str] = collections.Counter()
+
+    def reply(self, due: float, reply: pb.StepReply) -> None:
+        self.latencies.append(time.perf_counter() - due)
+        self.help += reply.help
+
+    def error(self, code: str) -> None:
+        self.errors[code] += 1
+
+
+async def _control(stub, call: str, request, recorder: Recorder, timeout_s: float):
+    try:
+        return await getattr(stub, call)(request, timeout=timeout_s)
+    except grpc.aio.AioRpcError as e:
+        recorder.error(f"{call}:{e.code().name}")
+        return None
+
+
+class _Unary:
+    def __init__(self, stub, timeout_s: float):
+        self.stub, self.timeout_s = stub, timeout_s
+
+    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+        try:
+            rec.reply(due, await self.stub.ScoreStep(req, timeout=self.timeout_s))
+        except grpc.aio.AioRpcError as e:
+            rec.error(e.code().name)
+
+    async def close(self) -> None:
+        pass
+
+
+class _Stream:
+    """One StreamSteps call per robot; replies come in order, so due times queue up."""
+
+    def __init__(self, stub, timeout_s: float, stream_deadline_s: float):
+        self.stub, self.timeout_s, self.stream_deadline_s = stub, timeout_s, stream_deadline_s
+        self.call = None
+        self.pending: collections.deque[float] = collections.deque()
+        self.reader: asyncio.Task | None = None
+
+    async def _read(self, call, rec: Recorder) -> None:
+        try:
+            async for reply in call:
+                rec.reply(self.pending.popleft(), reply)
+        except grpc.aio.AioRpcError as e:
+            for _ in range(len(self.pending)):
+                self.pending.popleft()
+                rec.error(e.code().name)
+            self.call = None
+
+    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+        if self.call is None:
+            # The stream's own deadline only bounds a hung sidecar; steps are timed one by one.
+            self.call = self.stub.StreamSteps(timeout=self.stream_deadline_s)
+            self.reader = asyncio.ensure_future(self._read(self.call, rec))
+        self.pending.append(due)
+        try:
+            await self.call.write(req)
+        except (grpc.aio.AioRpcError, asyncio.InvalidStateError):
+            if self.pending and self.pending[-1] == due:  # the reader had already given up
+                self.pending.pop()
+                rec.error("UNAVAILABLE")
+            self.call = None
+
+    async def close(self) -> None:
+        if self.call is not None:
+            await self.call.done_writing()
+        if self.reader is not None:
+            await asyncio.wait_for(self.reader, timeout=max(self.timeout_s, 1.0) * 5)
+
+
+class _Zenoh:
+    """Queries `insight/<robot_id>/score`; replies arrive on Zenoh's threads."""
+
+    def __init__(self, session, timeout_s: float):
+        self.session, self.timeout_s = session, timeout_s
+
+    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+        import zenoh
+
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[bytes | None] = loop.create_future()
+        got: list[bytes] = []
+
+        def on_reply(r) -> None:
+            got.append(r.ok.payload.to_bytes() if r.ok is not None else b"")
+
+        def on_drop() -> None:
+            loop.call_soon_threadsafe(lambda: done.done() or done.set_result(got[0] if got else None))
+
+        self.session.get(
+            f"insight/{req.robot_id}/score",
+            zenoh.handlers.Callback(on_reply, on_drop),
+            payload=req.SerializeToString(),
+            timeout=self.timeout_s,
+        )
+        raw = await done
+        if not raw:
+            rec.error("DEADLINE_EXCEEDED" if raw is None else "UNKNOWN")
+            return
+        answer = pb.ZenohReply.FromString(raw)
+        if answer.WhichOneof("result") == "error":
+            rec.error(answer.error.code)
+        else:
+            rec.reply(due, answer.reply)
+
+    async def close(self) -> None:
+        pass
+
+
+async def _robot(
+    r: int,
+    cfg: FleetConfig,
+    episodes: list[tuple[EpisodeRecord, list[pb.StepRequest]]],
+    sender,
+    control,
+    t0: float,
+    end: float,
+    rec: Recorder,
+) -> None:
+    """Step k of this robot is due at t0 + k / rate; StartEpisode and EndEpisode take no slot."""
+    period = 1.0 / cfg.rate_hz
+    robot_id = f"sim-robot-{r:04d}"
+    slot, cycle = 0, 0
+    while True:
+        episode, templates = episodes[(r + cycle * cfg.robots) % len(episodes)]
+        episode_id = f"{episode.episode_id}-r{r}-c{cycle}"
+        if t0 + (slot + len(templates)) * period > end:
+            return  # the next episode would not finish inside the run
+        if control is not None:
+            await _control(
+                control,
+                "StartEpisode",
+                pb.StartEpisodeRequest(robot_id=robot_id, episode_id=episode_id, task=episode.task),
+                rec,
+                cfg.timeout_s,
+            )
+        rec.episodes["started"] += 1
+        inflight = []
+        for template in templates:
+            due = t0 + slot * period
+            await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            req = pb.StepRequest()
+            req.CopyFrom(template)
+            req.robot_id, req.episode_id, req.task = robot_id, episode_id, episode.task
+            rec.offered += 1
+            inflight.append(asyncio.ensure_future(sender.send(req, due, rec)))
+            slot += 1
+        await asyncio.gather(*inflight)
+        if control is not None:
+            summary = await _control(
+                control,
+                "EndEpisode",
+                pb.EndEpisodeRequest(
+                    robot_id=robot_id, episode_id=episode_id, outcome=OUTCOMES[episode.outcome]
+                ),
+                rec,
+                cfg.timeout_s,
+            )
+            if summary is not None:
+                outcome = pb.Outcome.Name(summary.outcome).removeprefix("OUTCOME_").lower()
+                rec.episodes[f"ended_{outcome}"] += 1
+        cycle += 1
+
+
+async def _run(cfg: FleetConfig, episodes) -> tuple[Recorder, float]:
+    rec = Recorder()
+    channels: list[grpc.aio.Channel] = []
+    zenoh_session = None
+
+    def channel(address: str) -> grpc.aio.Channel:
+        ch = grpc.aio.insecure_channel(address)
+        channels.append(ch)
+        return ch
+
+    try:
+        if cfg.transport == "zenoh":
+            import zenoh
+
+            from insight_client.zenoh_client import zenoh_config
+
+            zenoh_session = zenoh.open(zenoh_config([], [cfg.address]))
+        senders, controls = [], []
+        for _ in range(cfg.robots):
+            if cfg.transport == "zenoh":
+                senders.append(_Zenoh(zenoh_session, cfg.timeout_s))
+                ctl = cfg.control_address
+                controls.append(pb_grpc.HelpServiceStub(channel(ctl)) if ctl else None)
+            else:
+                stub = pb_grpc.HelpServiceStub(channel(cfg.address))
+                streaming = cfg.transport == "stream"
+                senders.append(
+                    _Stream(stub, cfg.timeout_s, cfg.duration_s + 30.0)
+                    if streaming
+                    else _Unary(stub, cfg.timeout_s)
+                )
+                controls.append(stub)
+        for ch in channels:
+            await asyncio.wait_for(ch.channel_ready(), timeout=10)
+        start = time.perf_counter()
+        end = start + cfg.duration_s
+        period = 1.0 / cfg.rate_hz
+        # Robots start spread over one period, as a real fleet's clocks are.
+        await asyncio.gather(
+            *(
+                _robot(r, cfg, episodes, senders[r], controls[r], start + period * r / cfg.robots, end, rec)
+                for r in range(cfg.robots)
+            )
+        )
+        for s in senders:
+            await s.close()
+        return rec, time.perf_counter() - start
+    finally:
+        for ch in channels:
+            await ch.close()
+        if zenoh_session is not None:
+            zenoh_session.close()
+
+
+def run_fleet(cfg: FleetConfig) -> dict:
+    """Run the fleet and return its report (JSON-ready)."""
+    dataset = read_dataset(cfg.data)
+    episodes = [(e, [step_template(s) for s in e.steps]) for e in dataset.episodes if e.steps]
+    if not episodes:
+        raise InsightError("data", "a dataset with at least one non-empty episode", cfg.data)
+    longest = max(len(t) for _, t in episodes)
+    if longest / cfg.rate_hz > cfg.duration_s:
+        raise InsightError(
+            "duration_s",
+            f">= {longest / cfg.rate_hz:.1f} s (the longest episode at {cfg.rate_hz} Hz)",
+            cfg.duration_s,
+        )
+    rec, elapsed = asyncio.run(_run(cfg, episodes))
+    lat = np.array(rec.latencies) * 1000.0
+    quantiles = {
+        f"p{q}": float(np.percentile(lat, float(q.replace("_", ".")))) if lat.size else None
+        for q in ("50", "90", "99", "99_9")
+    }
+    return {
+        "transport": cfg.transport,
+        "robots": cfg.robots,
+        "rate_hz": cfg.rate_hz,
+        "duration_s": cfg.duration_s,
+        "elapsed_s": round(elapsed, 3),
+        "offered_steps": rec.offered,
+        "offered_rate_hz": rec.offered / elapsed,
+        "completed_steps": len(rec.latencies),
+        "achieved_rate_hz": len(rec.latencies) / elapsed,
+        "errors": dict(rec.errors),
+        "error_count": sum(rec.errors.values()),
+        "latency_ms": {
+            **quantiles,
+            "max": float(lat.max()) if lat.size else None,
+            "mean": float(lat.mean()) if lat.size else None,
+        },
+        "help_steps": rec.help,
+        "episodes": dict(rec.episodes),
+    }
