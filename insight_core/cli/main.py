@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "insight_core.cli.train",
     "insight_core.cli.evaluate",
     "insight_server.cli_serve",
+    "insight_server.cli_fleet",
     "insight_client.cli",
 )
 
