@@ -1,0 +1,1 @@
+"""The Meta-World reference rollout benchmark: FAST-tokenized autoregressive policy, rollouts, labels."""

@@ -1,0 +1,142 @@
+"""Behaviour cloning of the action-token policy on the demonstrations (CPU, minutes).
+
+The policy folder holds `policy.json` (config and training record), `policy.safetensors` (weights,
+no pickle) and the FAST tokenizer's two files.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from insight_core.config_io import from_dict, to_dict
+from insight_core.errors import InsightError
+from insight_sim.demos import Demonstrations
+from insight_sim.fast import FastTokenizer
+from insight_sim.policy_model import ActionTokenPolicy, PolicyConfig
+
+log = logging.getLogger(__name__)
+POLICY_JSON = "policy.json"
+POLICY_WEIGHTS = "policy.safetensors"
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Behaviour-cloning hyperparameters."""
+
+    # Optimiser steps.
+    steps: int = 3000
+    # Sequences per batch.
+    batch_size: int = 64
+    # AdamW learning rate (cosine decay to 10%).
+    lr: float = 1e-3
+    # AdamW weight decay.
+    weight_decay: float = 0.01
+    # Seed for initialisation and batch order.
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise InsightError(name, "an integer >= 1", getattr(self, name))
+        if not self.lr > 0:
+            raise InsightError("lr", "a number > 0", self.lr)
+
+
+def _sequences(demos: Demonstrations, tok: FastTokenizer, config: PolicyConfig) -> torch.Tensor:
+    """Targets `(N, L)` padded with -100: prefix, FAST ids, BAR, EOS."""
+    rows = []
+    for chunk in demos.chunks:
+        fast = tok.encode(chunk)[: config.max_fast_tokens]
+        rows.append(config.target(fast))
+    length = max(len(r) for r in rows)
+    out = torch.full((len(rows), length), -100, dtype=torch.long)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = torch.tensor(r)
+    return out
+
+
+def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig) -> tuple[ActionTokenPolicy, dict]:
+    """Fit the policy by next-token cross-entropy; returns it (eval mode) and a training record."""
+    torch.manual_seed(bc.seed)
+    config = PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1])
+    model = ActionTokenPolicy(config)
+    obs = torch.from_numpy(demos.obs)
+    model.obs_mean.copy_(obs.mean(0))
+    model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
+    task = torch.from_numpy(demos.task)
+    targets = _sequences(demos, tok, config)  # (N, L)
+    inputs = torch.cat([torch.full((len(targets), 1), config.bos_id), targets[:, :-1]], dim=1)
+    inputs = inputs.masked_fill(inputs < 0, config.eos_id)  # padding reads as EOS (masked in loss)
+    opt = torch.optim.AdamW(model.parameters(), lr=bc.lr, weight_decay=bc.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, bc.steps) / bc.steps)))
+    gen = torch.Generator().manual_seed(bc.seed)
+    model.train()
+    t0, losses = time.perf_counter(), []
+    for step in range(bc.steps):
+        idx = torch.randint(len(targets), (bc.batch_size,), generator=gen)
+        logits = model(obs[idx], task[idx], inputs[idx])  # (B, L, V)
+        loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1), targets[idx].flatten(),
+                                                 ignore_index=-100)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if (step + 1) % 500 == 0:
+            log.info("bc step %d/%d loss %.4f", step + 1, bc.steps, np.mean(losses[-100:]))
+    model.eval()
+    record = {
+        "bc": to_dict(bc),
+        "samples": len(targets),
+        "mean_fast_tokens": float((targets >= 0).sum(1).float().mean()) - 5,
+        "final_loss": float(np.mean(losses[-100:])),
+        "train_seconds": round(time.perf_counter() - t0, 1),
+        "expert_success": demos.expert_success,
+    }
+    return model, record
+
+
+def save_policy(folder: str | Path, model: ActionTokenPolicy, tok: FastTokenizer, record: dict) -> None:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tok.save(folder)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(folder / POLICY_WEIGHTS))
+    meta = {"config": to_dict(model.config), "training": record}
+    (folder / POLICY_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def check_policy(folder: str | Path) -> None:
+    """Refuse a folder that is not a saved policy (cheap: reads the config only)."""
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / POLICY_JSON).read_text())
+    except (OSError, ValueError) as e:
+        raise InsightError("policy", f"a policy folder with {POLICY_JSON} and {POLICY_WEIGHTS}",
+                           f"{folder}: {e}") from None
+    from_dict(PolicyConfig, meta.get("config"), "policy.config")
+    if not (folder / POLICY_WEIGHTS).is_file():
+        raise InsightError("policy", f"a policy folder with {POLICY_WEIGHTS}", f"{folder}: missing")
+
+
+def load_policy(folder: str | Path) -> tuple[ActionTokenPolicy, FastTokenizer, dict]:
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / POLICY_JSON).read_text())
+        state = load_file(str(folder / POLICY_WEIGHTS))
+    except (OSError, ValueError) as e:
+        raise InsightError("policy", f"a policy folder with {POLICY_JSON} and {POLICY_WEIGHTS}",
+                           f"{folder}: {e}") from None
+    model = ActionTokenPolicy(from_dict(PolicyConfig, meta.get("config"), "policy.config"))
+    model.load_state_dict(state)
+    model.eval()
+    return model, FastTokenizer.load(folder), meta.get("training", {})

@@ -1,0 +1,80 @@
+"""`insight sim build|collect`: the Meta-World reference benchmark (needs the `sim` extra)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+from insight_core.errors import InsightError
+
+_HINT = "the Meta-World benchmark needs the sim extra: pip install 'insight-sidecar[sim]'"
+
+
+def _require_sim() -> None:
+    try:
+        import metaworld  # noqa: F401
+        import tokenizers  # noqa: F401
+    except ImportError as e:
+        raise InsightError("sim", _HINT, f"missing module {e.name}") from None
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="Meta-World reference rollouts (FAST-tokenized policy)")
+    sim = p.add_subparsers(dest="sim_command", required=True, metavar="SIM_COMMAND")
+
+    b = sim.add_parser("build", help="demonstrations, tokenizer, policy and all three settings")
+    b.add_argument("--out", required=True, help="benchmark folder (re-running resumes it)")
+    b.add_argument("--small", action="store_true", help="a tiny build for tests (about a minute)")
+    b.add_argument("--seed", type=int, default=0, help="master seed")
+    b.add_argument("--workers", type=int, default=2, help="rollout processes")
+    for name in ("in_distribution", "shift", "ood"):
+        b.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
+                       help=f"episodes in the {name} setting (overrides the preset)")
+    b.add_argument("--quiet", action="store_true", help="no progress bars")
+    b.set_defaults(func=_build)
+
+    c = sim.add_parser("collect", help="roll a trained policy out in one setting")
+    c.add_argument("--policy", required=True, help="policy folder (OUT/policy of a build)")
+    c.add_argument("--setting", required=True, choices=["in_distribution", "shift", "ood"])
+    c.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    c.add_argument("--out", required=True, help="dataset folder to write")
+    c.add_argument("--work", default=None, help="folder for resumable shards (default: OUT.parts)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the start states")
+    c.add_argument("--workers", type=int, default=2, help="processes")
+    c.add_argument("--budget", type=int, default=150, help="environment steps per episode")
+    c.add_argument("--quiet", action="store_true", help="no progress bars")
+    c.set_defaults(func=_collect)
+
+
+def _build(args: argparse.Namespace) -> int:
+    _require_sim()
+    import dataclasses
+
+    from insight_sim.build import SMALL, BuildConfig, build
+
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
+    cfg = SMALL if args.small else BuildConfig()
+    sizes = {k: getattr(args, k) for k in ("in_distribution", "shift", "ood") if getattr(args, k)}
+    cfg = dataclasses.replace(cfg, seed=args.seed, workers=args.workers, **sizes)
+    result = build(cfg, args.out, progress=not args.quiet)
+    _print_settings(result["settings"])
+    print(f"wrote {args.out} in {result['wall_times']['total_seconds']} s")
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> int:
+    _require_sim()
+    from insight_sim.collect import CollectConfig, collect
+
+    cfg = CollectConfig(policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,
+                        workers=args.workers, budget=args.budget)
+    summary = collect(cfg, args.work or f"{args.out}.parts", args.out, progress=not args.quiet)
+    _print_settings({args.setting: summary})
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _print_settings(settings: dict) -> None:
+    for name, s in settings.items():
+        print(f"{name}: {json.dumps(s)}")

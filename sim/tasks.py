@@ -1,0 +1,132 @@
+"""Meta-World tasks, their scripted experts, and how each setting draws an episode's initial state.
+
+Settings (mirroring the paper's deployments):
+- `in_distribution`: the four training tasks, object/goal positions drawn from the environment's
+  own reset ranges (the demonstrations' distribution).
+- `shift`: the same tasks, positions drawn from a box half as wide again on each side of the
+  reset range and outside the range in at least one coordinate, and the arm starting up to 5 cm
+  away from its usual pose (a robot that was not homed exactly).
+- `ood`: held-out tasks the policy never saw (a wall in the way, a different object or motion),
+  run with the instruction (task id) of the most similar training task.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from insight_core.errors import InsightError
+
+SETTINGS = ("in_distribution", "shift", "ood")
+# The training tasks; the policy's task id is the index in this tuple.
+TRAIN_TASKS = ("push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3")
+# Held-out task -> the training task whose instruction the policy is given.
+OOD_TASKS = {
+    "push-wall-v3": "push-v3",
+    "pick-place-wall-v3": "pick-place-v3",
+    "door-close-v3": "door-open-v3",
+    "window-open-v3": "drawer-open-v3",
+}
+# Meta-World re-draws a goal closer than this (xy) to the object, which a frozen draw cannot do.
+_MIN_OBJ_GOAL_XY = 0.15
+_SHIFT_WIDEN = 0.5  # the shifted box adds this fraction of the range's width on each side
+_HAND_OFFSET = 0.05  # metres, per coordinate, for the shifted arm start
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything that fixes one episode's start."""
+
+    # Meta-World environment name, e.g. "push-v3".
+    env_name: str
+    # The training task the policy is told it is doing (index into TRAIN_TASKS).
+    task_id: int
+    # The environment's reset vector (object and goal positions).
+    rand_vec: tuple[float, ...]
+    # Offset added to the arm's start position (metres).
+    hand_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.env_name not in TRAIN_TASKS and self.env_name not in OOD_TASKS:
+            raise InsightError("env_name", f"one of {list(TRAIN_TASKS) + list(OOD_TASKS)}", self.env_name)
+        if not 0 <= self.task_id < len(TRAIN_TASKS):
+            raise InsightError("task_id", f"an index in [0, {len(TRAIN_TASKS)})", self.task_id)
+
+
+class EnvCache:
+    """One environment per task name, built on first use (per process)."""
+
+    def __init__(self) -> None:
+        self._envs: dict[str, object] = {}
+
+    def __call__(self, env_name: str):
+        if env_name not in self._envs:
+            self._envs[env_name] = make_env(env_name)
+        return self._envs[env_name]
+
+
+def make_env(env_name: str):
+    """A goal-observable Meta-World environment (state observations, no rendering)."""
+    import metaworld
+
+    key = f"{env_name}-goal-observable"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return metaworld.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key](seed=0)
+
+
+def expert_policy(env_name: str):
+    """Meta-World's scripted expert for a task."""
+    from metaworld import policies
+
+    words = env_name.removesuffix("-v3").split("-")
+    return getattr(policies, "Sawyer" + "".join(w.capitalize() for w in words) + "V3Policy")()
+
+
+def reset(env, spec: EpisodeSpec) -> np.ndarray:
+    """Reset `env` to the spec's start; returns the observation (39,)."""
+    env._last_rand_vec = np.asarray(spec.rand_vec, dtype=np.float64)
+    env._freeze_rand_vec = True
+    if not hasattr(env, "_insight_hand_home"):
+        env._insight_hand_home = np.array(env.hand_init_pos, dtype=np.float64)
+    env.hand_init_pos = env._insight_hand_home + np.asarray(spec.hand_offset)
+    obs, _ = env.reset()
+    return obs
+
+
+def _valid(vec: np.ndarray) -> bool:
+    return vec.size != 6 or np.linalg.norm(vec[:2] - vec[3:5]) >= _MIN_OBJ_GOAL_XY
+
+
+def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: bool) -> np.ndarray:
+    width = high - low
+    lo, hi = (low - _SHIFT_WIDEN * width, high + _SHIFT_WIDEN * width) if outside else (low, high)
+    for _ in range(10_000):
+        vec = rng.uniform(lo, hi)
+        beyond = ((vec < low) | (vec > high)).any()
+        if _valid(vec) and (beyond or not outside):
+            return vec
+    raise InsightError("reset range", "a drawable start state", f"box {low}..{high}")
+
+
+def episode_spec(setting: str, index: int, rng: np.random.Generator, get_env) -> EpisodeSpec:
+    """The `index`-th episode of a setting (tasks in turn), drawn with `rng`.
+
+    `get_env(env_name)` returns an environment of that task (only its reset range is read).
+    """
+    env_name = env_names(setting)[index % len(env_names(setting))]
+    task = OOD_TASKS.get(env_name, env_name)
+    space = get_env(env_name)._random_reset_space
+    vec = _draw(space.low, space.high, rng, outside=setting == "shift")
+    offset = rng.uniform(-_HAND_OFFSET, _HAND_OFFSET, 3) if setting == "shift" else np.zeros(3)
+    return EpisodeSpec(env_name, TRAIN_TASKS.index(task), tuple(float(v) for v in vec),
+                       tuple(float(v) for v in offset))
+
+
+def env_names(setting: str) -> list[str]:
+    """The tasks a setting cycles through."""
+    if setting not in SETTINGS:
+        raise InsightError("setting", f"one of {list(SETTINGS)}", setting)
+    return list(OOD_TASKS) if setting == "ood" else list(TRAIN_TASKS)
