@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from insight_core.contract import DEFAULT_CONTRACT, FeatureContract
+from insight_core.features import features_from_stats, token_stats
 from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
 
 
@@ -77,4 +78,46 @@ def synthetic_dataset(
             )
         )
     meta = {"source": "insight_core.synthetic (fixture)", "seed": str(seed)}
+    return RolloutDataset(contract, tuple(episodes), meta)
+
+
+def synthetic_replay_dataset(
+    n_episodes: int = 12,
+    *,
+    seed: int = 0,
+    steps: tuple[int, int] = (4, 8),
+    action_tokens: tuple[int, int] = (5, 35),
+    vocab: int = 512,
+    contract: FeatureContract = DEFAULT_CONTRACT,
+) -> RolloutDataset:
+    """A FIXTURE dataset whose steps carry replayable top-K payloads, as recorded rollouts do.
+
+    Each step decodes `head_trim + n + tail_trim` tokens (pi0-FAST's shape) from random
+    full-vocabulary logits whose spread grows along the episode; the stored features are the
+    core's features of those logits, so wire replays (form 2) and stored features agree. Odd
+    episodes fail; episode 3 has one decode failure. Labels mark the second half of failures.
+    """
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for e in range(n_episodes):
+        n_steps = int(rng.integers(steps[0], steps[1] + 1))
+        failed = e % 2 == 1
+        records = []
+        for i in range(n_steps):
+            n_tokens = contract.head_trim + int(rng.integers(*action_tokens)) + contract.tail_trim
+            logits = rng.normal(0, 2 + 0.2 * i, (n_tokens, vocab)).astype(np.float32)  # (T_raw, V)
+            stats = token_stats(logits, top_k=contract.top_k)
+            records.append(StepRecord(
+                index=i,
+                features=features_from_stats(stats, contract).values,
+                label=int(failed and i >= n_steps // 2),
+                decode_failed=e == 3 and i == 1,
+                top_k_logits=stats.top_k.astype(np.float32),
+                log_normalizer=stats.log_normalizer.astype(np.float32),
+                entropy=stats.entropy.astype(np.float32),
+                chosen_logit=stats.chosen_logit.astype(np.float32),
+            ))
+        episodes.append(EpisodeRecord(f"replay-{e:04d}", "robot-0", "reach", "in_distribution",
+                                      int(failed), "synthetic", tuple(records)))
+    meta = {"source": "insight_core.synthetic.synthetic_replay_dataset (fixture)", "seed": str(seed)}
     return RolloutDataset(contract, tuple(episodes), meta)

@@ -13,16 +13,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
-from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.datasets import write_dataset
-from insight_core.features import features_from_stats, token_stats
 from insight_core.models import ModelConfig, build_model
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.synthetic import synthetic_replay_dataset
 
 
 @pytest.fixture(scope="session")
@@ -35,44 +32,10 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_checkpoint(path, model, CheckpointMeta(model=model.config))
 
 
-def replay_dataset(path: Path, n_episodes: int = 12, seed: int = 0) -> Path:
-    """A FIXTURE dataset whose steps carry recorded top-K payloads, as the benchmark's do.
-
-    Random full-vocabulary logits per generated token (pi0-FAST shape: 3 + n + 2 tokens); the
-    features are computed from them by the core, so wire replays and stored features agree.
-    """
-    rng = np.random.default_rng(seed)
-    episodes = []
-    for e in range(n_episodes):
-        steps = []
-        for i in range(int(rng.integers(4, 9))):
-            logits = rng.normal(0, 2 + 0.2 * i, (int(rng.integers(10, 40)), 512)).astype(np.float32)
-            stats = token_stats(logits, top_k=DEFAULT_CONTRACT.top_k)
-            feats = features_from_stats(stats, DEFAULT_CONTRACT).values
-            steps.append(
-                StepRecord(
-                    index=i,
-                    features=feats,
-                    label=int(i > 5),
-                    decode_failed=bool(e == 3 and i == 2),
-                    top_k_logits=stats.top_k.astype(np.float32),
-                    log_normalizer=stats.log_normalizer.astype(np.float32),
-                    entropy=stats.entropy.astype(np.float32),
-                    chosen_logit=stats.chosen_logit.astype(np.float32),
-                )
-            )
-        episodes.append(
-            EpisodeRecord(
-                f"ep-{e:03d}", "robot-0", "reach", "in_distribution", e % 2, "fixture", tuple(steps)
-            )
-        )
-    meta = {"source": "tests/fleet/conftest.py (fixture)", "seed": str(seed)}
-    return write_dataset(path, RolloutDataset(DEFAULT_CONTRACT, tuple(episodes), meta), overwrite=True)
-
-
 @pytest.fixture(scope="session")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return replay_dataset(tmp_path_factory.mktemp("data") / "rollouts")
+    path = tmp_path_factory.mktemp("data") / "rollouts"
+    return write_dataset(path, synthetic_replay_dataset(12, seed=0), overwrite=True)
 
 
 @dataclass
