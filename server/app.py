@@ -9,6 +9,7 @@ import signal
 import threading
 from pathlib import Path
 
+import torch
 from prometheus_client import CollectorRegistry, start_http_server
 
 from insight_core.scoring import Scorer
@@ -33,6 +34,7 @@ class Sidecar:
     def __init__(self, config: ServeConfig, model_path: str | Path,
                  registry: CollectorRegistry | None = None):
         self.config = config
+        torch.set_num_threads(config.torch_threads)
         self.registry = registry or CollectorRegistry()
         self.metrics = Metrics(self.registry, config.robot_label_cap)
         scorer = Scorer.from_checkpoint(model_path)

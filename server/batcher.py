@@ -1,9 +1,11 @@
 """Micro-batching across concurrent requests, behind a bounded queue.
 
-Callers `submit` a step's features and wait on the returned future. One worker thread takes
-the first waiting step, gathers what else is queued (up to `max_batch`, waiting at most
-`max_wait_s` for more), and scores them in one padded forward pass. A full queue refuses at
-once (`Overloaded`); steps whose deadline passed while queued are dropped unscored.
+`score` runs the model in the caller's thread when nothing is queued and the model is idle (no
+thread hand-off at a robot's usual step rate). Otherwise the step joins the queue: one worker
+thread takes the first waiting step, gathers what else is queued (up to `max_batch`, waiting at
+most `max_wait_s` for more), and scores them in one padded forward pass. One lock keeps the
+model to one forward pass at a time. A full queue refuses at once (`Overloaded`); steps whose
+deadline passed while queued are dropped unscored.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class MicroBatcher:
         self._max_batch = max_batch
         self._max_wait_s = max_wait_s
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self._model_lock = threading.Lock()  # one forward pass at a time
         self._thread = threading.Thread(target=self._run, name="insight-batcher", daemon=True)
         self._thread.start()
 
@@ -58,7 +61,13 @@ class MicroBatcher:
         return item.future
 
     def score(self, scorer: Scorer, features: np.ndarray, deadline: float) -> float:
-        """Submit and wait: the step's logit, or DeadlineExceeded / ModelFailure / Overloaded."""
+        """The step's logit, or DeadlineExceeded / ModelFailure / Overloaded."""
+        if self._queue.empty() and self._model_lock.acquire(blocking=False):
+            try:
+                if self._queue.empty():  # still nothing waiting: score inline
+                    return float(self._forward(scorer, [features])[0])
+            finally:
+                self._model_lock.release()
         fut = self.submit(scorer, features, deadline)
         try:
             return fut.result(timeout=max(0.0, deadline - time.monotonic()))
@@ -109,16 +118,25 @@ class MicroBatcher:
             for scorer in {id(i.scorer): i.scorer for i in live}.values():
                 self._score([i for i in live if i.scorer is scorer], scorer)
 
-    def _score(self, items: list[_Item], scorer: Scorer) -> None:
+    def _forward(self, scorer: Scorer, features: list[np.ndarray]) -> np.ndarray:
+        """Logits (N,) of one padded batch; the caller holds the model lock."""
         t0 = time.perf_counter()
         try:
-            logits = scorer.step_logits([i.features for i in items])  # (N,)
+            logits = scorer.step_logits(features)  # (N,)
         except Exception as e:  # the model's own failure: every waiter learns of it
-            log.error("model failed on a batch of %d steps", len(items), exc_info=e)
-            for i in items:
-                i.future.set_exception(ModelFailure("model: expected scores, got an internal error"))
-            return
+            log.error("model failed on a batch of %d steps", len(features), exc_info=e)
+            raise ModelFailure("model: expected scores, got an internal error") from None
         self._metrics.model_duration.observe(time.perf_counter() - t0)
-        self._metrics.batch_size.observe(len(items))
+        self._metrics.batch_size.observe(len(features))
+        return logits
+
+    def _score(self, items: list[_Item], scorer: Scorer) -> None:
+        try:
+            with self._model_lock:
+                logits = self._forward(scorer, [i.features for i in items])
+        except ModelFailure as e:
+            for i in items:
+                i.future.set_exception(e)
+            return
         for i, logit in zip(items, logits):
             i.future.set_result(float(logit))

@@ -47,7 +47,8 @@ class ServeConfig:
     session_idle_s: float = _f(300.0, "an episode without steps for this long expires, seconds")
     retry_window: int = _f(8, "replies kept per episode for idempotent retries")
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
-    request_timeout_s: float = _f(1.0, "deadline of requests that carry none, seconds")
+    request_timeout_s: float = _f(1.0, "longest a step waits for the model, s (a shorter deadline wins)")
+    torch_threads: int = _f(1, "torch intra-op threads of the model (1: steady latency on few cores)")
     robot_label_cap: int = _f(0, "per-robot step counter for the first N robots (0: off)")
     drain_s: float = _f(1.0, "on shutdown, NOT_SERVING this long before the listener closes, seconds")
     grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
@@ -62,6 +63,8 @@ class ServeConfig:
             raise InsightError("log_level", "DEBUG, INFO, WARNING or ERROR", self.log_level)
         if self.log_format not in ("json", "text"):
             raise InsightError("log_format", "json or text", self.log_format)
+        if self.torch_threads < 1:
+            raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
         if self.robot_label_cap < 0:
             raise InsightError("robot_label_cap", "an integer >= 0", self.robot_label_cap)
         for name in ("grpc_address", "metrics_address"):

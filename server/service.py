@@ -39,7 +39,7 @@ class CoreConfig:
     session_idle_s: float = 300.0  # an episode without steps for this long expires
     retry_window: int = 8  # replies kept per episode for idempotent retries
     fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
-    request_timeout_s: float = 1.0  # deadline of requests that carry none
+    request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "max_sessions", "retry_window"):
@@ -112,7 +112,11 @@ class ScoringCore:
             raise ShuttingDown("server: expected to be serving, got draining (shutting down)")
         scorer = self.models.current
         feats = step_features(step, scorer.contract)
-        deadline = time.monotonic() + (self.config.request_timeout_s if timeout_s is None else timeout_s)
+        # The client's deadline when it is shorter; a call without one (or a long-lived stream,
+        # whose deadline covers the whole stream) waits at most request_timeout_s per step.
+        budget = self.config.request_timeout_s if timeout_s is None else min(timeout_s,
+                                                                              self.config.request_timeout_s)
+        deadline = time.monotonic() + budget
         session = self.sessions.open(step.robot_id, step.episode_id, step.task)
         digest = step.digest()
         with session.lock:

@@ -61,22 +61,36 @@ def _call_async(client: GrpcClient, req: pb.StepRequest, out: list, timeout: flo
     return t
 
 
+def _wait_depth(s, depth: int) -> None:
+    deadline = time.monotonic() + 5
+    while s.registry.get_sample_value("insight_queue_depth") != depth:
+        assert time.monotonic() < deadline, f"queue depth never reached {depth}"
+        time.sleep(0.005)
+
+
 def test_batching_overload_and_identical_logits(checkpoint):
     inner = Scorer.from_checkpoint(checkpoint)
     gated = GatedScorer(inner)
     steps = make_steps(6, seed=5)
-    s = serve(gated, config=CoreConfig(max_queue=4, max_batch=16))
+    s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16))
     try:
         with GrpcClient(s.address) as c:
-            out0: list = []
-            threads = [_call_async(c, features_request(steps[0], "b0", "e", 0), out0)]
-            assert gated.entered.wait(5)  # the batcher holds step 0 at the gate
-            outs = [[] for _ in range(4)]
-            threads += [_call_async(c, features_request(steps[i + 1], f"b{i + 1}", "e", 0), outs[i])
-                        for i in range(4)]
+            outs: list[list] = [[] for _ in range(5)]
+            # step 0: nothing queued, model idle -> scored inline, held at the gate
+            threads = [_call_async(c, features_request(steps[0], "b0", "e", 0), outs[0])]
+            assert gated.entered.wait(5)
+            # step 1: the model is busy -> queued; the worker takes it and waits for the model
+            threads.append(_call_async(c, features_request(steps[1], "b1", "e", 0), outs[1]))
             deadline = time.monotonic() + 5
-            while s.core.metrics.queue_depth._value.get() < 4 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            while len(s.core.sessions) < 2:  # step 1 reached the core ...
+                assert time.monotonic() < deadline
+                time.sleep(0.005)
+            time.sleep(0.05)  # ... and was queued (microseconds after its session opened)
+            _wait_depth(s, 0)  # the worker took it
+            # steps 2-4 fill the queue (3)
+            threads += [_call_async(c, features_request(steps[i], f"b{i}", "e", 0), outs[i])
+                        for i in (2, 3, 4)]
+            _wait_depth(s, 3)
             with pytest.raises(grpc.RpcError) as err:  # queue full: refused at once
                 c.score(features_request(steps[5], "b5", "e", 0))
             assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -84,9 +98,10 @@ def test_batching_overload_and_identical_logits(checkpoint):
             gated.gate.set()
             for t in threads:
                 t.join(10)
-        assert gated.batches == [1, 4]  # the four queued steps went through in one batch
-        got = [out0[0].logit] + [o[0].logit for o in outs]
+        assert gated.batches == [1, 1, 3]  # the three queued steps went through in one batch
+        got = [o[0].logit for o in outs]
         np.testing.assert_allclose(got, inner.step_logits(steps[:5]), atol=1e-5)
+        assert s.registry.get_sample_value("insight_batch_size_sum") == 5
     finally:
         gated.gate.set()
         s.stop()
@@ -96,14 +111,19 @@ def test_deadline_exceeded_while_queued(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
     s = serve(gated)
     try:
-        with GrpcClient(s.address, timeout_s=0.3) as c, pytest.raises(grpc.RpcError) as err:
-            c.score(features_request(make_steps(1)[0], "d", "e", 0))
-        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-        gated.gate.set()
-        deadline = time.monotonic() + 5  # the server notices when its wait on the batch ends
-        while s.counter("insight_requests_rejected_total", reason="deadline") < 1:
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        with GrpcClient(s.address, timeout_s=0.3) as c:
+            held: list = []
+            t = _call_async(c, features_request(make_steps(1)[0], "d0", "e", 0), held)
+            assert gated.entered.wait(5)  # the model is busy with step d0
+            with pytest.raises(grpc.RpcError) as err:  # queued behind it past its deadline
+                c.score(features_request(make_steps(1)[0], "d1", "e", 0))
+            assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+            deadline = time.monotonic() + 5  # the server gives up on its own at the same deadline
+            while s.counter("insight_requests_rejected_total", reason="deadline") < 1:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            gated.gate.set()
+            t.join(5)
     finally:
         gated.gate.set()
         s.stop()

@@ -61,6 +61,13 @@ def test_grpc_stream_matches_offline(served, steps, offline):
     assert [r.step_index for r in replies] == list(range(len(steps)))
 
 
+def test_grpc_stream_without_deadline(served, steps):
+    """A long-lived stream carries no deadline: each step still waits at most request_timeout_s."""
+    with GrpcClient(served.address) as c:
+        replies = list(c.stream(_requests(steps[:3], "stream-no-deadline")))
+    assert [r.step_index for r in replies] == [0, 1, 2]
+
+
 def test_zenoh_query_matches_offline(served, steps, offline):
     with ZenohClient(served.zenoh_endpoint, timeout_s=2.0) as z:
         z.wait_ready()

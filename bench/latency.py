@@ -1,0 +1,177 @@
+"""Round-trip latency of the sidecar at 64 action tokens, at a 10 Hz step rate, open loop.
+
+    python bench/latency.py [--steps 300] [--rate-hz 10] [--out bench/results/latency.json]
+
+Starts `insight serve` as its own process on free loopback ports with a random-init paper-sized
+strong model (seeded; no shipped model is needed), then for each transport sends one step every
+1/rate seconds on a fixed schedule (open loop: a slow reply does not delay the next send) and
+records the client-side round trip: gRPC unary, gRPC bidirectional stream, Zenoh query. Each step
+is the exact top-K payload (69 generated tokens = 64 action tokens + the 3 + 2 trimmed, K = 30).
+In the same run it times the in-process costs: model forward alone, and features + model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from insight_client.grpc_client import GrpcClient
+from insight_client.payload import top_k_request
+from insight_client.zenoh_client import ZenohClient
+from insight_core.checkpoint import CheckpointMeta, save_checkpoint
+from insight_core.contract import DEFAULT_CONTRACT
+from insight_core.features import features_from_topk
+from insight_core.models import ModelConfig, build_model
+from insight_core.scoring import Scorer
+
+ACTION_TOKENS = 64
+T_RAW = ACTION_TOKENS + DEFAULT_CONTRACT.head_trim + DEFAULT_CONTRACT.tail_trim
+K = DEFAULT_CONTRACT.top_k
+WARMUP = 20
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def payload(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    logits = -np.sort(-rng.normal(3.0, 2.5, (T_RAW, K)), axis=1).astype(np.float32)  # (T_raw, K)
+    lse = (logits[:, 0] + rng.uniform(0.2, 2.0, T_RAW)).astype(np.float32)  # (T_raw,)
+    ent = rng.uniform(0.1, 3.0, T_RAW).astype(np.float32)  # (T_raw,)
+    return logits, lse, ent
+
+
+def summarize(seconds: list[float]) -> dict:
+    a = np.asarray(seconds) * 1e3
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+
+
+def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
+    """Call send(i) -> reply at t0 + i / rate; returns round trips and server-side times (s)."""
+    rtt, server = [], []
+    t0 = time.perf_counter() + 0.05
+    for i in range(n + WARMUP):
+        due = t0 + i / rate_hz
+        while (now := time.perf_counter()) < due:
+            time.sleep(min(due - now, 0.01))
+        start = time.perf_counter()
+        reply = send(i)
+        if i >= WARMUP:
+            rtt.append(time.perf_counter() - start)
+            server.append(reply.server_seconds)
+    return rtt, server
+
+
+def in_process(scorer: Scorer, steps: list, n: int) -> dict:
+    feats = [features_from_topk(lg, scorer.contract, lse, ent).values for lg, lse, ent in steps]
+    model, full = [], []
+    for i in range(n + WARMUP):
+        lg, lse, ent = steps[i % len(steps)]
+        t = time.perf_counter()
+        scorer.step_logits([feats[i % len(feats)]])
+        t1 = time.perf_counter()
+        scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
+        t2 = time.perf_counter()
+        if i >= WARMUP:
+            model.append(t1 - t)
+            full.append(t2 - t1)
+    return {"model_forward": summarize(model), "features_and_model": summarize(full)}
+
+
+def wait_serving(client: GrpcClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise SystemExit(f"insight serve exited with {proc.returncode}")
+        try:
+            client.model_info()
+            return
+        except Exception:
+            time.sleep(0.2)
+    raise SystemExit("insight serve did not come up")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300, help="measured steps per transport")
+    ap.add_argument("--rate-hz", type=float, default=10.0)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
+    ap.add_argument("--torch-threads", type=int, default=1, help="for the server and in-process alike")
+    args = ap.parse_args()
+    torch.set_num_threads(args.torch_threads)
+    load_before = os.getloadavg()[0]  # other work on the machine skews everything below
+    rng = np.random.default_rng(0)
+    steps = [payload(rng) for _ in range(32)]
+    with tempfile.TemporaryDirectory() as tmp:
+        torch.manual_seed(0)
+        config = ModelConfig()
+        ckpt = save_checkpoint(Path(tmp) / "ckpt", build_model(config), CheckpointMeta(config))
+        scorer = Scorer.from_checkpoint(ckpt)
+        grpc_port, zenoh_port = free_port(), free_port()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(ckpt),
+             "--grpc-address", f"127.0.0.1:{grpc_port}", "--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}",
+             "--metrics-address", "none", "--log-level", "WARNING", "--drain-s", "0",
+             "--torch-threads", str(args.torch_threads)])
+        results: dict = {}
+        try:
+            with GrpcClient(f"127.0.0.1:{grpc_port}", timeout_s=2.0) as gc:
+                wait_serving(gc, proc)
+
+                def req(i: int, episode: str):
+                    lg, lse, ent = steps[i % len(steps)]
+                    return top_k_request(lg, lse, ent, "bench", episode, i)
+
+                results["grpc_unary"] = open_loop(lambda i: gc.score(req(i, "unary")), args.steps,
+                                                  args.rate_hz)
+                q: queue.Queue = queue.Queue()
+                replies = gc.stream(iter(q.get, None))
+                results["grpc_stream"] = open_loop(lambda i: (q.put(req(i, "stream")), next(replies))[1],
+                                                   args.steps, args.rate_hz)
+                q.put(None)
+                with ZenohClient(f"tcp/127.0.0.1:{zenoh_port}", timeout_s=2.0) as zc:
+                    zc.wait_ready(10)
+                    results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), args.steps,
+                                                       args.rate_hz)
+            local = in_process(scorer, steps, args.steps)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+    doc = {
+        "what": f"round trip at {args.rate_hz:g} Hz open loop, exact top-K payload, "
+                f"{ACTION_TOKENS} action tokens ({T_RAW} generated), K={K}, strong model "
+                "(285,697 parameters, random init), server in its own process on loopback",
+        "command": " ".join(["python", "bench/latency.py", *sys.argv[1:]]),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+                    "load_average_1m_before": load_before},
+        "round_trip": {k: summarize(v[0]) for k, v in results.items()},
+        "server_side": {k: summarize(v[1]) for k, v in results.items()},
+        "in_process": local,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
+    for name, s in doc["round_trip"].items():
+        print(f"{name:12s} round trip p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms")
+    for name, s in local.items():
+        print(f"{name:18s} in-process p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
