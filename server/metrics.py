@@ -48,8 +48,10 @@ class Metrics:
         self.rejected = Counter("insight_requests_rejected", "Refused requests, by reason",
                                 ["reason"], **r)
         self.model_info = Info("insight_model", "The model serving now", **r)
-        self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result",
+        self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result (ok, failure)",
                                ["result"], **r)
+        self.serving = Gauge("insight_serving", "1 while a model is loaded and new work is taken, "
+                             "0 while draining", **r)
         self._robot_cap = robot_label_cap
         self._robots: set[str] = set()
         self._robots_lock = threading.Lock()

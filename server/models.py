@@ -57,7 +57,7 @@ class ModelHolder:
         return ReloadResult(True, new.version, "")
 
     def _failed(self, why: str) -> ReloadResult:
-        self._metrics.reloads.labels("error").inc()
+        self._metrics.reloads.labels("failure").inc()
         log.error("model reload failed; the old model keeps serving",
                   extra={"error": why, "version": self._scorer.version})
         return ReloadResult(False, self._scorer.version, why)

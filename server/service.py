@@ -104,6 +104,7 @@ class ScoringCore:
         self.sessions = SessionTable(config.max_sessions, config.session_idle_s, config.retry_window,
                                      self._closed)
         self.draining = False
+        metrics.serving.set(1)  # built around a loaded model
 
     def score_step(self, step: StepInput, transport: str, received: float,
                    timeout_s: float | None = None) -> StepResult:
@@ -179,10 +180,11 @@ class ScoringCore:
     def drain(self) -> None:
         """Refuse new steps from now on (UNAVAILABLE)."""
         self.draining = True
+        self.metrics.serving.set(0)
 
     def close(self) -> None:
         """Score what is queued and stop the batcher."""
-        self.draining = True
+        self.drain()
         self.batcher.stop()
 
     def _closed(self, session: Session, outcome: str) -> None:

@@ -170,7 +170,7 @@ def test_hot_reload_good_then_bad(tmp_path):
             assert not bad.reloaded and bad.model_version == r.model_version and "SHA-256" in bad.error
             assert c.score(features_request(step, "h", "e1", 2)).model_version == r.model_version
         assert s.counter("insight_model_reloads_total", result="ok") == 1
-        assert s.counter("insight_model_reloads_total", result="error") == 1
+        assert s.counter("insight_model_reloads_total", result="failure") == 1
         assert s.counter("insight_model_info", version=r.model_version, kind="strong") == 1
     finally:
         s.stop()
@@ -238,3 +238,19 @@ def test_weak_model_running_pool_matches_episode_forward(tmp_path):
     pooled_2 = pool_episode(step_logits[:, :2].double(), torch.ones(1, 2, dtype=torch.bool),
                             scorer.meta.model)
     assert replies[1].episode.pooled_logit == pytest.approx(float(pooled_2[0]), abs=1e-5)
+
+
+def test_per_robot_labels_are_capped():
+    from prometheus_client import CollectorRegistry
+
+    from insight_server.metrics import OTHER_ROBOTS, Metrics
+
+    registry = CollectorRegistry()
+    m = Metrics(registry, robot_label_cap=2)
+    for robot in ("r1", "r2", "r3", "r4", "r1"):
+        m.count_robot_step(robot)
+    value = registry.get_sample_value
+    assert value("insight_robot_steps_scored_total", {"robot": "r1"}) == 2
+    assert value("insight_robot_steps_scored_total", {"robot": OTHER_ROBOTS}) == 2
+    assert value("insight_robot_steps_scored_total", {"robot": "r3"}) is None
+    assert Metrics(CollectorRegistry()).robot_steps is None  # off unless opted in

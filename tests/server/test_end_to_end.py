@@ -135,3 +135,25 @@ def test_retry_returns_the_same_answer(served, steps):
         again = c.score(features_request(steps[1], "robot-4", "retry", 0))
     assert again.replayed and not first.replayed
     assert (again.logit, again.help, again.episode.steps) == (first.logit, first.help, 1)
+
+
+def test_reflection_lists_the_services(served):
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    with GrpcClient(served.address) as c:
+        stub = reflection_pb2_grpc.ServerReflectionStub(c.channel)
+        req = reflection_pb2.ServerReflectionRequest(list_services="")
+        resp = next(iter(stub.ServerReflectionInfo(iter([req]), timeout=2)))
+    names = {s.name for s in resp.list_services_response.service}
+    assert {"insight.v1.HelpService", "insight.v1.AdminService", "grpc.health.v1.Health"} <= names
+
+
+def test_start_episode_and_model_info(served):
+    with GrpcClient(served.address) as c:
+        started = c.start_episode("robot-5", "explicit", "open the drawer")
+        info = c.model_info()
+        summary = c.end_episode("robot-5", "explicit", "success")
+    assert started.episode.steps == 0 and started.model_version == info.version
+    assert info.kind == "strong" and info.contract.top_k == 30 and info.contract.head_trim == 3
+    assert info.threshold_applies_to == pb.THRESHOLD_SPACE_LOGIT
+    assert summary.outcome == pb.OUTCOME_SUCCESS and summary.episode.steps == 0
