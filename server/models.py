@@ -1,7 +1,7 @@
 """The model serving now, and its hot reload (SIGHUP or AdminService.ReloadModel).
 
-A reload loads the configured checkpoint into a new `Scorer` beside the old one and swaps the
-reference only when loading succeeded: a bad file keeps the old model serving and is counted.
+A reload loads the configured checkpoint into a new `Scorer` beside the old one, warms it up,
+and swaps the reference only when that succeeded: a bad file keeps the old model serving and is counted.
 Requests already holding the old scorer finish with it (the batcher groups by scorer).
 """
 
@@ -12,6 +12,8 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
@@ -26,6 +28,12 @@ class ReloadResult:
     error: str  # why it failed ("" on success)
 
 
+def warm_up(scorer: Scorer) -> None:
+    """One forward pass on a dummy step, so the first real step does not pay torch's first-call cost."""
+    step = np.tile(np.array([[0.5, 0.5, 1.0, -0.5]], np.float32), (16, 1))  # (16, 4)
+    scorer.step_logits([step])
+
+
 class ModelHolder:
     """Holds the current `Scorer`; `reload()` re-reads `path`."""
 
@@ -36,6 +44,7 @@ class ModelHolder:
         self._metrics = metrics
         self._loader = loader
         self._lock = threading.Lock()
+        warm_up(scorer)
         metrics.set_model(scorer.version, scorer.kind)
 
     @property
@@ -48,6 +57,7 @@ class ModelHolder:
                 return self._failed("no checkpoint path configured to reload from")
             try:
                 new = self._loader(self._path)
+                warm_up(new)
             except Exception as e:  # any bad file: keep serving the old model
                 return self._failed(f"{self._path}: {e}")
             old, self._scorer = self._scorer, new

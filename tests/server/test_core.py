@@ -28,15 +28,19 @@ from .conftest import make_steps, serve, write_checkpoint
 
 class GatedScorer(Scorer):
     """The real model, held at a gate so tests can fill the queue deterministically
-    (a harness for timing, not a mock: every logit is the real model's)."""
+    (a harness for timing, not a mock: every logit is the real model's). The server's warm-up
+    pass goes through before `armed` is set."""
 
     def __init__(self, inner: Scorer):
         super().__init__(inner.model, inner.meta, inner.version)
         self.gate = threading.Event()
         self.entered = threading.Event()
+        self.armed = False
         self.batches: list[int] = []
 
     def step_logits(self, steps):
+        if not self.armed:
+            return super().step_logits(steps)
         self.entered.set()
         assert self.gate.wait(10)
         self.batches.append(len(steps))
@@ -44,9 +48,14 @@ class GatedScorer(Scorer):
 
 
 class BrokenScorer(Scorer):
-    """Stands in for a model that fails at run time (cannot be provoked with valid input)."""
+    """Stands in for a model that fails at run time, after a good warm-up (cannot be provoked
+    with valid input)."""
+
+    armed = False
 
     def step_logits(self, steps):
+        if not self.armed:
+            return super().step_logits(steps)
         raise RuntimeError("CUDA error: an illegal memory access (simulated)")
 
 
@@ -73,6 +82,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
     gated = GatedScorer(inner)
     steps = make_steps(6, seed=5)
     s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16))
+    gated.armed = True
     try:
         with GrpcClient(s.address) as c:
             outs: list[list] = [[] for _ in range(5)]
@@ -110,6 +120,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
 def test_deadline_exceeded_while_queued(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
     s = serve(gated)
+    gated.armed = True
     try:
         with GrpcClient(s.address, timeout_s=0.3) as c:
             held: list = []
@@ -132,7 +143,9 @@ def test_deadline_exceeded_while_queued(checkpoint):
 @pytest.mark.parametrize("fail_safe", [False, True])
 def test_model_failure(checkpoint, fail_safe):
     inner = Scorer.from_checkpoint(checkpoint)
-    s = serve(BrokenScorer(inner.model, inner.meta, inner.version), config=CoreConfig(fail_safe=fail_safe))
+    broken = BrokenScorer(inner.model, inner.meta, inner.version)
+    s = serve(broken, config=CoreConfig(fail_safe=fail_safe))
+    broken.armed = True
     try:
         with GrpcClient(s.address) as c:
             req = features_request(make_steps(1)[0], "f", uuid.uuid4().hex, 0)
@@ -179,6 +192,7 @@ def test_hot_reload_good_then_bad(tmp_path):
 def test_graceful_shutdown_finishes_in_flight(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
     s = serve(gated)
+    gated.armed = True
     c = GrpcClient(s.address)
     try:
         out: list = []
