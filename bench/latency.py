@@ -7,7 +7,8 @@ strong model (seeded; no shipped model is needed), then for each transport sends
 1/rate seconds on a fixed schedule (open loop: a slow reply does not delay the next send) and
 records the client-side round trip: gRPC unary, gRPC bidirectional stream, Zenoh query. Each step
 is the exact top-K payload (69 generated tokens = 64 action tokens + the 3 + 2 trimmed, K = 30).
-In the same run it times the in-process costs: model forward alone, and features + model.
+In the same run and on the same schedule it times the in-process costs: model forward alone,
+features + model, and the whole scoring core without a transport.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from prometheus_client import CollectorRegistry
 
 from insight_client.grpc_client import GrpcClient
 from insight_client.payload import top_k_request
@@ -36,6 +38,10 @@ from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
+from insight_server.metrics import Metrics
+from insight_server.models import ModelHolder
+from insight_server.payload import StepInput
+from insight_server.service import ScoringCore
 
 ACTION_TOKENS = 64
 T_RAW = ACTION_TOKENS + DEFAULT_CONTRACT.head_trim + DEFAULT_CONTRACT.tail_trim
@@ -78,20 +84,34 @@ def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
     return rtt, server
 
 
-def in_process(scorer: Scorer, steps: list, n: int) -> dict:
+def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
+    """The same schedule in this process, no transport: model forward alone, features + model,
+    and the whole scoring core (validation, features, batcher, model, session, metrics)."""
+    core = ScoringCore(ModelHolder(scorer, None, Metrics(CollectorRegistry())),
+                       Metrics(CollectorRegistry()))
     feats = [features_from_topk(lg, scorer.contract, lse, ent).values for lg, lse, ent in steps]
-    model, full = [], []
-    for i in range(n + WARMUP):
-        lg, lse, ent = steps[i % len(steps)]
-        t = time.perf_counter()
-        scorer.step_logits([feats[i % len(feats)]])
-        t1 = time.perf_counter()
-        scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
-        t2 = time.perf_counter()
-        if i >= WARMUP:
-            model.append(t1 - t)
-            full.append(t2 - t1)
-    return {"model_forward": summarize(model), "features_and_model": summarize(full)}
+    out: dict[str, list[float]] = {"model_forward": [], "features_and_model": [], "scoring_core": []}
+    t0 = time.perf_counter() + 0.05
+    try:
+        for i in range(n + WARMUP):
+            due = t0 + i / rate_hz
+            while (now := time.perf_counter()) < due:
+                time.sleep(min(due - now, 0.01))
+            lg, lse, ent = steps[i % len(steps)]
+            a = time.perf_counter()
+            scorer.step_logits([feats[i % len(feats)]])
+            b = time.perf_counter()
+            scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
+            c = time.perf_counter()
+            arrays = {"logits": lg, "log_normalizer": lse, "entropy": ent}
+            core.score_step(StepInput("bench", "local", i, "", False, "top_k", arrays), "local", c)
+            d = time.perf_counter()
+            if i >= WARMUP:
+                for key, dt in zip(out, (b - a, c - b, d - c)):
+                    out[key].append(dt)
+    finally:
+        core.close()
+    return {k: summarize(v) for k, v in out.items()}
 
 
 def wait_serving(client: GrpcClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
@@ -149,7 +169,7 @@ def main() -> None:
                     zc.wait_ready(10)
                     results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), args.steps,
                                                        args.rate_hz)
-            local = in_process(scorer, steps, args.steps)
+            local = in_process(scorer, steps, args.steps, args.rate_hz)
         finally:
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=30)

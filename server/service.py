@@ -80,6 +80,14 @@ class EpisodeEnd:
     episode: EpisodeState
 
 
+def _sigmoid(x: float) -> float:
+    """Overflow-free logistic function (NaN stays NaN)."""
+    if x >= 0:
+        return 1.0 / (1.0 + math.exp(-x))
+    e = math.exp(x)
+    return e / (1.0 + e) if not math.isnan(x) else math.nan
+
+
 def pool_fn(scorer: Scorer) -> PoolFn | None:
     """The weak model's running pooling, `pool_episode` over [running, new]; None if strong."""
     if scorer.kind != "weak":
@@ -137,8 +145,7 @@ class ScoringCore:
                            pool_fn(scorer))
             self.metrics.active_episodes.set(len(self.sessions))
             result = StepResult(
-                step.robot_id, step.episode_id, step.step_index, 1.0 / (1.0 + math.exp(-logit))
-                if not math.isnan(logit) else math.nan, logit, help_, reason,
+                step.robot_id, step.episode_id, step.step_index, _sigmoid(logit), logit, help_, reason,
                 scorer.meta.threshold.value, scorer.meta.threshold.applies_to, scorer.version,
                 feats.approximate, session.state(), time.perf_counter() - received)
             session.remember(step.step_index, digest, result)
