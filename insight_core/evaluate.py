@@ -97,6 +97,8 @@ class FoldPredictions:
     # method -> its decision threshold (probability for INSIGHT, tau on the score for CP).
     thresholds: dict[str, float]
     seconds: float
+    # INSIGHT method -> {"epochs", "best_epoch", "seconds"} of its training.
+    training: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 def _episode_inputs(episodes: Sequence[EpisodeRecord]) -> list[tuple[list[np.ndarray], np.ndarray, int]]:
@@ -120,14 +122,20 @@ def predict_fold(
     start = time.perf_counter()
     test_feats = [s.features for ep in test for s in ep.steps]
     failed = np.array([s.decode_failed for ep in test for s in ep.steps]) & config.decode_failed_asks
-    outputs, thresholds = {}, {}
+    outputs, thresholds, training = {}, {}, {}
     for method in config.methods:
         if method.startswith("insight-"):
             kind = method.split("-")[1]
             tc = dataclasses.replace(
                 config.train, supervision=kind, model=dataclasses.replace(config.train.model, kind=kind)
             )
+            t0 = time.perf_counter()
             result = train_model(list(train), tc, progress=progress, desc=f"fold {fold} {kind}")
+            training[method] = {
+                "epochs": len(result.history),
+                "best_epoch": result.best_epoch,
+                "seconds": time.perf_counter() - t0,
+            }
             logits = step_logits(result.model, test_feats)
             flags = result.threshold.decide(logits)
             score, thresholds[method] = 1.0 / (1.0 + np.exp(-logits)), result.threshold.value
@@ -145,7 +153,7 @@ def predict_fold(
             flags, thresholds[method] = trigger.decide(score), trigger.tau
         flags = flags | failed
         outputs[method] = list(zip(_split_by_episode(score, test), _split_by_episode(flags, test)))
-    return FoldPredictions(fold, tuple(test), outputs, thresholds, time.perf_counter() - start)
+    return FoldPredictions(fold, tuple(test), outputs, thresholds, time.perf_counter() - start, training)
 
 
 def run_folds(

@@ -47,7 +47,13 @@ def evaluate(
         "rows": evalstats.metric_rows(folds, config.methods),
         "realtime": evalstats.realtime_rows(folds, config.methods),
         "folds": [
-            {"fold": f.fold, "n_test_episodes": len(f.test), "seconds": f.seconds, "thresholds": f.thresholds}
+            {
+                "fold": f.fold,
+                "n_test_episodes": len(f.test),
+                "seconds": f.seconds,
+                "thresholds": f.thresholds,
+                "training": f.training,
+            }
             for f in folds
         ],
         "timeline": evalstats.timeline(folds, timeline_episode),
