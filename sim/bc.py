@@ -63,10 +63,16 @@ def _sequences(demos: Demonstrations, tok: FastTokenizer, config: PolicyConfig) 
     return out
 
 
-def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig) -> tuple[ActionTokenPolicy, dict]:
-    """Fit the policy by next-token cross-entropy; returns it (eval mode) and a training record."""
+def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
+                 config: PolicyConfig | None = None) -> tuple[ActionTokenPolicy, dict]:
+    """Fit the policy by next-token cross-entropy; returns it (eval mode) and a training record.
+
+    `config` defaults to `PolicyConfig` for the tokenizer's vocabulary and the observations' size.
+    """
     torch.manual_seed(bc.seed)
-    config = PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1])
+    config = config or PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1])
+    if config.fast_vocab != tok.vocab_size:
+        raise InsightError("policy.fast_vocab", f"the tokenizer's {tok.vocab_size}", config.fast_vocab)
     model = ActionTokenPolicy(config)
     obs = torch.from_numpy(demos.obs)
     model.obs_mean.copy_(obs.mean(0))

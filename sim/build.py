@@ -40,6 +40,11 @@ class BuildConfig:
     demo_stride: int = 2
     # Behaviour-cloning optimiser steps.
     bc_steps: int = 2000
+    # Policy transformer: width, layers, feed-forward width, most FAST tokens per step.
+    d_model: int = 128
+    n_layers: int = 3
+    d_ff: int = 512
+    max_fast_tokens: int = 48
     # Episodes per setting (the paper's sizes: 160 / 469 / 500).
     in_distribution: int = 160
     shift: int = 469
@@ -54,15 +59,17 @@ class BuildConfig:
     shard_size: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("demos_per_task", "demo_stride", "bc_steps", "in_distribution", "shift", "ood",
+        for name in ("demos_per_task", "demo_stride", "bc_steps", "d_model", "n_layers", "d_ff",
+                     "max_fast_tokens", "in_distribution", "shift", "ood",
                      "budget", "workers", "shard_size"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InsightError(name, "an integer >= 1", value)
 
 
-# A tiny build for tests and CI (about a minute on 2 cores).
-SMALL = BuildConfig(demos_per_task=3, bc_steps=60, in_distribution=4, shift=4, ood=4, shard_size=2)
+# A tiny build for tests and CI (about a minute on 2 idle cores): a narrow policy, short episodes.
+SMALL = BuildConfig(demos_per_task=3, bc_steps=60, d_model=64, n_layers=2, d_ff=256, max_fast_tokens=16,
+                    in_distribution=4, shift=4, ood=4, budget=60, shard_size=2)
 
 
 def _versions() -> dict[str, str]:
@@ -82,12 +89,15 @@ def build_policy(cfg: BuildConfig, folder: Path) -> dict:
     from insight_sim.bc import save_policy, train_policy
     from insight_sim.demos import collect_demonstrations
     from insight_sim.fast import FastConfig, FastTokenizer
+    from insight_sim.policy_model import PolicyConfig
 
-    torch.set_num_threads(max(1, cfg.workers))
+    torch.set_num_threads(1)  # faster than 2 threads on a busy 2-core machine
     fast = FastConfig()
     demos = collect_demonstrations(cfg.demos_per_task, fast.horizon, cfg.demo_stride, cfg.budget, cfg.seed)
     tok = FastTokenizer.train(demos.chunks, fast)
-    model, record = train_policy(demos, tok, BCConfig(steps=cfg.bc_steps, seed=cfg.seed))
+    shape = PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1], d_model=cfg.d_model,
+                         n_layers=cfg.n_layers, d_ff=cfg.d_ff, max_fast_tokens=cfg.max_fast_tokens)
+    model, record = train_policy(demos, tok, BCConfig(steps=cfg.bc_steps, seed=cfg.seed), shape)
     save_policy(folder, model, tok, record)
     return record
 

@@ -46,6 +46,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=_collect)
 
+    s = sim.add_parser("summarize", help="a build's success rates, label balance and feature signal")
+    s.add_argument("--bench", required=True, help="benchmark folder from `insight sim build`")
+    s.add_argument("--out", required=True, help="JSON file to write")
+    s.set_defaults(func=_summarize)
+
 
 def _build(args: argparse.Namespace) -> int:
     _require_sim()
@@ -71,6 +76,31 @@ def _collect(args: argparse.Namespace) -> int:
                         workers=args.workers, budget=args.budget)
     summary = collect(cfg, args.work or f"{args.out}.parts", args.out, progress=not args.quiet)
     _print_settings({args.setting: summary})
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _summarize(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from insight_core.datasets import read_dataset
+    from insight_sim.build import BUILD_JSON
+    from insight_sim.signal import signal_table
+    from insight_sim.tasks import SETTINGS
+
+    bench = Path(args.bench)
+    try:
+        record = json.loads((bench / BUILD_JSON).read_text())
+    except (OSError, ValueError) as e:
+        raise InsightError("--bench", f"a benchmark folder with {BUILD_JSON}", str(e)) from None
+    signal = {name: signal_table(read_dataset(bench / "datasets" / name)) for name in SETTINGS}
+    out = {"build": record, "signal": signal}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    _print_settings(record["settings"])
+    for name, table in signal.items():
+        aurocs = {f: r["auroc"] and round(r["auroc"], 3) for f, r in table["features"].items()}
+        print(f"{name} single-feature AUROC (help vs other, decode failures left out): {aurocs}")
     print(f"wrote {args.out}")
     return 0
 
