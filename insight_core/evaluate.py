@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.special import expit
 from tqdm import tqdm
 
 from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
@@ -138,7 +139,7 @@ def predict_fold(
             }
             logits = step_logits(result.model, test_feats)
             flags = result.threshold.decide(logits)
-            score, thresholds[method] = 1.0 / (1.0 + np.exp(-logits)), result.threshold.value
+            score, thresholds[method] = expit(logits), result.threshold.value
             if models_dir is not None:
                 meta = CheckpointMeta(
                     tc.model,

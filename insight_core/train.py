@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.special import expit
 from tqdm import tqdm
 
 from insight_core.batches import augmented_bags, bag_batches, chunked_logits, labelled_steps, step_batches
@@ -92,10 +93,6 @@ class TrainResult:
     best_epoch: int
 
 
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-z))
-
-
 def _bce(logits: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(np.logaddexp(0.0, logits) - y * logits))
 
@@ -115,7 +112,7 @@ def _validation(model, episodes: Sequence[EpisodeRecord], kind: str) -> tuple[fl
     if kind == "strong":
         feats, y = labelled_steps(episodes)
         logits = step_logits(model, feats)
-        return _bce(logits, y), _sigmoid(logits), y
+        return _bce(logits, y), expit(logits), y
     eps = [ep for ep in episodes if ep.outcome in (0, 1)]
     model.eval()
     losses, scores, ys = [], [], []
@@ -128,7 +125,7 @@ def _validation(model, episodes: Sequence[EpisodeRecord], kind: str) -> tuple[fl
             scores.extend(steps.masked_fill(~sm, float("-inf")).amax(dim=1).double().numpy())
             ys.extend(y.numpy())
     model.train()
-    return sum(losses) / max(len(eps), 1), _sigmoid(np.array(scores)), np.array(ys)
+    return sum(losses) / max(len(eps), 1), expit(np.array(scores)), np.array(ys)
 
 
 def best_f1_threshold(prob: np.ndarray, y: np.ndarray) -> float:
