@@ -51,6 +51,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", required=True, help="JSON file to write")
     s.set_defaults(func=_summarize)
 
+    g = sim.add_parser("gather", help="merge `insight evaluate` runs into one results.json (rows tagged)")
+    g.add_argument("--run", action="append", required=True, metavar="SETTING=DIR",
+                   help="an evaluate output folder and the setting it evaluated (repeat)")
+    g.add_argument("--summary", default=None, help="JSON from `insight sim summarize` to include")
+    g.add_argument("--out", required=True, help="results.json to write (an F1 table goes beside it)")
+    g.set_defaults(func=_gather)
+
 
 def _build(args: argparse.Namespace) -> int:
     _require_sim()
@@ -102,6 +109,32 @@ def _summarize(args: argparse.Namespace) -> int:
         aurocs = {f: r["auroc"] and round(r["auroc"], 3) for f, r in table["features"].items()}
         print(f"{name} single-feature AUROC (help vs other, decode failures left out): {aurocs}")
     print(f"wrote {args.out}")
+    return 0
+
+
+def _gather(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from insight_sim.gather import f1_table, gather
+
+    runs = {}
+    for item in args.run:
+        name, sep, folder = item.partition("=")
+        if not sep or not name or not folder:
+            raise InsightError("--run", "SETTING=DIR", item)
+        runs[name] = Path(folder)
+    extra = {}
+    if args.summary:
+        try:
+            extra["benchmark"] = json.loads(Path(args.summary).read_text())
+        except (OSError, ValueError) as e:
+            raise InsightError("--summary", "a JSON file from `insight sim summarize`", str(e)) from None
+    results = gather(runs, extra)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    (out.parent / "f1_by_setting.md").write_text(f1_table(results))
+    print(f"wrote {out} and {out.parent / 'f1_by_setting.md'} ({len(results['rows'])} rows)")
     return 0
 
 
