@@ -68,50 +68,51 @@ def summarize(seconds: list[float]) -> dict:
             "mean_ms": float(a.mean()), "max_ms": float(a.max())}
 
 
-def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
-    """Call send(i) -> reply at t0 + i / rate; returns round trips and server-side times (s)."""
-    rtt, server = [], []
+def scheduled(fn, n: int, rate_hz: float) -> list:
+    """Call fn(i) at t0 + i / rate (open loop); returns (seconds, result) of the measured calls."""
+    out = []
     t0 = time.perf_counter() + 0.05
     for i in range(n + WARMUP):
         due = t0 + i / rate_hz
         while (now := time.perf_counter()) < due:
             time.sleep(min(due - now, 0.01))
         start = time.perf_counter()
-        reply = send(i)
+        result = fn(i)
         if i >= WARMUP:
-            rtt.append(time.perf_counter() - start)
-            server.append(reply.server_seconds)
-    return rtt, server
+            out.append((time.perf_counter() - start, result))
+    return out
+
+
+def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
+    """Round trips and the replies' server-side times (s) of send(i) on the schedule."""
+    calls = scheduled(send, n, rate_hz)
+    return [dt for dt, _ in calls], [reply.server_seconds for _, reply in calls]
 
 
 def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
-    """The same schedule in this process, no transport: model forward alone, features + model,
-    and the whole scoring core (validation, features, batcher, model, session, metrics)."""
+    """The same schedule in this process, no transport, each cost measured on its own: model
+    forward alone, features + model, and the whole scoring core (validation, features, batcher,
+    model, session, metrics)."""
     core = ScoringCore(ModelHolder(scorer, None, Metrics(CollectorRegistry())),
                        Metrics(CollectorRegistry()))
     feats = [features_from_topk(lg, scorer.contract, lse, ent).values for lg, lse, ent in steps]
-    out: dict[str, list[float]] = {"model_forward": [], "features_and_model": [], "scoring_core": []}
-    t0 = time.perf_counter() + 0.05
+
+    def full(i: int) -> None:
+        lg, lse, ent = steps[i % len(steps)]
+        scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
+
+    def whole_core(i: int) -> None:
+        lg, lse, ent = steps[i % len(steps)]
+        arrays = {"logits": lg, "log_normalizer": lse, "entropy": ent}
+        core.score_step(StepInput("bench", "local", i, "", False, "top_k", arrays), "local",
+                        time.perf_counter())
+
     try:
-        for i in range(n + WARMUP):
-            due = t0 + i / rate_hz
-            while (now := time.perf_counter()) < due:
-                time.sleep(min(due - now, 0.01))
-            lg, lse, ent = steps[i % len(steps)]
-            a = time.perf_counter()
-            scorer.step_logits([feats[i % len(feats)]])
-            b = time.perf_counter()
-            scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
-            c = time.perf_counter()
-            arrays = {"logits": lg, "log_normalizer": lse, "entropy": ent}
-            core.score_step(StepInput("bench", "local", i, "", False, "top_k", arrays), "local", c)
-            d = time.perf_counter()
-            if i >= WARMUP:
-                for key, dt in zip(out, (b - a, c - b, d - c)):
-                    out[key].append(dt)
+        runs = {"model_forward": lambda i: scorer.step_logits([feats[i % len(feats)]]),
+                "features_and_model": full, "scoring_core": whole_core}
+        return {k: summarize([dt for dt, _ in scheduled(fn, n, rate_hz)]) for k, fn in runs.items()}
     finally:
         core.close()
-    return {k: summarize(v) for k, v in out.items()}
 
 
 def wait_serving(client: GrpcClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
