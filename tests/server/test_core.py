@@ -91,12 +91,12 @@ def test_batching_overload_and_identical_logits(checkpoint):
             assert gated.entered.wait(5)
             # step 1: the model is busy -> queued; the worker takes it and waits for the model
             threads.append(_call_async(c, features_request(steps[1], "b1", "e", 0), outs[1]))
+            queue_ = s.core.batcher._queue  # unfinished_tasks counts every put (no task_done)
             deadline = time.monotonic() + 5
-            while len(s.core.sessions) < 2:  # step 1 reached the core ...
+            while queue_.unfinished_tasks < 1 or queue_.qsize() > 0:  # queued, then taken
                 assert time.monotonic() < deadline
                 time.sleep(0.005)
-            time.sleep(0.05)  # ... and was queued (microseconds after its session opened)
-            _wait_depth(s, 0)  # the worker took it
+            _wait_depth(s, 0)
             # steps 2-4 fill the queue (3)
             threads += [_call_async(c, features_request(steps[i], f"b{i}", "e", 0), outs[i])
                         for i in (2, 3, 4)]

@@ -4,6 +4,7 @@ over gRPC unary, gRPC stream, Zenoh query and Zenoh pub/sub, and through `insigh
 from __future__ import annotations
 
 import json
+import queue
 import uuid
 
 import numpy as np
@@ -81,9 +82,13 @@ def test_zenoh_pubsub_matches_offline(served, steps, offline):
         inbox = z.replies("robot-1")
         replies = []
         for r in _requests(steps, "zpubsub"):
-            z.publish(r)
-            got = inbox.get(timeout=5)  # a subscriber declared just now may take a moment
-            replies.append(unwrap(got))
+            for _ in range(5):  # a subscriber declared just now may miss the first answer:
+                z.publish(r)  # publishing the same step again is an idempotent retry
+                try:
+                    replies.append(unwrap(inbox.get(timeout=1.0)))
+                    break
+                except queue.Empty:
+                    continue
     _check_same(offline, replies)
 
 
