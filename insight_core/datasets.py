@@ -26,23 +26,27 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from insight_core.config_io import from_dict, to_dict
+from insight_core.config_io import from_dict
 from insight_core.contract import FeatureContract
-from insight_core.errors import InsightError
-from insight_core.records import (
-    EpisodeRecord,
-    RolloutDataset,
-    StepRecord,
-    check_episode,
-    merge_datasets,
-    summarize,
+from insight_core.dataset_writer import (
+    EPISODE_SCHEMA,
+    EPISODES_FILE,
+    FORMAT,
+    FORMAT_VERSION,
+    HEADER_FILE,
+    REQUIRED_COLUMNS,
+    STEP_SCHEMA,
+    STEPS_FILE,
+    DatasetWriter,
+    write_dataset,
 )
+from insight_core.errors import InsightError
+from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord, merge_datasets, summarize
 
 __all__ = [
     "FORMAT",
@@ -57,152 +61,6 @@ __all__ = [
     "summarize",
     "write_dataset",
 ]
-
-FORMAT = "insight-rollouts"
-FORMAT_VERSION = 1
-HEADER_FILE = "dataset.json"
-EPISODES_FILE = "episodes.parquet"
-STEPS_FILE = "steps.parquet"
-_F32 = pa.list_(pa.float32())
-EPISODE_SCHEMA = pa.schema(
-    [
-        ("episode_id", pa.string()),
-        ("robot_id", pa.string()),
-        ("task", pa.string()),
-        ("split", pa.string()),
-        ("outcome", pa.int8()),
-        ("policy_id", pa.string()),
-        ("n_steps", pa.int32()),
-    ]
-)
-STEP_SCHEMA = pa.schema(
-    [
-        ("episode_id", pa.string()),
-        ("index", pa.int32()),
-        ("label", pa.int8()),
-        ("decode_failed", pa.bool_()),
-        ("n_tokens", pa.int32()),
-        ("features", _F32),
-        ("n_raw_tokens", pa.int32()),
-        ("top_k", pa.int32()),
-        ("top_k_logits", _F32),
-        ("log_normalizer", _F32),
-        ("entropy", _F32),
-        ("chosen_logit", _F32),
-    ]
-)
-_REQUIRED = ("episode_id", "index", "label", "decode_failed", "n_tokens", "features")
-
-
-def _flat(a: np.ndarray | None) -> list[float] | None:
-    return None if a is None else a.reshape(-1)
-
-
-class DatasetWriter:
-    """Context manager streaming episodes into a new dataset folder.
-
-    `with DatasetWriter(path, contract, metadata) as w: w.write(episode)`; the header is written on
-    a clean exit only. Episodes are checked against the contract as they arrive.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        contract: FeatureContract,
-        metadata: dict[str, str] | None = None,
-        *,
-        overwrite: bool = False,
-        row_group_steps: int = 4096,
-    ):
-        self.path = Path(path)
-        if self.path.exists() and not self.path.is_dir():
-            raise InsightError("path", "a folder for the dataset", f"an existing file {self.path}")
-        if self.path.is_dir() and any(self.path.iterdir()) and not overwrite:
-            raise InsightError("path", "a new or empty folder (or overwrite=True)", str(self.path))
-        # Validates the metadata's types through the dataset's own checks.
-        RolloutDataset(contract, (), dict(metadata or {}))
-        self.contract = contract
-        self.metadata = dict(metadata or {})
-        self.row_group_steps = row_group_steps
-        self._rows: dict[str, list] = {name: [] for name in STEP_SCHEMA.names}
-        self._episodes: dict[str, list] = {name: [] for name in EPISODE_SCHEMA.names}
-        self._ids: set[str] = set()
-        self._n_steps = 0
-        self._writer: pq.ParquetWriter | None = None
-
-    def __enter__(self) -> DatasetWriter:
-        self.path.mkdir(parents=True, exist_ok=True)
-        (self.path / HEADER_FILE).unlink(missing_ok=True)
-        self._writer = pq.ParquetWriter(self.path / STEPS_FILE, STEP_SCHEMA)
-        return self
-
-    def write(self, episode: EpisodeRecord) -> None:
-        if self._writer is None:
-            raise InsightError("DatasetWriter", "use inside a `with` block", "a closed writer")
-        if not isinstance(episode, EpisodeRecord):
-            raise InsightError("episode", "an EpisodeRecord", type(episode).__name__)
-        if episode.episode_id in self._ids:
-            raise InsightError(
-                "episode_id", "unique episode ids", f"duplicate {episode.episode_id!r}"
-            )
-        check_episode(episode, self.contract)
-        self._ids.add(episode.episode_id)
-        for name in EPISODE_SCHEMA.names[:-1]:
-            self._episodes[name].append(getattr(episode, name))
-        self._episodes["n_steps"].append(len(episode.steps))
-        rows = self._rows
-        for s in episode.steps:
-            raw = s.top_k_logits
-            rows["episode_id"].append(episode.episode_id)
-            rows["index"].append(s.index)
-            rows["label"].append(s.label)
-            rows["decode_failed"].append(s.decode_failed)
-            rows["n_tokens"].append(s.n_tokens)
-            rows["features"].append(s.features.reshape(-1))
-            rows["n_raw_tokens"].append(None if raw is None else raw.shape[0])
-            rows["top_k"].append(None if raw is None else raw.shape[1])
-            rows["top_k_logits"].append(_flat(raw))
-            for name in ("log_normalizer", "entropy", "chosen_logit"):
-                rows[name].append(_flat(getattr(s, name)))
-        self._n_steps += len(episode.steps)
-        if len(rows["index"]) >= self.row_group_steps:
-            self._flush()
-
-    def _flush(self) -> None:
-        if self._rows["index"]:
-            self._writer.write_table(pa.table(self._rows, schema=STEP_SCHEMA))
-            self._rows = {name: [] for name in STEP_SCHEMA.names}
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if exc_type is None:
-            self._flush()
-        self._writer.close()
-        self._writer = None
-        if exc_type is not None:
-            return
-        pq.write_table(pa.table(self._episodes, schema=EPISODE_SCHEMA), self.path / EPISODES_FILE)
-        header = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "contract": to_dict(self.contract),
-            "metadata": self.metadata,
-            "n_episodes": len(self._ids),
-            "n_steps": self._n_steps,
-        }
-        (self.path / HEADER_FILE).write_text(json.dumps(header, indent=2) + "\n")
-
-
-def write_dataset(path: str | Path, dataset: RolloutDataset, *, overwrite: bool = False) -> Path:
-    """Write `dataset` to the folder `path` (see the module docstring); returns the folder."""
-    with DatasetWriter(path, dataset.contract, dataset.metadata, overwrite=overwrite) as w:
-        for ep in dataset.episodes:
-            w.write(ep)
-    return Path(path)
 
 
 def _read_header(folder: Path) -> dict:
@@ -224,9 +82,7 @@ def _read_header(folder: Path) -> dict:
             doc.get("format") if isinstance(doc, dict) else type(doc).__name__,
         )
     if doc.get("format_version") != FORMAT_VERSION:
-        raise InsightError(
-            f"{HEADER_FILE}.format_version", FORMAT_VERSION, doc.get("format_version")
-        )
+        raise InsightError(f"{HEADER_FILE}.format_version", FORMAT_VERSION, doc.get("format_version"))
     known = {"format", "format_version", "contract", "metadata", "n_episodes", "n_steps"}
     if set(doc) != known:
         raise InsightError(HEADER_FILE, f"exactly the keys {sorted(known)}", sorted(doc))
@@ -267,7 +123,7 @@ def read_dataset(path: str | Path) -> RolloutDataset:
     steps_t = _read_table(folder / STEPS_FILE, STEP_SCHEMA)
     for table, names, file in (
         (episodes_t, EPISODE_SCHEMA.names, EPISODES_FILE),
-        (steps_t, _REQUIRED, STEPS_FILE),
+        (steps_t, REQUIRED_COLUMNS, STEPS_FILE),
     ):
         for name in names:
             if table.column(name).null_count:
@@ -297,9 +153,7 @@ def read_dataset(path: str | Path) -> RolloutDataset:
             return None
         a = values[offsets[row] : offsets[row + 1]]
         if a.size != int(np.prod(shape)):
-            raise InsightError(
-                f"{STEPS_FILE}[{row}].{name}", f"{int(np.prod(shape))} values {shape}", a.size
-            )
+            raise InsightError(f"{STEPS_FILE}[{row}].{name}", f"{int(np.prod(shape))} values {shape}", a.size)
         return a.reshape(shape)
 
     episodes: list[EpisodeRecord] = []
@@ -331,9 +185,7 @@ def read_dataset(path: str | Path) -> RolloutDataset:
                         label=int(cols["label"][r]),
                         decode_failed=bool(cols["decode_failed"][r]),
                         features=arr("features", r, (int(cols["n_tokens"][r]), 4)),
-                        top_k_logits=arr(
-                            "top_k_logits", r, (0, 0) if n is None else (int(n), int(k))
-                        ),
+                        top_k_logits=arr("top_k_logits", r, (0, 0) if n is None else (int(n), int(k))),
                         log_normalizer=arr("log_normalizer", r, shape_raw),
                         entropy=arr("entropy", r, shape_raw),
                         chosen_logit=arr("chosen_logit", r, shape_raw),
@@ -346,16 +198,12 @@ def read_dataset(path: str | Path) -> RolloutDataset:
         row += int(n_steps[e])
         try:
             episodes.append(
-                EpisodeRecord(
-                    **{n: meta[n][e] for n in EPISODE_SCHEMA.names[:-1]}, steps=tuple(steps)
-                )
+                EpisodeRecord(**{n: meta[n][e] for n in EPISODE_SCHEMA.names[:-1]}, steps=tuple(steps))
             )
         except InsightError as err:
             raise InsightError(f"{EPISODES_FILE}[{e}].{err.field}", err.expected, err.got) from None
     if row != steps_t.num_rows:
-        raise InsightError(
-            f"{STEPS_FILE}", f"{row} steps (the episodes' n_steps)", steps_t.num_rows
-        )
+        raise InsightError(f"{STEPS_FILE}", f"{row} steps (the episodes' n_steps)", steps_t.num_rows)
     metadata = doc["metadata"]
     try:
         return RolloutDataset(contract, tuple(episodes), metadata)
