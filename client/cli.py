@@ -1,5 +1,6 @@
 """`insight client score --address ADDR --features FILE.npz [--transport grpc|stream|zenoh]`:
-a smoke-test client (like grpcurl for this service), one JSON object per step on stdout.
+a smoke-test client (like grpcurl for this service), one JSON object per step on stdout; and
+`insight client info|reload --address ADDR` (GetModelInfo, AdminService.ReloadModel).
 """
 
 from __future__ import annotations
@@ -25,6 +26,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="end the episode with this outcome afterwards (gRPC only) and print its summary")
     s.add_argument("--timeout", type=float, default=2.0, help="per-call deadline, seconds")
     s.set_defaults(func=_score)
+    for name, text in (("info", "print the serving model's version, kind, contract and threshold"),
+                       ("reload", "reload the sidecar's checkpoint (as SIGHUP does); a bad file keeps "
+                                  "the old model")):
+        c = csub.add_parser(name, help=text)
+        c.add_argument("--address", default="127.0.0.1:50051", help="gRPC host:port")
+        c.add_argument("--timeout", type=float, default=30.0, help="deadline, seconds")
+        c.set_defaults(func=_admin, client_command=name)
 
 
 def _steps(path: str) -> list[tuple[str, object]]:
@@ -91,3 +99,20 @@ def _score(args: argparse.Namespace) -> int:
         print(json.dumps({"summary": {"episode_id": episode, "steps": summary.episode.steps,
                                       "flags": summary.episode.flags, "outcome": args.end}}))
     return 0
+
+
+def _admin(args: argparse.Namespace) -> int:
+    import grpc
+    from google.protobuf.json_format import MessageToDict
+
+    from insight_client.grpc_client import GrpcClient
+
+    try:
+        with GrpcClient(args.address, timeout_s=args.timeout) as gc:
+            reply = gc.model_info() if args.client_command == "info" else gc.reload_model()
+    except grpc.RpcError as e:
+        print(f"insight client {args.client_command}: {e.code().name}: {e.details()}", file=sys.stderr)
+        return 1
+    print(json.dumps(MessageToDict(reply, preserving_proto_field_name=True,
+                                   always_print_fields_with_no_presence=True)))
+    return 0 if args.client_command == "info" or reply.reloaded else 1

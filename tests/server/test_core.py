@@ -18,6 +18,7 @@ from insight_client.grpc_client import GrpcClient
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.checkpoint import META_FILE
+from insight_core.cli.main import main
 from insight_core.models import pad_steps, pool_episode
 from insight_core.scoring import Scorer
 from insight_server.service import CoreConfig
@@ -163,7 +164,7 @@ def test_model_failure(checkpoint, fail_safe):
         s.stop()
 
 
-def test_hot_reload_good_then_bad(tmp_path):
+def test_hot_reload_good_then_bad(tmp_path, capsys):
     path = write_checkpoint(tmp_path / "ck", seed=1)
     s = serve(Scorer.from_checkpoint(path), path)
     step = make_steps(1)[0]
@@ -182,8 +183,14 @@ def test_hot_reload_good_then_bad(tmp_path):
             bad = c.reload_model()
             assert not bad.reloaded and bad.model_version == r.model_version and "SHA-256" in bad.error
             assert c.score(features_request(step, "h", "e1", 2)).model_version == r.model_version
+        # the same through the command line: `insight client reload` exits 1 on a refused file
+        assert main(["client", "reload", "--address", s.address]) == 1
+        out = json.loads(capsys.readouterr().out)
+        assert out["reloaded"] is False and out["model_version"] == r.model_version
+        assert main(["client", "info", "--address", s.address]) == 0
+        assert json.loads(capsys.readouterr().out)["version"] == r.model_version
         assert s.counter("insight_model_reloads_total", result="ok") == 1
-        assert s.counter("insight_model_reloads_total", result="failure") == 1
+        assert s.counter("insight_model_reloads_total", result="failure") == 2
         assert s.counter("insight_model_info", version=r.model_version, kind="strong") == 1
     finally:
         s.stop()
