@@ -3,14 +3,47 @@
 The three payload forms: `features_request` (precomputed features [T, 4], already trimmed),
 `top_k_request` (top-K logits [T_raw, K] descending + per-token log-normaliser and entropy, exact)
 and `top_k_only_request` (top-K logits only, approximate). Raw forms cover ALL generated tokens;
-the server applies the feature contract's trim.
+the server applies the feature contract's trim. `TopKPayload` is what the logits builders
+(`insight_client.logits`, `insight_client.logits_torch`) return: form 2 for one step.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_core.errors import InsightError
+
+
+@dataclass(frozen=True)
+class TopKPayload:
+    """One step's exact top-K payload, host-side float32 arrays."""
+
+    logits: np.ndarray  # (T, K) the K largest logits of each generated token, descending
+    log_normalizer: np.ndarray  # (T,) logsumexp over the full vocabulary
+    entropy: np.ndarray  # (T,) Shannon entropy (nats) over the full vocabulary
+    chosen_logit: np.ndarray | None = None  # (T,) logit of the sampled token; None: greedy (the top one)
+
+    def __post_init__(self) -> None:
+        if self.logits.ndim != 2:
+            raise InsightError("logits", "shape (T, K)", f"shape {self.logits.shape}")
+        t = self.logits.shape[0]
+        for name in ("log_normalizer", "entropy", "chosen_logit"):
+            a = getattr(self, name)
+            if a is not None and a.shape != (t,):
+                raise InsightError(name, f"shape ({t},)", f"shape {a.shape}")
+
+    @property
+    def n_tokens(self) -> int:
+        return self.logits.shape[0]
+
+    def request(self, robot_id: str, episode_id: str, step_index: int, task: str = "",
+                decode_failed: bool = False) -> pb.StepRequest:
+        return top_k_request(self.logits, self.log_normalizer, self.entropy, robot_id, episode_id,
+                             step_index, chosen_logit=self.chosen_logit, task=task,
+                             decode_failed=decode_failed)
 
 
 def float_array(values: object) -> pb.FloatArray:

@@ -1,6 +1,8 @@
-"""A small Zenoh client of the sidecar (eclipse-zenoh imported lazily, with an install hint).
+"""`ZenohHelpClient`: the Zenoh client of the sidecar (eclipse-zenoh imported lazily, with a hint).
 
-`score` sends a StepRequest as a query to `insight/<robot_id>/score`; `publish` puts one on
+`decide(request)` is for control loops: one `HelpDecision` within the per-call deadline, from the
+sidecar or from the fail-safe policy (`insight_client.decision`), like `HelpClient.decide`.
+The plain calls: `score` sends a StepRequest as a query to `insight/<robot_id>/score`; `publish` puts one on
 `insight/<robot_id>/steps` and `replies(robot_id)` yields what the sidecar publishes on
 `insight/<robot_id>/help`. Answers are ZenohReply messages; an error becomes `ZenohCallError`.
 """
@@ -8,12 +10,23 @@
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import time
 from collections.abc import Sequence
 from typing import Any
 
+from insight_client.decision import (
+    DEFAULT_DEADLINE_S,
+    HelpDecision,
+    check_deadline,
+    check_fail_safe,
+    from_failure,
+    from_reply,
+)
 from insight_client.proto.insight.v1 import help_pb2 as pb
+
+log = logging.getLogger(__name__)
 
 
 class ZenohCallError(Exception):
@@ -49,21 +62,50 @@ def unwrap(reply: pb.ZenohReply) -> pb.StepReply:
     return reply.reply
 
 
-class ZenohClient:
-    """`ZenohClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
+class ZenohHelpClient:
+    """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
 
-    def __init__(self, endpoint: str, timeout_s: float = 1.0, prefix: str = "insight"):
-        self.timeout_s = timeout_s
+    def __init__(self, endpoint: str, deadline_s: float = DEFAULT_DEADLINE_S,
+                 fail_safe: str = "ask_for_help", prefix: str = "insight"):
+        self.deadline_s = check_deadline(deadline_s)
+        self.fail_safe = check_fail_safe(fail_safe)
         self.prefix = prefix
+        # a peer keeps retrying its connect endpoint: a sidecar that starts later is found
         self.session = _zenoh().open(zenoh_config([], [endpoint]))
         self._subscribers: list[Any] = []
 
-    def _get(self, key: str, payload: bytes | None) -> bytes:
-        for r in self.session.get(key, payload=payload, timeout=self.timeout_s):
+    @property
+    def timeout_s(self) -> float:
+        """The per-call deadline (the earlier name of `deadline_s`)."""
+        return self.deadline_s
+
+    def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
+        """Score one step within the deadline; the fail-safe decides if the sidecar cannot."""
+        start = time.monotonic()
+        key = f"{self.prefix}/{request.robot_id}/score"
+        try:
+            data = self._get(key, request.SerializeToString(), deadline_s or self.deadline_s)
+            reply = pb.ZenohReply.FromString(data)
+        except ZenohCallError as e:
+            return from_failure(request, self.fail_safe, e.code, e.message, time.monotonic() - start)
+        except Exception as e:  # a closed or broken session: still one decision per step
+            log.warning("zenoh query failed", exc_info=e)
+            return from_failure(request, self.fail_safe, "UNAVAILABLE", f"zenoh: {e}",
+                                time.monotonic() - start)
+        if reply.WhichOneof("result") == "error":
+            return from_failure(request, self.fail_safe, reply.error.code, reply.error.message,
+                                time.monotonic() - start)
+        return from_reply(reply.reply, time.monotonic() - start)
+
+    def _get(self, key: str, payload: bytes | None, timeout_s: float | None = None) -> bytes:
+        timeout_s = timeout_s or self.deadline_s
+        for r in self.session.get(key, payload=payload, timeout=timeout_s):
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
-            raise ZenohCallError("UNKNOWN", r.err.payload.to_bytes().decode(errors="replace"))
-        raise ZenohCallError("UNAVAILABLE", f"no answer on {key} within {self.timeout_s} s")
+            text = r.err.payload.to_bytes().decode(errors="replace")
+            # zenoh answers "Timeout" when a matching queryable did not reply in time
+            raise ZenohCallError("DEADLINE_EXCEEDED" if text == "Timeout" else "UNKNOWN", text)
+        raise ZenohCallError("UNAVAILABLE", f"no answer on {key} within {timeout_s} s")
 
     def wait_ready(self, timeout_s: float = 5.0) -> None:
         """Wait until the sidecar answers `insight/health` with SERVING."""
@@ -98,8 +140,15 @@ class ZenohClient:
             s.undeclare()
         self.session.close()
 
-    def __enter__(self) -> ZenohClient:
+    def __enter__(self) -> ZenohHelpClient:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class ZenohClient(ZenohHelpClient):
+    """The earlier name of `ZenohHelpClient` with its constructor (`timeout_s`, default 1 s)."""
+
+    def __init__(self, endpoint: str, timeout_s: float = 1.0, prefix: str = "insight"):
+        super().__init__(endpoint, deadline_s=timeout_s, prefix=prefix)

@@ -1,0 +1,105 @@
+"""`AsyncHelpClient`: `HelpClient` for asyncio runtimes (grpc.aio), the same decisions and fail-safe.
+
+`await client.decide(request)` for unary steps; `client.open_stream()` gives an `AsyncHelpStream`
+whose `await decide(request)` waits at most the per-step deadline on one long-lived StreamSteps
+call (cancelled and reopened after a timeout or an error). Create and use the client inside one
+running event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import grpc
+import grpc.aio
+
+from insight_client.decision import (
+    DEFAULT_DEADLINE_S,
+    HelpDecision,
+    check_deadline,
+    check_fail_safe,
+    from_failure,
+    from_reply,
+)
+from insight_client.grpc_client import DEFAULT_MAX_MESSAGE_BYTES, channel_options, status_of
+from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
+
+
+class AsyncHelpClient:
+    """`async with AsyncHelpClient("127.0.0.1:50051") as c: d = await c.decide(request)`."""
+
+    def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
+                 fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 reconnect_max_s: float = 1.0):
+        self.deadline_s = check_deadline(deadline_s)
+        self.fail_safe = check_fail_safe(fail_safe)
+        self.channel = grpc.aio.insecure_channel(address, options=channel_options(max_message_bytes,
+                                                                                  reconnect_max_s))
+        self.stub = pb_grpc.HelpServiceStub(self.channel)
+
+    async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
+        start = time.monotonic()
+        try:
+            reply = await self.stub.ScoreStep(request, timeout=deadline_s or self.deadline_s)
+        except grpc.RpcError as e:
+            return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
+        return from_reply(reply, time.monotonic() - start)
+
+    def open_stream(self, deadline_s: float | None = None) -> AsyncHelpStream:
+        return AsyncHelpStream(self.stub, deadline_s or self.deadline_s, self.fail_safe)
+
+    async def score(self, request: pb.StepRequest) -> pb.StepReply:
+        """The plain RPC (raises grpc.aio.AioRpcError)."""
+        return await self.stub.ScoreStep(request, timeout=self.deadline_s)
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+    async def __aenter__(self) -> AsyncHelpClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+class AsyncHelpStream:
+    """One StreamSteps call with a per-step deadline; not for concurrent use."""
+
+    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, fail_safe: str):
+        self._stub, self.deadline_s, self.fail_safe = stub, deadline_s, fail_safe
+        self._call: grpc.aio.StreamStreamCall | None = None
+        self.opened = 0  # streams opened so far (1 + reconnects)
+
+    async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
+        start = time.monotonic()
+        budget = deadline_s or self.deadline_s
+        if self._call is None:
+            self._call = self._stub.StreamSteps()
+            self.opened += 1
+        call = self._call
+        key = (request.robot_id, request.episode_id, request.step_index)
+        try:
+            async with asyncio.timeout(budget):
+                await call.write(request)
+                while True:
+                    reply = await call.read()
+                    if reply is grpc.aio.EOF:
+                        code, message = "UNAVAILABLE", "the server closed the stream"
+                        break
+                    if (reply.robot_id, reply.episode_id, reply.step_index) == key:
+                        return from_reply(reply, time.monotonic() - start)
+        except TimeoutError:
+            code, message = "DEADLINE_EXCEEDED", f"no reply on the stream within {budget:.3f} s"
+        except grpc.RpcError as e:
+            code, message = status_of(e)
+        except grpc.aio.UsageError as e:  # the call had already ended
+            code, message = "UNAVAILABLE", str(e)
+        self.close()
+        return from_failure(request, self.fail_safe, code, message, time.monotonic() - start)
+
+    def close(self) -> None:
+        if self._call is not None:
+            self._call.cancel()
+            self._call = None

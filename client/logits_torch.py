@@ -1,0 +1,69 @@
+"""Full-vocabulary torch logits -> `TopKPayload`, computed on the logits' own device.
+
+One call does the reduction on the device (row max, exp-sum, the entropy sum and top-K: the
+`(T, V)` logits are read a few times by device kernels but never copied), and one copy brings
+`(T, K + 2)` floats per step (`K + 3` with sampled decoding's chosen logit) to the host: for
+K = 30 that is 128 bytes per token instead of about 1 MB for a 257,152-token vocabulary.
+Same formulas as `insight_client.logits` (see there). torch is imported when called, not at
+import time, so a robot without torch can still import `insight_client`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from insight_client.logits import SHIFT_FLOOR, check_row_max
+from insight_client.payload import TopKPayload
+from insight_core.errors import InsightError
+
+
+def _torch() -> Any:
+    try:
+        import torch
+    except ImportError:
+        raise ImportError("top_k_payload_torch needs torch (pip install torch)") from None
+    return torch
+
+
+def top_k_payload_torch(logits: Any, chosen: Any | None = None, top_k: int = 30) -> TopKPayload:
+    """`logits` torch `(T, V)` of any float dtype (-inf marks masked ids); `chosen` ids `(T,)`."""
+    torch = _torch()
+    if not isinstance(logits, torch.Tensor) or not logits.is_floating_point() or logits.ndim != 2 \
+            or logits.shape[0] == 0:
+        raise InsightError("logits", "a non-empty floating-point torch.Tensor (T, V)",
+                           f"{type(logits).__name__} {tuple(getattr(logits, 'shape', ()))}")
+    t, v = logits.shape
+    if v < top_k:
+        raise InsightError("logits", f"a vocabulary of at least top_k = {top_k}", f"V = {v}")
+    with torch.no_grad():
+        z = logits.float()  # (T, V); half / bfloat16 upcast on the device
+        m = z.amax(dim=1)  # (T,)
+        zs = (z - m[:, None]).clamp_min(SHIFT_FLOOR)  # (T, V) <= 0
+        e = zs.exp()
+        s = e.sum(dim=1, dtype=torch.float64)  # (T,); float64 sums: 1e-5 at V = 257,152
+        log_s = s.log()
+        entropy = (log_s - (e * zs).sum(dim=1, dtype=torch.float64) / s).clamp_min(0.0).float()
+        lse = (m.double() + log_s).float()
+        cols = [torch.topk(z, top_k, dim=1).values, lse[:, None], entropy[:, None]]
+        if chosen is not None:
+            if not isinstance(chosen, torch.Tensor) or chosen.shape != (t,) or chosen.is_floating_point():
+                raise InsightError("chosen", f"integer token ids of shape ({t},)",
+                                   f"{type(chosen).__name__} {tuple(getattr(chosen, 'shape', ()))}")
+            ids = chosen.to(device=z.device, dtype=torch.long)
+            cols.append(z.gather(1, ids.clamp(0, v - 1)[:, None]))
+        host = torch.cat(cols, dim=1).cpu().numpy()  # (T, K + 2 [+ 1]): all that leaves the device
+    lse = host[:, top_k]
+    if not np.isfinite(lse).all():  # NaN / +inf / all-masked rows: say which (rare path)
+        check_row_max(m.cpu().numpy())
+    chosen_logit = None
+    if chosen is not None:
+        ids_host = chosen.cpu().numpy()
+        if ((ids_host < 0) | (ids_host >= v)).any():
+            raise InsightError("chosen", f"ids in [0, {v})", "an id out of range")
+        chosen_logit = host[:, top_k + 2].copy()
+        if np.isneginf(chosen_logit).any():
+            raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)",
+                               "-inf")
+    return TopKPayload(host[:, :top_k].copy(), lse.copy(), host[:, top_k + 1].copy(), chosen_logit)

@@ -1,0 +1,51 @@
+"""Fixtures for the client tests: a checkpoint, feature steps, and real `insight serve` children."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insight_server.process import SidecarProcess, spawn_sidecar
+from tests.server.conftest import make_steps, write_checkpoint
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def steps() -> list[np.ndarray]:
+    return make_steps(12, seed=3)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory, steps: list[np.ndarray]) -> Path:
+    """A random-init strong model whose threshold makes about half of `steps` ask for help."""
+    return write_checkpoint(tmp_path_factory.mktemp("client-ckpt") / "strong", 0, steps=steps)
+
+
+@pytest.fixture(scope="session")
+def sidecar(checkpoint: Path) -> Iterator[tuple[SidecarProcess, str]]:
+    """One healthy sidecar for the session: (process, Zenoh endpoint)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with spawn_sidecar(checkpoint, "--zenoh-endpoint", endpoint) as proc:
+        yield proc, endpoint
+
+
+@contextlib.contextmanager
+def stopped(proc: SidecarProcess) -> Iterator[None]:
+    """SIGSTOP the sidecar (it accepts connections but answers nothing), SIGCONT afterwards."""
+    os.kill(proc.proc.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(proc.proc.pid, signal.SIGCONT)
