@@ -49,6 +49,7 @@ def box_plots(results: dict, out_dir: Path) -> list[Path]:
             ax.set_xticks(pos, [NAMES.get(m, m) for m in methods], rotation=45, ha="right", fontsize=8)
             ax.set_title(title)
             ax.set_ylim(-0.05, None)
+            ax.set_yticks(np.linspace(0, 1, 6))  # metrics live in [0, 1]; above is star room
         fig.suptitle(f"Test={labels.upper()} labels: per-fold metrics (Wilcoxon: * p<0.05, ** p<0.01)")
         fig.tight_layout()
         path = out_dir / f"boxplot_test_{labels}.png"
