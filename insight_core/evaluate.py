@@ -167,6 +167,11 @@ def run_folds(
     """Predictions of every fold (cross-validation, or train on folds of `data` and test on `test`)."""
     if test is not None:
         data.contract.check_matches(test.contract, "--data", "--test")
+    strong = [m for m in config.methods if train_labels(m) == "strong"]
+    if strong and not any(s.label >= 0 for ep in data.episodes for s in ep.steps):
+        raise InsightError(
+            "methods", "only weak-label methods (insight-weak, cp-w-*) for data without step labels", strong
+        )
     folds = episode_folds(len(data.episodes), config.folds, config.seed)
     models_dir = out / "models" if (out is not None and config.save_models) else None
     preds = []

@@ -149,3 +149,24 @@ def test_paired_wilcoxon():
     assert p == pytest.approx(wilcoxon(a, b).pvalue) and n == 10 and stars(p) == "**"
     assert paired_wilcoxon(a, a)[1] == 1.0
     assert paired_wilcoxon([np.nan, 1.0], [0.0, 0.5])[2] == 1
+
+
+def test_outcome_only_data_needs_weak_methods(tmp_path):
+    """Flywheel data often has outcomes but no step labels: weak methods run, strong ones refuse."""
+    import dataclasses
+
+    from insight_core.records import RolloutDataset
+
+    ds = synthetic_dataset(8, seed=3, steps=(4, 6), tokens=(6, 10))
+    eps = tuple(
+        dataclasses.replace(ep, steps=tuple(dataclasses.replace(s, label=-1) for s in ep.steps))
+        for ep in ds.episodes
+    )
+    write_dataset(tmp_path / "ds", RolloutDataset(ds.contract, eps))
+    base = ["evaluate", "--data", str(tmp_path / "ds"), "--folds", "2", "--out", str(tmp_path / "o"), *FAST]
+    assert main(base) == 2
+    assert main([*base, "--methods", "insight-weak", "cp-w-entropy"]) == 0
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    strong_rows = [r for r in res["rows"] if r["test_labels"] == "strong"]
+    assert all(r["mean"]["f1"] is None and r["per_fold"]["n"] == [0, 0] for r in strong_rows)
+    assert all(r["mean"]["accuracy"] is not None for r in res["rows"] if r["test_labels"] == "weak")
