@@ -223,7 +223,10 @@ class RolloutDataset:
 
 
 def merge_datasets(datasets: Iterable[RolloutDataset]) -> RolloutDataset:
-    """Concatenate datasets sharing one contract; episode ids must stay unique."""
+    """Concatenate datasets sharing one contract; episode ids must stay unique.
+
+    Metadata keys of dataset i become "i.<key>" (a single dataset keeps its own).
+    """
     parts = list(datasets)
     if not parts:
         raise InsightError("datasets", "at least one dataset", "none")
