@@ -40,11 +40,13 @@ def top_k_payload(logits: np.ndarray, chosen: np.ndarray | None = None, top_k: i
         raise InsightError("logits", f"a vocabulary of at least top_k = {top_k}", f"V = {v}")
     m = z.max(axis=1)  # (T,); NaN propagates
     check_row_max(m)
-    zs = np.maximum(z - m[:, None], SHIFT_FLOOR)  # (T, V) <= 0
+    zs = z - m[:, None]  # (T, V) <= 0
+    np.maximum(zs, SHIFT_FLOOR, out=zs)
     e = np.exp(zs)  # (T, V)
-    s = e.sum(axis=1, dtype=np.float64)  # (T,) >= 1; float64 sums: 1e-5 at V = 257,152
+    s = e.sum(axis=1)  # (T,) >= 1; numpy sums pairwise (einsum does not: 3e-4 off at V = 257,152)
     log_s = np.log(s)
-    entropy = np.maximum(log_s - (e * zs).sum(axis=1, dtype=np.float64) / s, 0.0)
+    e *= zs  # in place: e * (z - m)
+    entropy = np.maximum(log_s - e.sum(axis=1) / s, 0.0)
     top = -np.sort(-np.partition(z, v - top_k, axis=1)[:, v - top_k:], axis=1)  # (T, K) descending
     chosen_logit = None
     if chosen is not None:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from insight_client.logits import SHIFT_FLOOR, check_row_max
+from insight_client.logits import check_row_max
 from insight_client.payload import TopKPayload
 from insight_core.errors import InsightError
 
@@ -40,13 +40,13 @@ def top_k_payload_torch(logits: Any, chosen: Any | None = None, top_k: int = 30)
     with torch.no_grad():
         z = logits.float()  # (T, V); half / bfloat16 upcast on the device
         m = z.amax(dim=1)  # (T,)
-        zs = (z - m[:, None]).clamp_min(SHIFT_FLOOR)  # (T, V) <= 0
-        e = zs.exp()
-        s = e.sum(dim=1, dtype=torch.float64)  # (T,); float64 sums: 1e-5 at V = 257,152
+        zs = z - m[:, None]  # (T, V) <= 0
+        e = zs.exp()  # masked ids: exp(-inf) = 0
+        s = e.sum(dim=1)  # (T,)
         log_s = s.log()
-        entropy = (log_s - (e * zs).sum(dim=1, dtype=torch.float64) / s).clamp_min(0.0).float()
-        lse = (m.double() + log_s).float()
-        cols = [torch.topk(z, top_k, dim=1).values, lse[:, None], entropy[:, None]]
+        # in place e * (z - m); a masked id's 0 * -inf is NaN and counts 0 (NaN logits were refused)
+        entropy = (log_s - torch.nansum(e.mul_(zs), dim=1) / s).clamp_min(0.0)
+        cols = [torch.topk(z, top_k, dim=1).values, (m + log_s)[:, None], entropy[:, None]]
         if chosen is not None:
             if not isinstance(chosen, torch.Tensor) or chosen.shape != (t,) or chosen.is_floating_point():
                 raise InsightError("chosen", f"integer token ids of shape ({t},)",
