@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "insight_server.cli_serve",
     "insight_server.cli_fleet",
     "insight_client.cli",
+    "insight_client.openpi_cli",
     "insight_sim.cli",
 )
 

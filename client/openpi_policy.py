@@ -1,0 +1,111 @@
+"""`HelpGatedPolicy`: an openpi policy (`infer(obs) -> dict`, `reset()`, `metadata`) that asks
+the sidecar about every inferred action chunk and adds the answer as scalar fields.
+
+It wraps the whole policy, so the fields are added AFTER the policy's output transforms (robot
+output transforms usually keep only `actions`). Per-token arrays are removed from the reply, so
+openpi-client's `ActionChunkBroker` (which slices every array along axis 0) keeps working; the
+added fields are plain Python scalars, which the broker passes through unchanged.
+
+Where a step's tokens come from, first match wins:
+- `tokens()`, a callable given to the wrapper, returning the step's token dict (for policies whose
+  output transforms drop them, e.g. an `InsightLogitsProcessor` or a LeRobot hook);
+- the reply's own keys: the release's openpi contract (`au`, `eu`, `entropy`, `perplexity`) or the
+  exact top-K payload (`insight_top_k`, `insight_log_normalizer`, `insight_entropy`, optional
+  `insight_chosen_logit`). `decode_failed` (bool) may accompany either.
+The observation may carry `insight_robot_id`, `insight_episode_id` (a new id starts a new
+episode: step indices restart at 0) and `insight_task`; they are removed before the inner policy
+sees the observation.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol
+
+from insight_client.decision import HelpDecision
+from insight_client.openpi_contract import OPENPI_KEYS, openpi_request
+from insight_client.payload import top_k_request
+from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_core.errors import InsightError
+
+TOP_K_KEYS = ("insight_top_k", "insight_log_normalizer", "insight_entropy", "insight_chosen_logit")
+TOKEN_KEYS = (*OPENPI_KEYS, *TOP_K_KEYS, "decode_failed")
+OBS_KEYS = ("insight_robot_id", "insight_episode_id", "insight_task")
+HELP_FIELDS = ("insight_help", "insight_scored", "insight_reason", "insight_probability",
+               "insight_model_version", "insight_step_index", "insight_episode_id", "insight_error",
+               "insight_score_ms")
+
+
+class Decider(Protocol):
+    """What the wrapper needs of a client: `HelpClient`, `ZenohHelpClient`."""
+
+    def decide(self, request: pb.StepRequest) -> HelpDecision: ...
+
+
+def step_request(tokens: Mapping[str, Any], robot_id: str, episode_id: str, step_index: int,
+                 task: str = "") -> pb.StepRequest:
+    """The StepRequest for one step's token dict (either form above)."""
+    decode_failed = bool(tokens.get("decode_failed", False))
+    if all(k in tokens for k in OPENPI_KEYS):
+        return openpi_request(tokens, robot_id, episode_id, step_index, task, decode_failed)
+    if all(k in tokens for k in TOP_K_KEYS[:3]):
+        return top_k_request(tokens["insight_top_k"], tokens["insight_log_normalizer"],
+                             tokens["insight_entropy"], robot_id, episode_id, step_index,
+                             chosen_logit=tokens.get("insight_chosen_logit"), task=task,
+                             decode_failed=decode_failed)
+    raise InsightError("policy output", f"per-token arrays {list(OPENPI_KEYS)} or {list(TOP_K_KEYS[:3])}",
+                       f"keys {sorted(tokens)}")
+
+
+def help_fields(d: HelpDecision, score_ms: float) -> dict[str, Any]:
+    """The scalars added to a reply (no arrays: the chunk broker leaves them alone)."""
+    return {"insight_help": bool(d.help), "insight_scored": bool(d.scored), "insight_reason": d.reason,
+            "insight_probability": float("nan") if d.probability is None else float(d.probability),
+            "insight_model_version": d.model_version, "insight_step_index": int(d.step_index),
+            "insight_episode_id": d.episode_id, "insight_error": d.error, "insight_score_ms": score_ms}
+
+
+class HelpGatedPolicy:
+    """`HelpGatedPolicy(policy, HelpClient(addr), robot_id="arm-1")`: same interface as `policy`."""
+
+    def __init__(self, policy: Any, client: Decider, robot_id: str = "robot",
+                 tokens: Callable[[], Mapping[str, Any]] | None = None,
+                 metadata: Mapping[str, Any] | None = None):
+        self._policy, self._client, self._tokens = policy, client, tokens
+        self.robot_id = robot_id  # default when the observation names none
+        self._metadata = dict(metadata if metadata is not None else getattr(policy, "metadata", {}) or {})
+        self._episode = uuid.uuid4().hex[:12]
+        self._step = 0
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return {**self._metadata, "insight_help_fields": list(HELP_FIELDS)}
+
+    def infer(self, obs: dict) -> dict:
+        obs = dict(obs)
+        robot = str(obs.pop("insight_robot_id", self.robot_id))
+        episode = obs.pop("insight_episode_id", None)
+        task = str(obs.pop("insight_task", ""))
+        if episode is not None and str(episode) != self._episode:
+            self._episode, self._step = str(episode), 0
+        start = time.monotonic()
+        out = dict(self._policy.infer(obs))
+        if "policy_timing" not in out:
+            out["policy_timing"] = {"infer_ms": (time.monotonic() - start) * 1e3}
+        tokens = self._tokens() if self._tokens is not None else out
+        request = step_request(tokens, robot, self._episode, self._step, task)
+        for key in TOKEN_KEYS:
+            out.pop(key, None)
+        scored_at = time.monotonic()
+        decision = self._client.decide(request)
+        out.update(help_fields(decision, (time.monotonic() - scored_at) * 1e3))
+        self._step += 1
+        return out
+
+    def reset(self) -> None:
+        """A new episode (fresh id, step 0) and the inner policy's reset."""
+        self._episode, self._step = uuid.uuid4().hex[:12], 0
+        if hasattr(self._policy, "reset"):
+            self._policy.reset()
