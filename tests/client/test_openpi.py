@@ -138,6 +138,10 @@ def test_real_openpi_client_against_insight_openpi_serve(sidecar):
                               capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr[-3000:]
         got = json.loads(done.stdout.strip().splitlines()[-1])
+        example = subprocess.run([str(py), str(ROOT / "examples" / "openpi_robot.py"), "--port", str(port)],
+                                 capture_output=True, text=True, timeout=120)
+        assert example.returncode == 0, example.stderr[-3000:]
+        example_rows = [json.loads(line) for line in example.stdout.splitlines()]
     finally:
         server.terminate()
         server.wait(20)
@@ -153,3 +157,4 @@ def test_real_openpi_client_against_insight_openpi_serve(sidecar):
     # ActionChunkBroker sliced actions per step and left the scalar help fields alone
     assert got["broker_action_shapes"] == [[4]] * 10
     assert got["broker_step_indices"] == [0] * 5 + [1] * 5
+    assert [r["step"] for r in example_rows] == list(range(5))  # examples/openpi_robot.py ran too
