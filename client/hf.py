@@ -22,10 +22,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from insight_client.logits_torch import check_logits, device_stats, require_torch
 from insight_client.payload import TopKPayload
+from insight_client.token_log import eos_set, rows_to_payloads
 from insight_core.errors import InsightError
 
 
@@ -77,18 +76,5 @@ class InsightLogitsProcessor:
             chosen = torch.stack([*self._chosen, last], dim=1)[..., None]  # (B, N, 1)
             stats = torch.cat([stats, chosen], dim=2)
         host = stats.cpu().numpy()  # (B, N, K + 2 [+ 1]): the one copy to the host
-        ids = generated.cpu().numpy()
-        eos = set(np.atleast_1d(eos_token_id).tolist()) if eos_token_id is not None else set()
-        out = []
-        for row in range(host.shape[0]):
-            ends = [i for i, tok in enumerate(ids[row]) if tok in eos]
-            h = host[row, : (ends[0] + 1 if ends else n)]  # (T, K + 2 [+ 1])
-            k = self.top_k
-            bad = ~np.isfinite(h[:, k])
-            if bad.any():
-                raise InsightError("scores", "finite logits (no NaN / +inf; not all masked)",
-                                   f"a non-finite logsumexp at generated token {int(np.argmax(bad))}, "
-                                   f"batch row {row}")
-            out.append(TopKPayload(h[:, :k].copy(), h[:, k].copy(), h[:, k + 1].copy(),
-                                   h[:, k + 2].copy() if self.sampled else None))
-        return out
+        return rows_to_payloads(host, generated.cpu().numpy(), eos_set(eos_token_id), self.top_k,
+                                self.sampled)
