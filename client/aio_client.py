@@ -21,6 +21,7 @@ from insight_client.decision import (
     check_fail_safe,
     from_failure,
     from_reply,
+    pick_deadline,
 )
 from insight_client.grpc_client import DEFAULT_MAX_MESSAGE_BYTES, channel_options, status_of
 from insight_client.proto.insight.v1 import help_pb2 as pb
@@ -42,13 +43,13 @@ class AsyncHelpClient:
     async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         start = time.monotonic()
         try:
-            reply = await self.stub.ScoreStep(request, timeout=deadline_s or self.deadline_s)
+            reply = await self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s))
         except grpc.RpcError as e:
             return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
         return from_reply(reply, time.monotonic() - start)
 
     def open_stream(self, deadline_s: float | None = None) -> AsyncHelpStream:
-        return AsyncHelpStream(self.stub, deadline_s or self.deadline_s, self.fail_safe)
+        return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe)
 
     async def score(self, request: pb.StepRequest) -> pb.StepReply:
         """The plain RPC (raises grpc.aio.AioRpcError)."""
@@ -74,7 +75,7 @@ class AsyncHelpStream:
 
     async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         start = time.monotonic()
-        budget = deadline_s or self.deadline_s
+        budget = pick_deadline(self.deadline_s, deadline_s)
         if self._call is None:
             self._call = self._stub.StreamSteps()
             self.opened += 1

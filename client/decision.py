@@ -52,6 +52,11 @@ def check_deadline(deadline_s: float) -> float:
     return float(deadline_s)
 
 
+def pick_deadline(default_s: float, override_s: float | None) -> float:
+    """A call's deadline: its own (checked) or the client's."""
+    return default_s if override_s is None else check_deadline(override_s)
+
+
 @dataclass(frozen=True)
 class HelpDecision:
     """One step's help decision."""

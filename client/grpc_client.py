@@ -26,6 +26,7 @@ from insight_client.decision import (
     check_fail_safe,
     from_failure,
     from_reply,
+    pick_deadline,
 )
 from insight_client.grpc_stream import HelpStream
 from insight_client.proto.insight.v1 import help_pb2 as pb
@@ -76,14 +77,14 @@ class HelpClient:
         """Score one step within the deadline; the fail-safe decides if the sidecar cannot."""
         start = time.monotonic()
         try:
-            reply = self.stub.ScoreStep(request, timeout=deadline_s or self.deadline_s)
+            reply = self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s))
         except grpc.RpcError as e:
             return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
         return from_reply(reply, time.monotonic() - start)
 
     def open_stream(self, deadline_s: float | None = None) -> HelpStream:
         """A long-lived StreamSteps call with a per-step deadline (`insight_client.grpc_stream`)."""
-        return HelpStream(self.stub, deadline_s or self.deadline_s, self.fail_safe)
+        return HelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe)
 
     # -- plain RPCs: raise grpc.RpcError --
 

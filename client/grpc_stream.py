@@ -15,7 +15,7 @@ import time
 
 import grpc
 
-from insight_client.decision import HelpDecision, from_failure, from_reply
+from insight_client.decision import HelpDecision, from_failure, from_reply, pick_deadline
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 
@@ -54,7 +54,7 @@ class HelpStream:
 
     def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         start = time.monotonic()
-        end = start + (deadline_s or self.deadline_s)
+        end = start + pick_deadline(self.deadline_s, deadline_s)
         if self._call is None:
             self._call = _Call(self._stub)
             self.opened += 1

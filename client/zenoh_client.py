@@ -23,6 +23,7 @@ from insight_client.decision import (
     check_fail_safe,
     from_failure,
     from_reply,
+    pick_deadline,
 )
 from insight_client.proto.insight.v1 import help_pb2 as pb
 
@@ -84,7 +85,7 @@ class ZenohHelpClient:
         start = time.monotonic()
         key = f"{self.prefix}/{request.robot_id}/score"
         try:
-            data = self._get(key, request.SerializeToString(), deadline_s or self.deadline_s)
+            data = self._get(key, request.SerializeToString(), pick_deadline(self.deadline_s, deadline_s))
             reply = pb.ZenohReply.FromString(data)
         except ZenohCallError as e:
             return from_failure(request, self.fail_safe, e.code, e.message, time.monotonic() - start)

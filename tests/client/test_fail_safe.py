@@ -97,6 +97,28 @@ def test_healthy_sidecar_scores_and_rejections_raise(sidecar, steps):
             c.decide(bad)
 
 
+def test_healthy_sidecar_asyncio_unary_and_stream(sidecar, steps):
+    proc, _ = sidecar
+
+    async def run() -> tuple[list[HelpDecision], int]:
+        async with AsyncHelpClient(proc.grpc_address, deadline_s=5.0) as ac:
+            unary = [await ac.decide(_req(steps[0], robot="aio"))]
+            stream = ac.open_stream()
+            ep = uuid.uuid4().hex
+            got = [await stream.decide(features_request(x, "aio-stream", ep, i)) for i, x in enumerate(steps)]
+            stream.close()
+            with pytest.raises(RequestRejected, match="INVALID_ARGUMENT"):
+                await ac.decide(features_request(np.full((5, 4), np.nan, np.float32), "aio", "bad", 0))
+            return unary + got, stream.opened
+
+    got, opened = asyncio.run(run())
+    assert opened == 1 and all(d.scored and d.source == "sidecar" for d in got)
+    assert [d.step_index for d in got[1:]] == list(range(len(steps)))
+    with HelpClient(proc.grpc_address, deadline_s=5.0) as c:  # the same answers as the sync client
+        sync = [c.decide(features_request(x, "sync-stream", "e", i)).probability for i, x in enumerate(steps)]
+    assert [d.probability for d in got[1:]] == pytest.approx(sync, abs=1e-6)
+
+
 def test_slow_sidecar_deadline_exceeded_then_recovers(sidecar, steps):
     proc, _ = sidecar
     deadline = 0.15
