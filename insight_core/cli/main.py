@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "insight_server.cli_fleet",
     "insight_client.cli",
     "insight_client.openpi_cli",
+    "insight_client.demo_cli",
     "insight_sim.cli",
 )
 
