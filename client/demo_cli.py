@@ -1,9 +1,10 @@
 """`insight demo [--episodes N]`: the whole loop on one machine, started and stopped here.
 
 1. a sidecar (`insight serve`, the shipped default model unless `--model`);
-2. the Meta-World action-token policy (`--policy DIR` from `insight sim build`; without it a small
-   one is trained once, about a minute, and cached) behind `HelpGatedPolicy` and the
-   openpi-compatible websocket server, in this process;
+2. the Meta-World action-token policy (`--policy DIR` from `insight sim build`; without it one is
+   trained once with the benchmark's own configuration and seed, `insight_sim.build.BuildConfig()`,
+   about 7 minutes on 2 cores, and cached) behind `HelpGatedPolicy` and the openpi-compatible
+   websocket server, in this process;
 3. the robot (`insight_client.demo_robot`) on the real openpi-client in its own venv (numpy < 2,
    created once under `--robot-venv` from the package index), which drives the simulator,
    executes or withholds each chunk and reports each episode to the sidecar.
@@ -37,8 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["gate", "observe"], default="gate",
                    help="gate: withhold chunks that ask for help (a scripted expert stands in for the "
                         "person); observe: execute every chunk, only record the decisions")
-    p.add_argument("--policy", default=None, help="policy folder from `insight sim build` "
-                   "(default: train a small one once into ~/.cache/insight-demo/policy)")
+    p.add_argument("--policy", default=None, help="policy folder from `insight sim build` (default: "
+                   "train the benchmark's policy once into ~/.cache/insight-demo/policy-benchmark)")
     p.add_argument("--model", default=None, help="INSIGHT checkpoint (default: the shipped model)")
     p.add_argument("--robot-venv", default=str(CACHE / "robot-venv"))
     p.add_argument("--deadline", type=float, default=0.1, help="per-step sidecar deadline, seconds")
@@ -63,17 +64,16 @@ def robot_python(venv_dir: Path) -> Path:
 
 
 def demo_policy(folder: str | None) -> Path:
-    """`--policy`, or the small cached one (trained here on first use)."""
+    """`--policy`, or the benchmark-configured one (trained here on first use, then cached)."""
     if folder is not None:
         return Path(folder)
     from insight_sim.bc import POLICY_JSON
     from insight_sim.build import BuildConfig, build_policy
 
-    path = CACHE / "policy"
+    path = CACHE / "policy-benchmark"
     if not (path / POLICY_JSON).exists():
-        log.info("training a small demo policy into %s (once)", path)
-        build_policy(BuildConfig(demos_per_task=10, bc_steps=800, d_model=64, n_layers=2, d_ff=256,
-                                 max_fast_tokens=32), path)
+        log.info("training the benchmark's policy into %s (once, about 7 minutes on 2 cores)", path)
+        build_policy(BuildConfig(), path)
     return path
 
 
