@@ -195,12 +195,13 @@ def test_overloaded_sidecar_resource_exhausted(checkpoint):
 def test_reconnects_after_sidecar_restart(checkpoint, steps):
     port = free_port()
     address = f"127.0.0.1:{port}"
+    quick_stop = ("--drain-s", "0", "--grace-s", "0.5")
     with HelpClient(address, deadline_s=2.0, reconnect_max_s=0.5) as c:
-        with spawn_sidecar(checkpoint, "--grpc-address", address):
+        with spawn_sidecar(checkpoint, "--grpc-address", address, *quick_stop):
             assert c.decide(_req(steps[6])).scored
         d = c.decide(_req(steps[6]), deadline_s=0.2)
         _assert_fail_safe(d, "UNAVAILABLE", True, 0.2)
-        with spawn_sidecar(checkpoint, "--grpc-address", address):
+        with spawn_sidecar(checkpoint, "--grpc-address", address, *quick_stop):
             assert _eventually(lambda: c.decide(_req(steps[7]), deadline_s=0.5).scored)
 
 
