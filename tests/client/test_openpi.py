@@ -52,6 +52,16 @@ def test_gated_policy_adds_scalars_and_drops_token_arrays(sidecar, form):
     assert "insight_help_fields" in policy.metadata and policy.metadata["action_horizon"] == 10
 
 
+def test_gated_policy_over_zenoh(sidecar):
+    pytest.importorskip("zenoh")
+    from insight_client.zenoh_client import ZenohHelpClient
+
+    with ZenohHelpClient(sidecar[1], deadline_s=5.0) as z:
+        z.wait_ready(10)
+        out = HelpGatedPolicy(make(form="top_k"), z, robot_id="gate-zenoh").infer(OBS)
+    assert out["insight_scored"] and out["insight_reason"] == "model" and out["insight_model_version"]
+
+
 def test_gated_policy_fail_safe_when_sidecar_is_down():
     with HelpClient(f"127.0.0.1:{free_port()}", deadline_s=0.1, fail_safe="proceed") as c:
         out = HelpGatedPolicy(make(), c).infer(OBS)
