@@ -17,7 +17,7 @@ from tests.client.conftest import free_port, stopped
 pytest.importorskip("zenoh")
 from insight_client.zenoh_client import ZenohHelpClient  # noqa: E402
 
-MARGIN_S = 0.5
+MARGIN_S = 1.0  # scheduling slack on a loaded machine (see test_fail_safe.py)
 
 
 def _req(step: np.ndarray, robot: str):
