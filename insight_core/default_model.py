@@ -4,10 +4,8 @@ A strong INSIGHT checkpoint trained on the Meta-World reference benchmark (`insi
 in-distribution and shifted settings combined; see docs/results/README.md) ships as package data
 in `insight_core/default_checkpoint/` (`DEFAULT_CHECKPOINT`).
 
-`default_model_path()` still answers None: `tests/server/test_serve.py` runs `insight serve`
-without `--model` in-process and expects it to exit with status 2; returning the checkpoint would
-make that test start a real sidecar and block. Once that test pins the lookup to None (monkeypatch
-`insight_core.default_model.default_model_path`), return `shipped_checkpoint()` here.
+`default_model_path()` is what every `--model` option falls back to: the shipped checkpoint, or
+None in an install that lacks it (then commands that need a model ask for `--model CKPT`).
 """
 
 from __future__ import annotations
@@ -23,5 +21,5 @@ def shipped_checkpoint() -> Path | None:
 
 
 def default_model_path() -> Path | None:
-    """The default checkpoint `--model` falls back to (None for now: see the module docstring)."""
-    return None
+    """The default checkpoint `--model` falls back to: the shipped one, if this install has it."""
+    return shipped_checkpoint()

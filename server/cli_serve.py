@@ -40,7 +40,8 @@ def _serve(args: argparse.Namespace) -> int:
     config = load_config(args.config, flags=flags)
     model = config.model or default_model_path()
     if model is None:
-        print("insight serve: no model yet: pass --model CKPT", file=sys.stderr)
+        print("insight serve: no model: this install ships no default model; pass --model CKPT",
+              file=sys.stderr)
         return 2
     from insight_server.app import run
     from insight_server.logs import setup_logging

@@ -41,9 +41,13 @@ class SidecarProcess:
 
 
 @contextlib.contextmanager
-def spawn_sidecar(model: str | Path, *flags: str, cpu: int | None = None) -> Iterator[SidecarProcess]:
-    """`insight serve --model MODEL` on 127.0.0.1 port 0 (gRPC, metrics); Zenoh off unless flagged."""
-    cmd = [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(model),
+def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None) -> Iterator[SidecarProcess]:
+    """`insight serve` on 127.0.0.1 port 0 (gRPC, metrics); Zenoh off unless flagged.
+
+    `model` None serves the shipped default model (what `insight serve` alone does).
+    """
+    model_flag = [] if model is None else ["--model", str(model)]
+    cmd = [sys.executable, "-m", "insight_core.cli.main", "serve", *model_flag,
            "--grpc-address", "127.0.0.1:0", "--metrics-address", "127.0.0.1:0", *flags]
     if "--zenoh-endpoint" not in flags:
         cmd += ["--zenoh-endpoint", "none"]

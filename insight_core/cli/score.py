@@ -10,7 +10,7 @@ from insight_core.errors import InsightError
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("score", help="score steps' features offline with a checkpoint")
-    p.add_argument("--model", required=True, help="checkpoint folder")
+    p.add_argument("--model", default=None, help="checkpoint folder (default: the shipped model)")
     p.add_argument(
         "--features",
         required=True,
@@ -31,9 +31,13 @@ def load_feature_steps(path: str) -> list[tuple[str, object]]:
 
 
 def _score(args: argparse.Namespace) -> int:
+    from insight_core.default_model import default_model_path
     from insight_core.scoring import Scorer
 
-    scorer = Scorer.from_checkpoint(args.model)
+    model = args.model or default_model_path()
+    if model is None:
+        raise InsightError("--model", "a checkpoint folder (this install ships no default model)", "nothing")
+    scorer = Scorer.from_checkpoint(model)
     steps = load_feature_steps(args.features)
     if not steps:
         raise InsightError("--features", "at least one step array", "an empty .npz")

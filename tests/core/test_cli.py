@@ -117,3 +117,17 @@ def test_score_rejects_misordered_features(tmp_path: Path) -> None:
     done = insight("score", "--model", str(tmp_path / "ckpt"), "--features", str(tmp_path / "swapped.npz"))
     assert done.returncode == 2
     assert "steps[0][0, 0] (au): expected >= 0" in done.stderr
+
+
+def test_score_defaults_to_the_shipped_model(tmp_path: Path) -> None:
+    from insight_core.default_model import shipped_checkpoint
+    from insight_core.scoring import Scorer
+
+    shipped = Scorer.from_checkpoint(shipped_checkpoint())
+    steps = [features_from_logits(np.random.default_rng(9).normal(0, 3, (12, 100)), DEFAULT_CONTRACT).values]
+    np.savez(tmp_path / "steps.npz", s=steps[0])
+    done = insight("score", "--features", str(tmp_path / "steps.npz"))
+    assert done.returncode == 0, done.stderr
+    row = json.loads(done.stdout)
+    assert row["model_version"] == shipped.version
+    np.testing.assert_allclose(row["logit"], shipped.step_logits(steps)[0], atol=1e-6)

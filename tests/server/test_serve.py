@@ -45,11 +45,26 @@ def test_bad_settings_name_the_field(source, field):
     assert err.value.field == field
 
 
-def test_serve_without_model_exits_2(monkeypatch, capsys):
+def test_serve_without_any_model_exits_2(monkeypatch, capsys):
+    """An install without the shipped checkpoint (pinned here) and no --model."""
     monkeypatch.delenv("INSIGHT_MODEL", raising=False)
     monkeypatch.delenv("INSIGHT_CONFIG", raising=False)
+    monkeypatch.setattr("insight_core.default_model.default_model_path", lambda: None)
     assert main(["serve"]) == 2
-    assert "no model yet: pass --model CKPT" in capsys.readouterr().err
+    assert "no model: this install ships no default model; pass --model CKPT" in capsys.readouterr().err
+
+
+def test_serve_with_no_arguments_serves_the_shipped_model(monkeypatch):
+    """The README's main command: `insight serve` alone loads the embedded default model."""
+    from insight_core.default_model import shipped_checkpoint
+    from insight_core.scoring import Scorer
+    from insight_server.process import spawn_sidecar
+
+    assert shipped_checkpoint() is not None, "the package ships its default checkpoint"
+    with spawn_sidecar(None) as sidecar, GrpcClient(sidecar.grpc_address) as client:
+        info = client.model_info()
+    assert info.version == Scorer.from_checkpoint(shipped_checkpoint()).version
+    assert info.kind == "strong"
 
 
 def _wait_serving(address: str, timeout_s: float = 60.0) -> GrpcClient:
