@@ -27,7 +27,8 @@ from insight_core.conformal import ConformalConfig, calibrate, step_scores
 from insight_core.errors import InsightError
 from insight_core.records import EpisodeRecord, RolloutDataset
 from insight_core.splits import episode_folds
-from insight_core.train import TrainConfig, step_logits, train_model
+from insight_core.train import step_logits, train_model
+from insight_core.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
 METHODS = (

@@ -10,71 +10,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
 from insight_core.errors import InsightError
-
-MODEL_KINDS = ("strong", "weak")
-POOLINGS = ("lse", "max", "noisy_or")
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Hyperparameters of both models; defaults are the official release's."""
-
-    # "strong" (step labels, StepScorer) or "weak" (episode outcomes, EpisodeScorer).
-    kind: str = "strong"
-    # Features per token ([AU, EU, entropy, logp]).
-    n_features: int = 4
-    # Width of the token encoder.
-    d_model: int = 64
-    # Attention heads of each encoder layer.
-    n_heads: int = 4
-    # Encoder layers.
-    n_layers: int = 1
-    # Feed-forward width of each encoder layer (PyTorch's default).
-    d_ff: int = 2048
-    # Dropout inside the encoder layers (PyTorch's default).
-    dropout: float = 0.1
-    # Hidden width of the additive attention pooling, score = w(tanh(v(z))).
-    pool_hidden: int = 32
-    # Hidden width of the head Linear(d, h) -> ReLU -> Linear(h, 1).
-    head_hidden: int = 32
-    # Rows of the sinusoidal positional table (bounds tokens per step).
-    max_positions: int = 4096
-    # Weak model only: how step logits become an episode logit.
-    pooling: str = "lse"
-    # Weak model only: temperature of log-sum-exp pooling, logsumexp(lambda * l) / lambda.
-    lse_lambda: float = 6.0
-
-    def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise InsightError("kind", f"one of {list(MODEL_KINDS)}", self.kind)
-        if self.pooling not in POOLINGS:
-            raise InsightError("pooling", f"one of {list(POOLINGS)}", self.pooling)
-        for name in (
-            "n_features",
-            "d_model",
-            "n_heads",
-            "n_layers",
-            "d_ff",
-            "pool_hidden",
-            "head_hidden",
-            "max_positions",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise InsightError(name, "an integer >= 1", value)
-        if self.d_model % self.n_heads or self.d_model % 2:
-            raise InsightError("d_model", f"an even multiple of n_heads = {self.n_heads}", self.d_model)
-        if not 0 <= self.dropout < 1:
-            raise InsightError("dropout", "a number in [0, 1)", self.dropout)
-        if not self.lse_lambda > 0:
-            raise InsightError("lse_lambda", "a number > 0", self.lse_lambda)
+from insight_core.model_config import ModelConfig
 
 
 class SinusoidalPositions(nn.Module):

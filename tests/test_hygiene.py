@@ -71,3 +71,14 @@ def test_client_imports_with_only_grpcio_protobuf_numpy(tmp_path: Path) -> None:
     assert "insight-sidecar" in installed
     site = next((env_dir / "lib").glob("python*/site-packages"))
     assert not (site / "server").exists() and not (site / "client").exists()
+
+    # The CLI works there too: client commands run, the rest name the extra they need.
+    cli = env_dir / "bin" / "insight"
+    helped = subprocess.run([str(cli), "client", "score", "--help"], capture_output=True, text=True,
+                            timeout=60)
+    assert helped.returncode == 0 and "--address" in helped.stdout, helped.stderr
+    train = ["train", "--supervision", "strong", "--data", "x", "--out", "y"]
+    for command in (train, ["score", "--features", "x"]):
+        done = subprocess.run([str(cli), *command], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stdout + done.stderr
+        assert "pip install 'insight-sidecar[train]'" in done.stderr and "Traceback" not in done.stderr

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from insight_core.models import ModelConfig
-from insight_core.train import TrainConfig
+from insight_core.model_config import ModelConfig
+from insight_core.train_config import TrainConfig
 
 
 def add_train_args(p: argparse.ArgumentParser) -> None:

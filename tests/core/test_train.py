@@ -19,7 +19,8 @@ from insight_core.records import EpisodeRecord, StepRecord
 from insight_core.scoring import Scorer
 from insight_core.splits import stratified_split
 from insight_core.synthetic import synthetic_dataset, synthetic_features
-from insight_core.train import TrainConfig, best_f1_threshold, step_logits, train_model
+from insight_core.train import best_f1_threshold, step_logits, train_model
+from insight_core.train_config import TrainConfig
 
 SMALL = ModelConfig(d_ff=128)  # a narrower feed-forward keeps CI fast; same architecture
 
