@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from prometheus_client import CollectorRegistry
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import top_k_request
-from insight_client.zenoh_client import ZenohClient
+from insight_client.zenoh_client import ZenohHelpClient
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
@@ -115,7 +115,7 @@ def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
         core.close()
 
 
-def wait_serving(client: GrpcClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
+def wait_serving(client: HelpClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if proc.poll() is not None:
@@ -152,7 +152,7 @@ def main() -> None:
              "--torch-threads", str(args.torch_threads)])
         results: dict = {}
         try:
-            with GrpcClient(f"127.0.0.1:{grpc_port}", timeout_s=2.0) as gc:
+            with HelpClient(f"127.0.0.1:{grpc_port}", deadline_s=2.0) as gc:
                 wait_serving(gc, proc)
 
                 def req(i: int, episode: str):
@@ -166,7 +166,7 @@ def main() -> None:
                 results["grpc_stream"] = open_loop(lambda i: (q.put(req(i, "stream")), next(replies))[1],
                                                    args.steps, args.rate_hz)
                 q.put(None)
-                with ZenohClient(f"tcp/127.0.0.1:{zenoh_port}", timeout_s=2.0) as zc:
+                with ZenohHelpClient(f"tcp/127.0.0.1:{zenoh_port}", deadline_s=2.0) as zc:
                     zc.wait_ready(10)
                     results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), args.steps,
                                                        args.rate_hz)

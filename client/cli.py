@@ -72,15 +72,15 @@ def _score(args: argparse.Namespace) -> int:
     summary = None
     try:
         if args.transport == "zenoh":
-            from insight_client.zenoh_client import ZenohClient
+            from insight_client.zenoh_client import ZenohHelpClient
 
-            with ZenohClient(args.address, timeout_s=args.timeout) as zc:
+            with ZenohHelpClient(args.address, deadline_s=args.timeout) as zc:
                 zc.wait_ready(args.timeout)
                 replies = [zc.score(r) for r in reqs]
         else:
-            from insight_client.grpc_client import GrpcClient
+            from insight_client.grpc_client import HelpClient
 
-            with GrpcClient(args.address, timeout_s=args.timeout) as gc:
+            with HelpClient(args.address, deadline_s=args.timeout) as gc:
                 if args.transport == "stream":
                     replies = list(gc.stream(reqs, timeout_s=args.timeout * max(1, len(reqs))))
                 else:
@@ -105,10 +105,10 @@ def _admin(args: argparse.Namespace) -> int:
     import grpc
     from google.protobuf.json_format import MessageToDict
 
-    from insight_client.grpc_client import GrpcClient
+    from insight_client.grpc_client import HelpClient
 
     try:
-        with GrpcClient(args.address, timeout_s=args.timeout) as gc:
+        with HelpClient(args.address, deadline_s=args.timeout) as gc:
             reply = gc.model_info() if args.client_command == "info" else gc.reload_model()
     except grpc.RpcError as e:
         print(f"insight client {args.client_command}: {e.code().name}: {e.details()}", file=sys.stderr)

@@ -124,11 +124,3 @@ class HelpClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class GrpcClient(HelpClient):
-    """The earlier name of `HelpClient` with its constructor (`timeout_s`, default 1 s): same client."""
-
-    def __init__(self, address: str, timeout_s: float = 1.0,
-                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
-        super().__init__(address, deadline_s=timeout_s, max_message_bytes=max_message_bytes)

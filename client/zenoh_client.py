@@ -146,10 +146,3 @@ class ZenohHelpClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class ZenohClient(ZenohHelpClient):
-    """The earlier name of `ZenohHelpClient` with its constructor (`timeout_s`, default 1 s)."""
-
-    def __init__(self, endpoint: str, timeout_s: float = 1.0, prefix: str = "insight"):
-        super().__init__(endpoint, deadline_s=timeout_s, prefix=prefix)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_server.fleet import FleetConfig, run_fleet
 
@@ -107,7 +107,7 @@ def test_dashboard_and_rules_find_data(checkpoint: Path, dataset: Path, tmp_path
                 ),
             )
             fleet.start()
-            with GrpcClient(sidecar.grpc_address) as client:
+            with HelpClient(sidecar.grpc_address, deadline_s=1.0) as client:
                 # Data for the reject and reload-failure series: a bad payload, a broken model file.
                 with pytest.raises(Exception, match="features"):
                     client.score(features_request(np.full((4, 4), np.nan), "bad-robot", "bad-ep", 0))

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request, float_array, top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.zenoh_client import ZenohCallError, ZenohClient
+from insight_client.zenoh_client import ZenohCallError, ZenohHelpClient
 
 OK = np.tile(np.array([[0.5, 0.4, 1.0, -0.3]], np.float32), (10, 1))  # (10, 4) valid features
 
@@ -93,7 +93,7 @@ CASES = [
 def test_bad_step_over_grpc(served, case):
     _, request, code, text, reason = case
     before = served.counter("insight_requests_rejected_total", reason=reason)
-    with GrpcClient(served.address) as c, pytest.raises(grpc.RpcError) as err:
+    with HelpClient(served.address, deadline_s=1.0) as c, pytest.raises(grpc.RpcError) as err:
         c.score(request)
     assert err.value.code().name == code
     assert text in err.value.details()
@@ -105,7 +105,7 @@ def test_bad_step_over_grpc(served, case):
 def test_bad_step_over_zenoh(served, case):
     _, request, code, text, reason = case
     before = served.counter("insight_requests_rejected_total", reason=reason)
-    with ZenohClient(served.zenoh_endpoint, timeout_s=2.0) as z:
+    with ZenohHelpClient(served.zenoh_endpoint, deadline_s=2.0) as z:
         z.wait_ready()
         with pytest.raises(ZenohCallError) as err:
             z.score(request)
@@ -117,13 +117,14 @@ def test_bad_step_over_zenoh(served, case):
 def test_oversized_message(served):
     """gRPC's own receive limit (4 MiB) refuses it before the servicer (so it is not counted)."""
     big = np.zeros((300_000, 4), np.float32)  # 4.8 MB
-    with GrpcClient(served.address, max_message_bytes=16 << 20) as c, pytest.raises(grpc.RpcError) as err:
+    client = HelpClient(served.address, max_message_bytes=16 << 20, deadline_s=1.0)
+    with client as c, pytest.raises(grpc.RpcError) as err:
         c.score(_feat(big))
     assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
 
 
 def test_oversized_and_undecodable_over_zenoh(served):
-    with ZenohClient(served.zenoh_endpoint, timeout_s=2.0) as z:
+    with ZenohHelpClient(served.zenoh_endpoint, deadline_s=2.0) as z:
         z.wait_ready()
         before = served.counter("insight_requests_rejected_total", reason="too_large")
         big = _feat(np.zeros((300_000, 4), np.float32))
@@ -136,7 +137,7 @@ def test_oversized_and_undecodable_over_zenoh(served):
     assert reply.error.code == "INVALID_ARGUMENT" and "StepRequest" in reply.error.message
 
 
-def _rejected(served, c: GrpcClient, req: pb.StepRequest, reason: str) -> tuple[str, str]:
+def _rejected(served, c: HelpClient, req: pb.StepRequest, reason: str) -> tuple[str, str]:
     before = served.counter("insight_requests_rejected_total", reason=reason)
     with pytest.raises(grpc.RpcError) as err:
         c.score(req)
@@ -147,7 +148,7 @@ def _rejected(served, c: GrpcClient, req: pb.StepRequest, reason: str) -> tuple[
 def test_step_order_and_episodes(served):
     ep = uuid.uuid4().hex
     other = OK * np.array([1.0, 1.0, 2.0, 1.0], np.float32)
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         for i in (0, 1, 2):
             c.score(features_request(OK, "order-robot", ep, i))
         # index 1 again with a different payload
@@ -173,7 +174,7 @@ def test_step_order_and_episodes(served):
 
 def test_still_serving_after_bad_inputs(served):
     """Runs after the tables above (file order): health SERVING and a good step scores."""
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         health = health_pb2_grpc.HealthStub(c.channel)
         for name in ("", "insight.v1.HelpService"):
             resp = health.Check(health_pb2.HealthCheckRequest(service=name), timeout=1)

@@ -14,7 +14,7 @@ import pytest
 import torch
 from grpc_health.v1 import health_pb2
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.checkpoint import META_FILE
@@ -60,7 +60,7 @@ class BrokenScorer(Scorer):
         raise RuntimeError("CUDA error: an illegal memory access (simulated)")
 
 
-def _call_async(client: GrpcClient, req: pb.StepRequest, out: list, timeout: float = 5.0):
+def _call_async(client: HelpClient, req: pb.StepRequest, out: list, timeout: float = 5.0):
     def run():
         try:
             out.append(client.stub.ScoreStep(req, timeout=timeout))
@@ -85,7 +85,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
     s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16))
     gated.armed = True
     try:
-        with GrpcClient(s.address) as c:
+        with HelpClient(s.address, deadline_s=1.0) as c:
             outs: list[list] = [[] for _ in range(5)]
             # step 0: nothing queued, model idle -> scored inline, held at the gate
             threads = [_call_async(c, features_request(steps[0], "b0", "e", 0), outs[0])]
@@ -123,7 +123,7 @@ def test_deadline_exceeded_while_queued(checkpoint):
     s = serve(gated)
     gated.armed = True
     try:
-        with GrpcClient(s.address, timeout_s=0.3) as c:
+        with HelpClient(s.address, deadline_s=0.3) as c:
             held: list = []
             t = _call_async(c, features_request(make_steps(1)[0], "d0", "e", 0), held)
             assert gated.entered.wait(5)  # the model is busy with step d0
@@ -148,7 +148,7 @@ def test_model_failure(checkpoint, fail_safe):
     s = serve(broken, config=CoreConfig(fail_safe=fail_safe))
     broken.armed = True
     try:
-        with GrpcClient(s.address) as c:
+        with HelpClient(s.address, deadline_s=1.0) as c:
             req = features_request(make_steps(1)[0], "f", uuid.uuid4().hex, 0)
             if fail_safe:
                 r = c.score(req)
@@ -169,7 +169,7 @@ def test_hot_reload_good_then_bad(tmp_path, capsys):
     s = serve(Scorer.from_checkpoint(path), path)
     step = make_steps(1)[0]
     try:
-        with GrpcClient(s.address) as c:
+        with HelpClient(s.address, deadline_s=1.0) as c:
             v1 = c.model_info().version
             before = c.score(features_request(step, "h", "e1", 0)).logit
             write_checkpoint(path, seed=2)  # a new model in the same folder
@@ -200,7 +200,7 @@ def test_graceful_shutdown_finishes_in_flight(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
     s = serve(gated)
     gated.armed = True
-    c = GrpcClient(s.address)
+    c = HelpClient(s.address, deadline_s=1.0)
     try:
         out: list = []
         t = _call_async(c, features_request(make_steps(1)[0], "g", "e", 0), out)
@@ -247,7 +247,7 @@ def test_weak_model_running_pool_matches_episode_forward(tmp_path):
     steps = make_steps(7, seed=9)
     s = serve(scorer, path)
     try:
-        with GrpcClient(s.address) as c:
+        with HelpClient(s.address, deadline_s=1.0) as c:
             replies = [c.score(features_request(x, "w", "ep", i)) for i, x in enumerate(steps)]
     finally:
         s.stop()

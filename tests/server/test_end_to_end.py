@@ -10,10 +10,10 @@ import uuid
 import numpy as np
 import pytest
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request, top_k_only_request, top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.zenoh_client import ZenohClient, unwrap
+from insight_client.zenoh_client import ZenohHelpClient, unwrap
 from insight_core.cli.main import main
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
@@ -46,7 +46,7 @@ def _requests(steps, episode: str) -> list[pb.StepRequest]:
 
 
 def test_grpc_unary_matches_offline(served, steps, offline):
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         replies = [c.score(r) for r in _requests(steps, "unary")]
     _check_same(offline, replies)
     last = replies[-1].episode
@@ -56,7 +56,7 @@ def test_grpc_unary_matches_offline(served, steps, offline):
 
 
 def test_grpc_stream_matches_offline(served, steps, offline):
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         replies = list(c.stream(_requests(steps, "stream"), timeout_s=10))
     _check_same(offline, replies)
     assert [r.step_index for r in replies] == list(range(len(steps)))
@@ -64,20 +64,20 @@ def test_grpc_stream_matches_offline(served, steps, offline):
 
 def test_grpc_stream_without_deadline(served, steps):
     """A long-lived stream carries no deadline: each step still waits at most request_timeout_s."""
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         replies = list(c.stream(_requests(steps[:3], "stream-no-deadline")))
     assert [r.step_index for r in replies] == [0, 1, 2]
 
 
 def test_zenoh_query_matches_offline(served, steps, offline):
-    with ZenohClient(served.zenoh_endpoint, timeout_s=2.0) as z:
+    with ZenohHelpClient(served.zenoh_endpoint, deadline_s=2.0) as z:
         z.wait_ready()
         replies = [z.score(r) for r in _requests(steps, "zquery")]
     _check_same(offline, replies)
 
 
 def test_zenoh_pubsub_matches_offline(served, steps, offline):
-    with ZenohClient(served.zenoh_endpoint, timeout_s=2.0) as z:
+    with ZenohHelpClient(served.zenoh_endpoint, deadline_s=2.0) as z:
         z.wait_ready()
         inbox = z.replies("robot-1")
         replies = []
@@ -120,7 +120,7 @@ def test_top_k_forms_match_core_features(served, checkpoint):
     approx = features_from_topk(logits, DEFAULT_CONTRACT)
     expected = scorer.step_logits([exact.values, approx.values])
     ep = uuid.uuid4().hex
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         r1 = c.score(top_k_request(logits, lse, ent, "robot-2", ep, 0))
         r2 = c.score(top_k_only_request(logits, "robot-2", ep, 1))
     assert not r1.approximate and r2.approximate
@@ -128,14 +128,14 @@ def test_top_k_forms_match_core_features(served, checkpoint):
 
 
 def test_decode_failure_asks_for_help(served, steps):
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         r = c.score(features_request(steps[0], "robot-3", "decode", 0, decode_failed=True))
     assert r.help and r.reason == pb.REASON_DECODE_FAILURE
     assert served.counter("insight_help_triggers_total", reason="decode_failure") >= 1
 
 
 def test_retry_returns_the_same_answer(served, steps):
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         first = c.score(features_request(steps[1], "robot-4", "retry", 0))
         again = c.score(features_request(steps[1], "robot-4", "retry", 0))
     assert again.replayed and not first.replayed
@@ -145,7 +145,7 @@ def test_retry_returns_the_same_answer(served, steps):
 def test_reflection_lists_the_services(served):
     from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         stub = reflection_pb2_grpc.ServerReflectionStub(c.channel)
         req = reflection_pb2.ServerReflectionRequest(list_services="")
         resp = next(iter(stub.ServerReflectionInfo(iter([req]), timeout=2)))
@@ -154,7 +154,7 @@ def test_reflection_lists_the_services(served):
 
 
 def test_start_episode_and_model_info(served):
-    with GrpcClient(served.address) as c:
+    with HelpClient(served.address, deadline_s=1.0) as c:
         started = c.start_episode("robot-5", "explicit", "open the drawer")
         info = c.model_info()
         summary = c.end_episode("robot-5", "explicit", "success")

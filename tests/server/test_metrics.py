@@ -13,7 +13,7 @@ import pytest
 from prometheus_client import start_http_server
 from prometheus_client.parser import text_string_to_metric_families
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.scoring import Scorer
 
@@ -38,7 +38,7 @@ def scraped(checkpoint, steps):
     s = serve(Scorer.from_checkpoint(checkpoint), checkpoint)
     http, _ = start_http_server(0, addr="127.0.0.1", registry=s.registry)
     try:
-        with GrpcClient(s.address) as c:
+        with HelpClient(s.address, deadline_s=1.0) as c:
             c.start_episode("m-robot", "ep-1", "pick the cube")
             replies = [c.score(features_request(x, "m-robot", "ep-1", i)) for i, x in enumerate(steps)]
             replies.append(c.score(features_request(steps[0], "m-robot", "ep-1", len(steps),

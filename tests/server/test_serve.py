@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from insight_client.grpc_client import GrpcClient
+from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.cli.main import main
 from insight_core.errors import InsightError
@@ -61,16 +61,16 @@ def test_serve_with_no_arguments_serves_the_shipped_model(monkeypatch):
     from insight_server.process import spawn_sidecar
 
     assert shipped_checkpoint() is not None, "the package ships its default checkpoint"
-    with spawn_sidecar(None) as sidecar, GrpcClient(sidecar.grpc_address) as client:
+    with spawn_sidecar(None) as sidecar, HelpClient(sidecar.grpc_address, deadline_s=1.0) as client:
         info = client.model_info()
     assert info.version == Scorer.from_checkpoint(shipped_checkpoint()).version
     assert info.kind == "strong"
 
 
-def _wait_serving(address: str, timeout_s: float = 60.0) -> GrpcClient:
+def _wait_serving(address: str, timeout_s: float = 60.0) -> HelpClient:
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    c = GrpcClient(address)
+    c = HelpClient(address, deadline_s=1.0)
     end = time.monotonic() + timeout_s
     while True:
         try:
