@@ -55,16 +55,18 @@ class Metrics:
         self._robot_cap = robot_label_cap
         self._robots: set[str] = set()
         self._robots_lock = threading.Lock()
-        self.robot_steps = (
-            Counter("insight_robot_steps_scored", f"Steps scored per robot (first {robot_label_cap} "
-                    f"robots; the rest as {OTHER_ROBOTS})", ["robot"], **r)
-            if robot_label_cap > 0 else None)
+        per_robot = f"per robot (first {robot_label_cap} robots; the rest as {OTHER_ROBOTS})"
+        self.robot_steps = (Counter("insight_robot_steps_scored", f"Steps scored {per_robot}", ["robot"], **r)
+                            if robot_label_cap > 0 else None)
+        self.robot_help = (Counter("insight_robot_help_triggers", f"Steps that asked for help {per_robot}",
+                                   ["robot"], **r)
+                           if robot_label_cap > 0 else None)
 
     def set_model(self, version: str, kind: str) -> None:
         self.model_info.info({"version": version, "kind": kind})
 
-    def count_robot_step(self, robot_id: str) -> None:
-        """Per-robot count, only when opted in; robots past the cap share one label."""
+    def count_robot_step(self, robot_id: str, help_: bool) -> None:
+        """Per-robot steps and help triggers, only when opted in; robots past the cap share one label."""
         if self.robot_steps is None:
             return
         with self._robots_lock:
@@ -72,3 +74,5 @@ class Metrics:
                 self._robots.add(robot_id)
             label = robot_id if robot_id in self._robots else OTHER_ROBOTS
         self.robot_steps.labels(label).inc()
+        if help_:
+            self.robot_help.labels(label).inc()

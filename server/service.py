@@ -150,7 +150,7 @@ class ScoringCore:
                 feats.approximate, session.state(), time.perf_counter() - received)
             session.remember(step.step_index, digest, result)
         self.metrics.steps_scored.labels(transport).inc()
-        self.metrics.count_robot_step(step.robot_id)
+        self.metrics.count_robot_step(step.robot_id, help_)
         if help_:
             self.metrics.help_triggers.labels(reason).inc()
         self.metrics.score_duration.labels(transport).observe(result.server_seconds)

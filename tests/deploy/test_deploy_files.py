@@ -90,7 +90,7 @@ def test_dashboard_uses_a_fixed_datasource_uid() -> None:
         "Rejected requests by reason",
         "Active episodes",
         "Model version",
-        "Steps scored per robot",
+        "Help-trigger rate per robot",
     ):
         assert needed in titles
     assert [v["name"] for v in dash["templating"]["list"]] == ["robot"]

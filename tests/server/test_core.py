@@ -268,10 +268,14 @@ def test_per_robot_labels_are_capped():
 
     registry = CollectorRegistry()
     m = Metrics(registry, robot_label_cap=2)
-    for robot in ("r1", "r2", "r3", "r4", "r1"):
-        m.count_robot_step(robot)
+    for robot, help_ in (("r1", True), ("r2", False), ("r3", True), ("r4", True), ("r1", False)):
+        m.count_robot_step(robot, help_)
     value = registry.get_sample_value
     assert value("insight_robot_steps_scored_total", {"robot": "r1"}) == 2
     assert value("insight_robot_steps_scored_total", {"robot": OTHER_ROBOTS}) == 2
     assert value("insight_robot_steps_scored_total", {"robot": "r3"}) is None
-    assert Metrics(CollectorRegistry()).robot_steps is None  # off unless opted in
+    assert value("insight_robot_help_triggers_total", {"robot": "r1"}) == 1
+    assert value("insight_robot_help_triggers_total", {"robot": "r2"}) is None  # never asked
+    assert value("insight_robot_help_triggers_total", {"robot": OTHER_ROBOTS}) == 2
+    off = Metrics(CollectorRegistry())
+    assert off.robot_steps is None and off.robot_help is None  # off unless opted in
