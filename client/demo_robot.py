@@ -25,7 +25,7 @@ import numpy as np
 
 def run_episode(policy: Any, env: Any, spec: Any, operator: Any, episode_id: str, mode: str,
                 budget: int, robot_id: str) -> dict:
-    from insight_sim.labels import ProgressAnnotator, potential
+    from insight_sim.labels import ProgressAnnotator, potential, run_chunk
     from insight_sim.tasks import reset
 
     obs = reset(env, spec)
@@ -45,17 +45,8 @@ def run_episode(policy: Any, env: Any, spec: Any, operator: Any, episode_id: str
         if help_:
             asked.append(step)
         by_operator = help_ and mode == "gate"
-        potentials: list[float] = []
-        for i in range(len(reply["actions"])):
-            if t >= budget:
-                break
-            action = operator.get_action(obs) if by_operator else reply["actions"][i]
-            obs, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
-            t += 1
-            potentials.append(potential(env))
-            if info["success"]:
-                success = True
-                break
+        obs, t, potentials, success = run_chunk(env, obs, reply["actions"], t, budget,
+                                                act=operator.get_action if by_operator else None)
         label = annotator.label(potentials, success)
         labels.append(-1 if by_operator else label)
     ran = [(s, lab) for s, lab in enumerate(labels) if lab >= 0]

@@ -18,6 +18,9 @@ is not. The rule is deterministic (it sees only simulator state) and needs no tu
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+from typing import Any
+
 import numpy as np
 
 MIN_PROGRESS = 0.01  # metres of potential a step must gain over the best so far
@@ -48,3 +51,24 @@ class ProgressAnnotator:
         if was_solved or solved_after:
             return 0
         return int(gained < MIN_PROGRESS)
+
+
+def run_chunk(env, obs: Any, actions: Sequence[Any], t: int, budget: int,
+              act: Callable[[Any], Any] | None = None) -> tuple[Any, int, list[float], bool]:
+    """Execute a chunk's actions until the step budget or success.
+
+    `act(obs)`, when given, replaces each of the chunk's actions (a scripted operator acting for
+    as many steps as the chunk has). Returns the last observation, the new step count, the
+    potential after every executed action (what `ProgressAnnotator.label` reads) and whether the
+    task was solved.
+    """
+    potentials: list[float] = []
+    for action in actions:
+        if t >= budget:
+            break
+        obs, _, _, _, info = env.step(np.clip(act(obs) if act else action, -1.0, 1.0))
+        t += 1
+        potentials.append(potential(env))
+        if info["success"]:
+            return obs, t, potentials, True
+    return obs, t, potentials, False

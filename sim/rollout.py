@@ -17,7 +17,7 @@ from insight_core.contract import FeatureContract
 from insight_core.features import features_from_stats, token_stats
 from insight_core.records import EpisodeRecord, StepRecord
 from insight_sim.agent import Agent
-from insight_sim.labels import ProgressAnnotator, potential
+from insight_sim.labels import ProgressAnnotator, potential, run_chunk
 from insight_sim.tasks import TRAIN_TASKS, EpisodeSpec, reset
 
 
@@ -55,16 +55,7 @@ def run_episode(agent: Agent, env, spec: EpisodeSpec, episode_id: str, split: st
     t, success, failures = 0, False, 0
     while t < config.budget and not success:
         out = agent.act(obs, spec.task_id)
-        potentials: list[float] = []
-        for action in out.chunk:
-            if t >= config.budget:
-                break
-            obs, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
-            t += 1
-            potentials.append(potential(env))
-            if info["success"]:
-                success = True
-                break
+        obs, t, potentials, success = run_chunk(env, obs, out.chunk, t, config.budget)
         label = annotator.label(potentials, success)
         failures += out.decode_failed
         steps.append(record_step(len(steps), out.ids, out.logits, label, out.decode_failed, contract))
