@@ -13,6 +13,7 @@ in the caller, not an outage: it raises `RequestRejected` instead of being hidde
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -87,11 +88,22 @@ class HelpDecision:
 
 
 def from_reply(reply: pb.StepReply, latency_s: float) -> HelpDecision:
-    """The sidecar's answer (a server-side fail-safe stays `scored=False`)."""
+    """The sidecar's answer (a server-side fail-safe stays `scored=False`).
+
+    A reply that claims a model decision without a finite probability and logit is not one: it
+    becomes a fail-safe help (never "proceed"), whatever the reply's `help` says.
+    """
     reason = _REASONS.get(reply.reason, "fail_safe")
+    if reason == "model" and not (math.isfinite(reply.probability) and math.isfinite(reply.logit)):
+        return HelpDecision(
+            help=True, scored=False, reason="fail_safe", source="sidecar", robot_id=reply.robot_id,
+            episode_id=reply.episode_id, step_index=reply.step_index, model_version=reply.model_version,
+            error=f"reply: expected a finite probability and logit, got {reply.probability} and "
+                  f"{reply.logit}", latency_s=latency_s, reply=reply)
     scored = reason != "fail_safe"
     return HelpDecision(
-        help=reply.help, scored=scored, reason=reason, source="sidecar", robot_id=reply.robot_id,
+        help=reply.help or reason != "model", scored=scored, reason=reason, source="sidecar",
+        robot_id=reply.robot_id,
         episode_id=reply.episode_id, step_index=reply.step_index,
         probability=reply.probability if scored else None, logit=reply.logit if scored else None,
         model_version=reply.model_version, latency_s=latency_s, reply=reply)

@@ -49,10 +49,11 @@ class Threshold:
             raise InsightError("value", "a probability in (0, 1)", v)
 
     def decide(self, logits: np.ndarray) -> np.ndarray:
-        """Help decisions (bool) for step logits."""
+        """Help decisions (bool) for step logits; a NaN or infinite logit is never "no help"."""
         logits = np.asarray(logits, dtype=np.float64)
-        score = logits if self.applies_to == "logit" else 1.0 / (1.0 + np.exp(-logits))
-        return score >= self.value
+        with np.errstate(over="ignore", invalid="ignore"):
+            score = logits if self.applies_to == "logit" else 1.0 / (1.0 + np.exp(-logits))
+            return (score >= self.value) | ~np.isfinite(logits)
 
 
 @dataclass(frozen=True)
@@ -93,8 +94,39 @@ class CheckpointMeta:
             )
 
 
+# Sizes `insight.json` may ask for, checked before anything is allocated (a checkpoint is data
+# from disk: `max_positions: 50000000` must fail the load, not exhaust the machine's memory).
+MAX_DIMS = {"d_model": 4096, "n_heads": 64, "n_layers": 48, "d_ff": 65536, "pool_hidden": 4096,
+            "head_hidden": 4096, "max_positions": 65536}
+# Largest model (parameters and buffers, float32) a checkpoint may describe.
+MAX_MODEL_BYTES = 1 << 30
+
+
+def model_bytes(config: ModelConfig) -> int:
+    """The float32 bytes of the state dict `build_model(config)` allocates (both kinds)."""
+    d, f, ff, p = config.d_model, config.n_features, config.d_ff, config.max_positions
+    layer = (3 * d * d + 3 * d) + (d * d + d) + (d * ff + ff) + (ff * d + d) + 4 * d
+    encoder = (f * d + d) + p * d + config.n_layers * layer + (d * config.pool_hidden + config.pool_hidden)
+    encoder += config.pool_hidden
+    head = d * config.head_hidden + config.head_hidden + config.head_hidden + 1
+    return 4 * (encoder + head)
+
+
+def check_model_size(config: ModelConfig, where: str) -> None:
+    """Refuse a config whose sizes exceed MAX_DIMS or MAX_MODEL_BYTES (nothing allocated yet)."""
+    for name, limit in MAX_DIMS.items():
+        value = getattr(config, name)
+        if value > limit:
+            raise CheckpointError(f"{where}.{name}", f"at most {limit}", value)
+    n = model_bytes(config)
+    if n > MAX_MODEL_BYTES:
+        raise CheckpointError(where, f"a model of at most {MAX_MODEL_BYTES} bytes of float32 weights",
+                              f"{n} bytes")
+
+
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    with path.open("rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def save_checkpoint(path: str | Path, model: StepScorer | EpisodeScorer, meta: CheckpointMeta) -> Path:
@@ -151,6 +183,7 @@ def read_meta(path: str | Path) -> tuple[CheckpointMeta, str]:
         )
     except InsightError as e:
         raise CheckpointError(f"{META_FILE}.{e.field}", e.expected, e.got) from None
+    check_model_size(meta.model, f"{META_FILE}.model")
     return meta, sha
 
 
@@ -161,6 +194,11 @@ def load_checkpoint(path: str | Path) -> tuple[StepScorer | EpisodeScorer, Check
     weights = folder / WEIGHTS_FILE
     if not weights.is_file():
         raise CheckpointError(WEIGHTS_FILE, "the weights file beside insight.json", "missing")
+    # The safetensors header is JSON of a few KiB at most for these models.
+    limit = model_bytes(meta.model) + (1 << 20)
+    if weights.stat().st_size > limit:
+        raise CheckpointError(WEIGHTS_FILE, f"at most {limit} bytes for this model config",
+                              f"{weights.stat().st_size} bytes")
     actual = _sha256(weights)
     if actual != sha:
         raise CheckpointError(WEIGHTS_FILE, f"SHA-256 {sha[:12]}... (from {META_FILE})", f"{actual[:12]}...")

@@ -10,6 +10,7 @@ own device), so only K + 3 floats per token ever need to leave the policy's devi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,41 @@ from insight_core.errors import InsightError
 
 # Slack for range checks of precomputed features (float32 round-off).
 _RANGE_SLACK = 1e-4
+# Input bounds (the fail-safe invariant, docs/security.md): every value a payload may carry is
+# finite and of a size the model can score without overflowing float32. Logits of real policies
+# are at most a few hundred; beyond 1e4 a payload is corrupt or hostile.
+MAX_ABS_LOGIT = 1e4
+# Largest vocabulary the full-vocabulary entropy bound allows (log(2**24) = 16.6 nats; pi0-FAST's
+# PaliGemma vocabulary is 257,152 tokens).
+MAX_VOCAB = 2**24
+LOG_MAX_VOCAB = math.log(MAX_VOCAB)
+# log_normalizer = logsumexp over <= MAX_VOCAB logits of |z| <= MAX_ABS_LOGIT.
+MAX_LOG_NORMALIZER = MAX_ABS_LOGIT + LOG_MAX_VOCAB
+# logp = chosen_logit - log_normalizer >= -MAX_ABS_LOGIT - MAX_LOG_NORMALIZER.
+LOGP_FLOOR = -(MAX_ABS_LOGIT + MAX_LOG_NORMALIZER)
+
+
+@dataclass(frozen=True)
+class FeatureBounds:
+    """The range each feature's definition allows under a contract (closed intervals)."""
+
+    au_max: float  # AU is the expected entropy of a K-category Dirichlet draw: [0, log K]
+    entropy_max: float  # Shannon entropy over V tokens: [0, log V] (V <= MAX_VOCAB, or K for top_k)
+    logp_min: float  # log-softmax of the generated token: [LOGP_FLOOR, 0]
+    # EU = K / (alpha_0 + K) with alpha_0 > 0: (0, 1]
+
+
+def feature_bounds(contract: FeatureContract) -> FeatureBounds:
+    k = math.log(contract.top_k)
+    return FeatureBounds(k, LOG_MAX_VOCAB if contract.entropy_vocab == "full" else k, LOGP_FLOOR)
+
+
+def _check_logit_range(z: np.ndarray, field: str) -> None:
+    """Finite logits within +-MAX_ABS_LOGIT (-inf marks a masked token and is allowed)."""
+    bad = np.isfinite(z) & (np.abs(z) > MAX_ABS_LOGIT)
+    if bad.any():
+        raise InsightError(field, f"logits within +-{MAX_ABS_LOGIT:g} (or -inf for a masked token)",
+                           f"{z[bad][0]:.6g} at index {_first(bad)}")
 
 
 @dataclass(frozen=True)
@@ -95,6 +131,7 @@ def token_stats(logits: object, chosen: object | None = None, top_k: int = 30) -
     `chosen` holds the generated token ids `(T,)`; default greedy (argmax).
     """
     z = _as_float(logits, "logits", 2)
+    _check_logit_range(z, "logits")
     t, v = z.shape
     if t == 0:
         raise InsightError("logits", "at least one token", "shape (0, V)")
@@ -147,6 +184,7 @@ def stats_from_topk(
     `chosen_logit` defaults to the largest logit (greedy decoding).
     """
     z = _as_float(top_k, "top_k_logits", 2)
+    _check_logit_range(z, "top_k_logits")
     t, k = z.shape
     if t == 0 or k == 0:
         raise InsightError("top_k_logits", "a non-empty (T, K) array", f"shape {z.shape}")
@@ -187,6 +225,15 @@ def stats_from_topk(
         )
     if ent is not None and (ent < -1e-6).any():
         raise InsightError("entropy", "values >= 0", f"{ent[ent < -1e-6][0]}")
+    if lse is not None and (lse > MAX_LOG_NORMALIZER).any():
+        raise InsightError("log_normalizer", f"values <= {MAX_LOG_NORMALIZER:.6g} (logsumexp of at most "
+                           f"{MAX_VOCAB} logits within +-{MAX_ABS_LOGIT:g})",
+                           f"{lse[lse > MAX_LOG_NORMALIZER][0]:.6g}")
+    if ent is not None and (ent > LOG_MAX_VOCAB + _RANGE_SLACK).any():
+        raise InsightError("entropy", f"values <= log({MAX_VOCAB}) = {LOG_MAX_VOCAB:.4f}",
+                           f"{ent[ent > LOG_MAX_VOCAB + _RANGE_SLACK][0]:.6g}")
+    if chosen is not None:
+        _check_logit_range(chosen, "chosen_logit")
     return TokenStats(
         z, z[:, 0].copy() if chosen is None else chosen, lse, None if ent is None else np.maximum(ent, 0.0)
     )
@@ -258,11 +305,14 @@ def validate_features(values: object, contract: FeatureContract, field: str = "f
         raise InsightError(field, f"1 to max_tokens = {contract.max_tokens} tokens", x.shape[0])
     _finite(x, field)
     au, eu, ent, logp = x.T
+    b = feature_bounds(contract)
     checks = (
-        ("au", au >= -_RANGE_SLACK, ">= 0"),
+        ("au", (au >= -_RANGE_SLACK) & (au <= b.au_max + _RANGE_SLACK),
+         f"in [0, {b.au_max:.4f}] (0 to log top_k)"),
         ("eu", (eu > 0) & (eu <= 1 + _RANGE_SLACK), "in (0, 1]"),
-        ("entropy", ent >= -_RANGE_SLACK, ">= 0"),
-        ("logp", logp <= _RANGE_SLACK, "<= 0"),
+        ("entropy", (ent >= -_RANGE_SLACK) & (ent <= b.entropy_max + _RANGE_SLACK),
+         f"in [0, {b.entropy_max:.4f}] (0 to log V)"),
+        ("logp", (logp <= _RANGE_SLACK) & (logp >= b.logp_min), f"in [{b.logp_min:.6g}, 0]"),
     )
     for name, ok, expected in checks:
         if not ok.all():

@@ -44,6 +44,8 @@ class ServeConfig:
     max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
     batch_wait_s: float = _f(0.0, "extra time the batcher waits to fill a batch, seconds")
     max_sessions: int = _f(4096, "open episodes; the least recently used is evicted beyond")
+    session_memory_bytes: int = _f(64 * 2**20, "accounted bytes of all open sessions (ids, task, "
+                                   "retry window); the least recently used is evicted beyond")
     session_idle_s: float = _f(300.0, "an episode without steps for this long expires, seconds")
     retry_window: int = _f(8, "replies kept per episode for idempotent retries")
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")

@@ -30,6 +30,14 @@ class MessageTooLarge(InsightError):
     """A message over the configured size limit (gRPC's own limit answers the same status)."""
 
 
+class SessionTooLarge(MessageTooLarge):
+    """One session alone would exceed the session memory budget."""
+
+
+class Malformed(InsightError):
+    """A request whose bytes are not the message the method takes."""
+
+
 class Overloaded(Exception):
     """The scoring queue is full; the request is refused at once."""
 
@@ -44,6 +52,10 @@ class ShuttingDown(Exception):
 
 class ModelFailure(Exception):
     """The model raised while scoring a batch (an internal error, or a fail-safe help)."""
+
+
+class NonFiniteScore(ModelFailure):
+    """The model returned NaN or +-inf for a step: never a decision (fail-safe help, or INTERNAL)."""
 
 
 @dataclass(frozen=True)
@@ -62,11 +74,24 @@ _TABLE: tuple[tuple[type[BaseException], str, str], ...] = (
     (UnknownEpisode, "NOT_FOUND", "unknown_episode"),
     (MessageTooLarge, "RESOURCE_EXHAUSTED", "too_large"),
     (ContractMismatch, "INVALID_ARGUMENT", "contract"),
+    (Malformed, "INVALID_ARGUMENT", "malformed"),
     (InsightError, "INVALID_ARGUMENT", "invalid_argument"),
     (Overloaded, "RESOURCE_EXHAUSTED", "overload"),
     (DeadlineExceeded, "DEADLINE_EXCEEDED", "deadline"),
     (ShuttingDown, "UNAVAILABLE", "shutting_down"),
+    (NonFiniteScore, "INTERNAL", "non_finite"),
 )
+# Longest client message: echoed input (a 100,000-dim shape, a huge id) must not overflow
+# gRPC's 8 KiB metadata limit, or the client would see RESOURCE_EXHAUSTED instead of the refusal.
+MAX_MESSAGE_CHARS = 512
+
+
+def short(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """`message` cut to `limit` characters, saying how much was cut."""
+    if len(message) <= limit:
+        return message
+    return f"{message[:limit - 40]}... [{len(message) - limit + 40} more characters]"
+
 REJECT_REASONS = tuple(sorted({reason for _, _, reason in _TABLE} | {"internal"}))
 
 
@@ -74,6 +99,6 @@ def classify(exc: BaseException) -> Failure:
     """The status, reject reason and client message for `exc`."""
     for cls, code, reason in _TABLE:
         if isinstance(exc, cls):
-            return Failure(code, reason, str(exc) or cls.__name__)
+            return Failure(code, reason, short(str(exc) or cls.__name__))
     log.error("internal error while serving a request", exc_info=exc)
     return Failure("INTERNAL", "internal", "internal error (details in the server log)")

@@ -47,6 +47,8 @@ class Metrics:
         self.queue_depth = Gauge("insight_queue_depth", "Steps waiting for the model", **r)
         self.rejected = Counter("insight_requests_rejected", "Refused requests, by reason",
                                 ["reason"], **r)
+        self.non_finite = Counter("insight_non_finite_scores", "Steps whose model score was NaN or inf "
+                                  "(answered fail-safe help, or refused)", **r)
         self.model_info = Info("insight_model", "The model serving now", **r)
         self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result (ok, failure)",
                                ["result"], **r)

@@ -27,9 +27,20 @@ FORMS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 _ID = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 
 
+# Longest task instruction, in UTF-8 bytes (a session keeps it while the episode is open).
+MAX_TASK_BYTES = 4096
+
+
 def check_id(value: str, field: str) -> str:
     if not _ID.match(value):
         raise InsightError(field, "1-128 characters of [A-Za-z0-9_.:-]", repr(value[:140]))
+    return value
+
+
+def check_task(value: str) -> str:
+    n = len(value.encode("utf-8", "surrogatepass"))
+    if n > MAX_TASK_BYTES:
+        raise InsightError("task", f"at most {MAX_TASK_BYTES} bytes of UTF-8", f"{n} bytes")
     return value
 
 
@@ -48,6 +59,7 @@ class StepInput:
     def __post_init__(self) -> None:
         check_id(self.robot_id, "robot_id")
         check_id(self.episode_id, "episode_id")
+        check_task(self.task)
         if self.form not in FORMS:
             raise InsightError("payload", f"one of {list(FORMS)}", self.form)
         required, optional = FORMS[self.form]

@@ -16,10 +16,10 @@ from insight_core.errors import InsightError
 from insight_core.models import pool_episode
 from insight_core.scoring import Scorer
 from insight_server.batcher import MicroBatcher
-from insight_server.errors import Failure, ModelFailure, ShuttingDown, classify
+from insight_server.errors import Failure, ModelFailure, NonFiniteScore, ShuttingDown, classify
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder, ReloadResult
-from insight_server.payload import StepInput, check_id, step_features
+from insight_server.payload import StepInput, check_id, check_task, step_features
 from insight_server.sessions import EpisodeState, PoolFn, Session, SessionTable
 
 log = logging.getLogger(__name__)
@@ -36,13 +36,14 @@ class CoreConfig:
     max_queue: int = 64  # most steps waiting for the model; beyond: RESOURCE_EXHAUSTED
     batch_wait_s: float = 0.0  # extra time the batcher waits to fill a batch
     max_sessions: int = 4096  # open episodes; the least recently used is evicted beyond
+    session_memory_bytes: int = 64 * 2**20  # accounted bytes of all sessions; LRU evicted beyond
     session_idle_s: float = 300.0  # an episode without steps for this long expires
     retry_window: int = 8  # replies kept per episode for idempotent retries
     fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
     request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_sessions", "retry_window"):
+        for name in ("max_batch", "max_queue", "max_sessions", "retry_window", "session_memory_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InsightError(name, "an integer >= 1", v)
@@ -110,7 +111,7 @@ class ScoringCore:
         self.config = config
         self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s)
         self.sessions = SessionTable(config.max_sessions, config.session_idle_s, config.retry_window,
-                                     self._closed)
+                                     self._closed, max_bytes=config.session_memory_bytes)
         self.draining = False
         metrics.serving.set(1)  # built around a loaded model
 
@@ -135,6 +136,9 @@ class ScoringCore:
                                            server_seconds=time.perf_counter() - received)
             try:
                 logit = self.batcher.score(scorer, feats.values, deadline)
+                if not math.isfinite(logit):  # never a decision: fail-safe help or a refusal
+                    self.metrics.non_finite.inc()
+                    raise NonFiniteScore(f"model: expected a finite score, got {logit}")
                 reason = "decode_failure" if step.decode_failed else "model"
                 help_ = step.decode_failed or bool(scorer.meta.threshold.decide([logit])[0])
             except ModelFailure:
@@ -158,7 +162,7 @@ class ScoringCore:
 
     def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> EpisodeState:
         session = self.sessions.open(check_id(robot_id, "robot_id"), check_id(episode_id, "episode_id"),
-                                     task)
+                                     check_task(task))
         self.metrics.active_episodes.set(len(self.sessions))
         with session.lock:
             return session.state()

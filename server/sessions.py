@@ -2,7 +2,10 @@
 
 A session counts scored steps and flags, remembers the first flagged step, the weak model's
 running pooled episode logit, and the last `retry_window` replies so that a retried step index
-gets the same answer. Every pooling of `insight_core.models.pool_episode` is associative over
+gets the same answer. The table is bounded twice: by count (the least recently used session is
+evicted beyond) and by an estimate of the bytes its sessions hold (`session_bytes`: a fixed cost
+per session and per kept reply, measured with tracemalloc, plus the ids and the task), evicting the
+same way beyond the budget. Every pooling of `insight_core.models.pool_episode` is associative over
 its own output (log-sum-exp, max, noisy-OR), so the running value is `pool([running, new])`.
 """
 
@@ -15,10 +18,21 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from insight_server.errors import DuplicateStep, OutOfOrderStep, UnknownEpisode
+from insight_server.errors import DuplicateStep, OutOfOrderStep, SessionTooLarge, UnknownEpisode
 
 # pool(running, new) -> new running value.
 PoolFn = Callable[[float, float], float]
+
+# Measured with tracemalloc (about 680 B per empty session and 720 B per kept StepResult),
+# rounded up: what one session costs besides its strings.
+SESSION_BYTES = 1024
+REPLY_BYTES = 1024
+
+
+def session_bytes(robot_id: str, episode_id: str, task: str, retry_window: int) -> int:
+    """The bytes a session is accounted for: fixed costs, its full retry window, its strings."""
+    strings = len(robot_id.encode()) + len(episode_id.encode()) + len(task.encode())
+    return SESSION_BYTES + retry_window * REPLY_BYTES + strings
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,7 @@ class Session:
     last_index: int | None = None
     replies: OrderedDict[int, tuple[bytes, Any]] = field(default_factory=OrderedDict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    nbytes: int = 0  # accounted size (session_bytes), set by the table
 
     def replay(self, step_index: int, digest: bytes) -> Any | None:
         """The stored reply of an identical retry; None for a new step; raises otherwise."""
@@ -87,8 +102,11 @@ class SessionTable:
     """Open sessions by (robot, episode), least recently used first; thread-safe."""
 
     def __init__(self, max_sessions: int, idle_s: float, retry_window: int,
-                 on_close: Callable[[Session, str], None], clock: Callable[[], float] = time.monotonic):
+                 on_close: Callable[[Session, str], None], clock: Callable[[], float] = time.monotonic,
+                 max_bytes: int | None = None):
         self._max = max_sessions
+        self._max_bytes = max_bytes  # budget of the accounted bytes of all sessions (None: none)
+        self._bytes = 0
         self._idle_s = idle_s
         self._retry_window = retry_window
         self._on_close = on_close  # (session, outcome) for expired / evicted / ended sessions
@@ -99,6 +117,11 @@ class SessionTable:
     def __len__(self) -> int:
         return len(self._sessions)
 
+    @property
+    def nbytes(self) -> int:
+        """Accounted bytes of the open sessions."""
+        return self._bytes
+
     def open(self, robot_id: str, episode_id: str, task: str = "") -> Session:
         """The session, created if new (evicting the least recently used one when full)."""
         closed: list[tuple[Session, str]] = []
@@ -108,10 +131,16 @@ class SessionTable:
             key = (robot_id, episode_id)
             session = self._sessions.get(key)
             if session is None:
-                if len(self._sessions) >= self._max:
-                    closed.append((self._sessions.popitem(last=False)[1], "evicted"))
-                session = Session(robot_id, episode_id, task, self._retry_window, now)
+                cost = session_bytes(robot_id, episode_id, task, self._retry_window)
+                if self._max_bytes is not None and cost > self._max_bytes:
+                    raise SessionTooLarge("session", f"at most session_memory_bytes = {self._max_bytes} "
+                                          "bytes (ids, task and retry window)", f"{cost} bytes")
+                while self._sessions and (len(self._sessions) >= self._max or (
+                        self._max_bytes is not None and self._bytes + cost > self._max_bytes)):
+                    closed.append((self._pop_oldest(), "evicted"))
+                session = Session(robot_id, episode_id, task, self._retry_window, now, nbytes=cost)
                 self._sessions[key] = session
+                self._bytes += cost
             session.last_seen = now
             self._sessions.move_to_end(key)
         for s, outcome in closed:
@@ -123,6 +152,8 @@ class SessionTable:
         with self._lock:
             closed = self._expire(self._clock())
             session = self._sessions.pop((robot_id, episode_id), None)
+            if session is not None:
+                self._bytes -= session.nbytes
         for s, outcome in closed:
             self._on_close(s, outcome)
         if session is None:
@@ -143,5 +174,10 @@ class SessionTable:
             oldest = next(iter(self._sessions.values()))
             if now - oldest.last_seen <= self._idle_s:
                 break
-            out.append((self._sessions.popitem(last=False)[1], "expired"))
+            out.append((self._pop_oldest(), "expired"))
         return out
+
+    def _pop_oldest(self) -> Session:
+        session = self._sessions.popitem(last=False)[1]
+        self._bytes -= session.nbytes
+        return session
