@@ -124,6 +124,16 @@ def check_model_size(config: ModelConfig, where: str) -> None:
                               f"{n} bytes")
 
 
+def model_version(meta: CheckpointMeta, weights_sha256: str, variant: str = "") -> str:
+    """`<kind>-<12 hex>[+variant]`: a hash of everything that changes decisions: the weights, the
+    model config, the feature contract and the threshold (not provenance). `variant` names a
+    runtime that scores differently from the float32 reference (e.g. "bf16"), appended as `+bf16`."""
+    doc = {"weights_sha256": weights_sha256, "model": to_dict(meta.model),
+           "contract": to_dict(meta.contract), "threshold": to_dict(meta.threshold)}
+    digest = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
+    return f"{meta.model.kind}-{digest}" + (f"+{variant}" if variant else "")
+
+
 def _sha256(path: Path) -> str:
     with path.open("rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from insight_core.checkpoint import CheckpointMeta, load_checkpoint, read_meta
+from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta
 from insight_core.contract import FeatureContract
 from insight_core.features import validate_features
 from insight_core.models import EpisodeScorer, StepScorer, pad_steps
+from insight_core.runtime import Runtime, load_runtime
 
 
 @dataclass(frozen=True)
@@ -28,18 +29,24 @@ class StepScores:
 
 
 class Scorer:
-    """A model in eval mode with its contract and threshold."""
+    """A model in eval mode with its contract, threshold and runtime (insight_core.runtime)."""
 
-    def __init__(self, model: StepScorer | EpisodeScorer, meta: CheckpointMeta, version: str):
+    def __init__(self, model: StepScorer | EpisodeScorer, meta: CheckpointMeta, version: str,
+                 runtime: Runtime | None = None):
         self.model = model.eval()
         self.meta = meta
         self.version = version
+        self.runtime = runtime or load_runtime(self.model, "", "eager")
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path) -> Scorer:
+    def from_checkpoint(cls, path: str | Path, runtime: str = "eager",
+                        cache_dir: str | Path | None = None) -> Scorer:
+        """Load a checkpoint; `runtime` is one of insight_core.runtime.RUNTIMES (eager is the reference)."""
         model, meta = load_checkpoint(path)
         _, sha = read_meta(path)
-        return cls(model, meta, version=f"{meta.model.kind}-{sha[:12]}")
+        rt = load_runtime(model, sha, runtime, cache_dir)
+        # reduced precision gives other logits: a version of its own (`+bf16`)
+        return cls(model, meta, version=model_version(meta, sha, "" if rt.exact else rt.name), runtime=rt)
 
     @property
     def contract(self) -> FeatureContract:
@@ -53,7 +60,7 @@ class Scorer:
     def step_logits(self, steps: Sequence[np.ndarray]) -> np.ndarray:
         """Logits (N,) of already-validated steps [(T_i, 4) float32], scored in one padded batch."""
         x, mask = pad_steps(steps, self.contract.n_features)
-        return self.model.step_logits(x, mask).double().numpy()
+        return self.runtime.forward(x, mask).double().numpy()
 
     def score(self, steps: Sequence[object]) -> StepScores:
         """Validate raw feature arrays, score them, and apply the checkpoint's threshold."""

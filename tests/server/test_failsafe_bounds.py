@@ -1,0 +1,127 @@
+"""Resource bounds, each with its error: ids and task, sessions in bytes, checkpoint sizes before
+allocation, status-message length; and a model version that changes with anything that changes
+decisions."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from insight_client.payload import features_request, float_array
+from insight_client.proto.insight.v1 import help_pb2 as pb
+from insight_core.checkpoint import MAX_MODEL_BYTES, META_FILE, model_version, read_meta
+from insight_core.errors import CheckpointError, InsightError
+from insight_core.scoring import Scorer
+from insight_server import wire
+from insight_server.errors import MAX_MESSAGE_CHARS, SessionTooLarge, classify
+from insight_server.payload import MAX_TASK_BYTES
+from insight_server.sessions import REPLY_BYTES, SESSION_BYTES, SessionTable, session_bytes
+
+from .conftest import write_checkpoint
+
+
+def _table(max_sessions: int = 100, max_bytes: int | None = None, closed: list | None = None):
+    out = [] if closed is None else closed
+    return SessionTable(max_sessions, 1e9, 4, lambda s, why: out.append((s.episode_id, why)),
+                        max_bytes=max_bytes)
+
+
+def test_sessions_are_accounted_in_bytes_and_evicted_beyond_the_budget():
+    closed: list = []
+    one = session_bytes("r", "e0", "x" * 1000, 4)
+    assert one == SESSION_BYTES + 4 * REPLY_BYTES + 1003
+    table = _table(max_bytes=3 * one, closed=closed)
+    for i in range(5):
+        table.open("r", f"e{i}", "x" * 1000)
+    assert len(table) == 3 and table.nbytes == 3 * one
+    assert closed == [("e0", "evicted"), ("e1", "evicted")]
+    table.end("r", "e4")
+    assert table.nbytes == 2 * one
+
+
+def test_one_session_over_the_budget_is_refused():
+    table = _table(max_bytes=session_bytes("r", "e", "", 4) + 10)
+    with pytest.raises(SessionTooLarge) as info:
+        table.open("r", "e", "y" * 100)
+    f = classify(info.value)
+    assert (f.code, f.reason) == ("RESOURCE_EXHAUSTED", "too_large") and "session_memory_bytes" in f.message
+
+
+@pytest.mark.parametrize(("field", "change", "expected"), [
+    ("robot_id", {"robot_id": "r" * 129}, "1-128 characters"),  # ids: Zenoh key segments
+    ("episode_id", {"episode_id": "e/1"}, "1-128 characters"),
+    ("task", {"task": "t" * (MAX_TASK_BYTES + 1)}, f"at most {MAX_TASK_BYTES} bytes"),
+    ("task", {"task": "\u00e9" * (MAX_TASK_BYTES // 2 + 1)}, "bytes of UTF-8"),  # counted in bytes
+])
+def test_id_and_task_lengths(field, change, expected):
+    req = features_request(np.tile([[0.5, 0.5, 1.0, -0.5]], (4, 1)), "r", "e", 0)
+    for k, v in change.items():
+        setattr(req, k, v)
+    with pytest.raises(InsightError) as info:
+        wire.step_from_proto(req)
+    assert info.value.field == field and expected in str(info.value)
+
+
+def test_a_huge_shape_gives_a_short_status_message():
+    req = pb.StepRequest(robot_id="r", episode_id="e")
+    req.features.values.CopyFrom(pb.FloatArray(shape=[1] * 100_000, dtype=pb.DTYPE_FLOAT32, data=b""))
+    with pytest.raises(InsightError) as info:
+        wire.step_from_proto(req)
+    assert len(str(info.value)) > 100_000  # the domain error keeps everything for the log ...
+    f = classify(info.value)
+    assert f.code == "INVALID_ARGUMENT" and len(f.message) <= MAX_MESSAGE_CHARS  # ... the client gets a line
+    assert f.message.startswith("features.values.shape: expected 2 dimensions")
+    assert "more characters" in f.message
+
+
+def _edit_meta(folder, **model):
+    doc = json.loads((folder / META_FILE).read_text())
+    doc["model"].update(model)
+    (folder / META_FILE).write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(("model", "field"), [
+    ({"max_positions": 50_000_000}, "max_positions"),  # the issue's reload that ate 13.6 GB
+    ({"d_ff": 10**9}, "d_ff"),
+    ({"n_layers": 10**6}, "n_layers"),
+    ({"d_model": 4096, "n_heads": 64, "d_ff": 65536, "n_layers": 48}, "model"),  # each ok, together huge
+])
+def test_checkpoint_sizes_are_checked_before_allocation(tmp_path, model, field):
+    folder = write_checkpoint(tmp_path / "big", 0)
+    _edit_meta(folder, **model)
+    with pytest.raises(CheckpointError) as info:
+        read_meta(folder)  # raises before any tensor exists
+    assert field in info.value.field
+    if field == "model":
+        assert str(MAX_MODEL_BYTES) in str(info.value)
+
+
+def test_oversized_weights_file_is_refused_before_reading(tmp_path):
+    folder = write_checkpoint(tmp_path / "w", 0)
+    with open(folder / "model.safetensors", "ab") as fh:
+        fh.truncate(8 << 20)  # sparse: 8 MiB for a 2 MiB model
+    with pytest.raises(CheckpointError, match="at most"):
+        Scorer.from_checkpoint(folder)
+
+
+def test_model_version_covers_weights_config_contract_and_threshold(tmp_path):
+    meta, sha = read_meta(write_checkpoint(tmp_path / "v", 0))
+    v = model_version(meta, sha)
+    assert v.startswith("strong-") and v == model_version(meta, sha)
+    replace = dataclasses.replace
+    changed = [
+        model_version(meta, "0" * 64),
+        model_version(replace(meta, threshold=replace(meta.threshold, value=0.7)), sha),
+        model_version(replace(meta, contract=meta.contract.replace(head_trim=2)), sha),
+        model_version(replace(meta, model=replace(meta.model, lse_lambda=3.0)), sha),
+    ]
+    assert len({v, *changed}) == 5
+    assert model_version(meta, sha, "bf16") == v + "+bf16"
+
+
+def test_float_array_helper_still_roundtrips():
+    a = np.arange(8, dtype=np.float32).reshape(2, 4)
+    np.testing.assert_array_equal(wire.decode_array(float_array(a), "x", 2), a)
