@@ -1,17 +1,25 @@
-"""Micro-batching across concurrent requests, behind a bounded queue.
+"""Micro-batching across robots, behind a robot-fair bounded queue, for threads and asyncio alike.
 
-`score` runs the model in the caller's thread when nothing is queued and the model is idle (no
-thread hand-off at a robot's usual step rate). Otherwise the step joins the queue: one worker
-thread takes the first waiting step, gathers what else is queued (up to `max_batch`, waiting at
-most `max_wait_s` for more), and scores them in one padded forward pass. One lock keeps the
-model to one forward pass at a time. A full queue refuses at once (`Overloaded`); steps whose
-deadline passed while queued are dropped unscored.
+One model thread runs every batched forward pass; one lock keeps the model to one pass at a time.
+
+- `score` (a thread: Zenoh's workers) runs the model in the caller's thread when nothing is
+  queued and the model is idle, else queues the step and waits for its batch.
+- `score_async` (the gRPC event loop) never runs the model on the loop: the step is handed to
+  the model thread, which scores it at once when idle (a batch of one, no wait) and batches
+  across robots under load. The loop keeps answering health and other calls meanwhile.
+
+Fairness: every robot has its own lane (at most `max_per_robot` waiting steps) and batches take
+one step per robot in turn, so one flooding robot fills its own lane, not the queue. Bucketing:
+a batch holds steps of similar token count (within `BUCKET_TOKENS`), so padding stays small; the
+rest wait for the next pass. A full queue or lane refuses at once (`Overloaded`); a step whose
+deadline passed while queued is dropped unscored (`DeadlineExceeded`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import collections
 import logging
-import queue
 import threading
 import time
 from concurrent.futures import Future
@@ -24,6 +32,9 @@ from insight_server.errors import DeadlineExceeded, ModelFailure, Overloaded
 from insight_server.metrics import Metrics
 
 log = logging.getLogger(__name__)
+BUCKET_TOKENS = 16  # steps in one batch differ by at most this many tokens (less padding)
+_EXPIRED = "deadline: expected a reply within the request's deadline, got expired while queued"
+_LATE = "deadline: expected a reply within the request's deadline, got none in time"
 
 
 @dataclass
@@ -31,88 +42,141 @@ class _Item:
     scorer: Scorer  # the model the features were computed for (its contract)
     features: np.ndarray  # (T, 4) float32, validated
     deadline: float  # time.monotonic() after which nobody waits for the answer
+    robot: str  # the lane it waits in
     future: Future = field(default_factory=Future)  # -> float logit
 
 
-_STOP = object()
-
-
 class MicroBatcher:
-    """A bounded queue and one scoring thread."""
+    """Robot lanes, one model thread, inline scoring for an idle model."""
 
     def __init__(self, metrics: Metrics, max_batch: int = 16, max_queue: int = 64,
-                 max_wait_s: float = 0.0):
+                 max_wait_s: float = 0.0, max_per_robot: int = 8):
         self._metrics = metrics
         self._max_batch = max_batch
+        self._max_queue = max_queue
+        self._max_per_robot = max_per_robot
         self._max_wait_s = max_wait_s
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self._lanes: collections.OrderedDict[str, collections.deque[_Item]] = collections.OrderedDict()
+        self._waiting = 0
+        self._cv = threading.Condition()
+        self._stopping = False
         self._model_lock = threading.Lock()  # one forward pass at a time
         self._thread = threading.Thread(target=self._run, name="insight-batcher", daemon=True)
         self._thread.start()
 
-    def submit(self, scorer: Scorer, features: np.ndarray, deadline: float) -> Future:
-        item = _Item(scorer, features, deadline)
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            raise Overloaded(f"queue: expected fewer than {self._queue.maxsize} waiting steps, "
-                             "got a full queue (server overloaded)") from None
-        self._metrics.queue_depth.set(self._queue.qsize())
+    @property
+    def waiting(self) -> int:
+        """Steps queued for the model thread (not yet taken into a batch)."""
+        return self._waiting
+
+    def submit(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> Future:
+        item = _Item(scorer, features, deadline, robot)
+        with self._cv:
+            lane = self._lanes.get(robot)
+            if self._waiting >= self._max_queue:
+                raise Overloaded(f"queue: expected fewer than {self._max_queue} waiting steps, "
+                                 "got a full queue (server overloaded)")
+            if lane is not None and len(lane) >= self._max_per_robot:
+                raise Overloaded(f"queue: expected fewer than {self._max_per_robot} waiting steps "
+                                 f"of robot {robot!r}, got its lane full (robot sends faster "
+                                 "than it is served)")
+            if lane is None:
+                lane = self._lanes[robot] = collections.deque()
+            lane.append(item)
+            self._waiting += 1
+            self._metrics.queue_depth.set(self._waiting)
+            self._cv.notify()
         return item.future
 
-    def score(self, scorer: Scorer, features: np.ndarray, deadline: float) -> float:
-        """The step's logit, or DeadlineExceeded / ModelFailure / Overloaded."""
-        if self._queue.empty() and self._model_lock.acquire(blocking=False):
+    def score(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> float:
+        """The step's logit, or DeadlineExceeded / ModelFailure / Overloaded (blocking caller)."""
+        if self._waiting == 0 and self._model_lock.acquire(blocking=False):
             try:
-                if self._queue.empty():  # still nothing waiting: score inline
+                if self._waiting == 0:  # still nothing waiting: score inline
                     return float(self._forward(scorer, [features])[0])
             finally:
                 self._model_lock.release()
-        fut = self.submit(scorer, features, deadline)
+        fut = self.submit(scorer, features, deadline, robot)
         try:
             return fut.result(timeout=max(0.0, deadline - time.monotonic()))
         except TimeoutError:
-            fut.cancel()
-            raise DeadlineExceeded("deadline: expected a reply within the request's deadline, "
-                                   "got none in time") from None
+            if fut.cancel():  # still queued: dropped unscored
+                raise DeadlineExceeded(_LATE) from None
+            return fut.result()  # already in the model: its answer is on the way
+
+    async def score_async(self, scorer: Scorer, features: np.ndarray, deadline: float,
+                          robot: str = "") -> float:
+        """The same for a coroutine: the model runs on the model thread, the loop stays free.
+        Cancelling the caller (a client that gave up) drops the step if it is still queued."""
+        cf = self.submit(scorer, features, deadline, robot)
+        fut = asyncio.wrap_future(cf)
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut),
+                                          timeout=max(0.0, deadline - time.monotonic()))
+        except TimeoutError:
+            if cf.cancel():  # still queued: dropped unscored
+                raise DeadlineExceeded(_LATE) from None
+            return await fut  # already in the model: its answer is on the way
+        except asyncio.CancelledError:
+            cf.cancel()
+            raise
 
     def stop(self) -> None:
-        """Score everything already queued, then end the worker."""
-        self._queue.put(_STOP)
+        """Score everything already queued, then end the model thread."""
+        with self._cv:
+            self._stopping = True
+            self._cv.notify()
         self._thread.join()
 
-    def _gather(self, first: _Item) -> tuple[list[_Item], bool]:
-        batch, stop = [first], False
-        until = time.monotonic() + self._max_wait_s
-        while len(batch) < self._max_batch:
-            try:
-                wait = until - time.monotonic()
-                item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if item is _STOP:
-                stop = True
-                break
-            batch.append(item)
-        return batch, stop
+    def _take(self) -> list[_Item]:
+        """One step per robot in turn, of one token-count bucket, up to max_batch (holds _cv)."""
+        batch: list[_Item] = []
+        size = None
+        progress = True
+        while progress and len(batch) < self._max_batch:
+            progress = False
+            for robot in list(self._lanes):
+                lane = self._lanes[robot]
+                t = len(lane[0].features)
+                if size is not None and abs(t - size) > BUCKET_TOKENS:
+                    continue
+                size = t if size is None else size
+                batch.append(lane.popleft())
+                self._waiting -= 1
+                progress = True
+                del self._lanes[robot]
+                if lane:  # back of the rotation: the next batch starts with another robot
+                    self._lanes[robot] = lane
+                if len(batch) == self._max_batch:
+                    break
+        return batch
+
+    def _next_batch(self) -> list[_Item] | None:
+        with self._cv:
+            while not self._waiting:
+                if self._stopping:
+                    return None
+                self._cv.wait()
+            if self._max_wait_s > 0 and self._waiting < self._max_batch:
+                until = time.monotonic() + self._max_wait_s
+                while self._waiting < self._max_batch and not self._stopping:
+                    left = until - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cv.wait(left)
+            batch = self._take()
+            self._metrics.queue_depth.set(self._waiting)
+        return batch
 
     def _run(self) -> None:
-        stop = False
-        while not stop:
-            first = self._queue.get()
-            if first is _STOP:
-                break
-            batch, stop = self._gather(first)
-            self._metrics.queue_depth.set(self._queue.qsize())
+        while (batch := self._next_batch()) is not None:
             now = time.monotonic()
             live = []
             for item in batch:
                 if not item.future.set_running_or_notify_cancel():
                     continue  # the caller gave up
                 if item.deadline < now:
-                    item.future.set_exception(DeadlineExceeded(
-                        "deadline: expected a reply within the request's deadline, "
-                        "got expired while queued"))
+                    item.future.set_exception(DeadlineExceeded(_EXPIRED))
                     continue
                 live.append(item)
             for scorer in {id(i.scorer): i.scorer for i in live}.values():

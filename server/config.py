@@ -36,12 +36,16 @@ class ServeConfig:
     zenoh_connect: tuple[str, ...] = _f((), "Zenoh router endpoints to connect to (comma-separated)")
     metrics_address: str = _f("127.0.0.1:9464", "Prometheus /metrics host:port ('none' disables)")
     max_message_bytes: int = _f(4 * 1024 * 1024, "largest accepted request, bytes")
-    grpc_workers: int = _f(16, "gRPC handler threads (each open stream holds one)")
-    max_concurrent_rpcs: int = _f(64, "gRPC calls in flight; beyond: RESOURCE_EXHAUSTED")
+    workers: int = _f(0, "worker processes sharing the gRPC port (0: one per CPU core; 1: a single "
+                      "process)")
+    reflection: bool = _f(False, "serve gRPC server reflection (for grpcurl and similar tools)")
+    max_concurrent_rpcs: int = _f(4096, "gRPC calls open at once, idle streams included; beyond: "
+                                  "RESOURCE_EXHAUSTED")
     keepalive_time_s: float = _f(30.0, "gRPC keepalive ping interval, seconds")
     keepalive_timeout_s: float = _f(10.0, "gRPC keepalive ping timeout, seconds")
     max_batch: int = _f(16, "most steps per model forward pass")
     max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
+    max_queue_per_robot: int = _f(8, "most waiting steps of one robot (fairness); beyond: the same")
     batch_wait_s: float = _f(0.0, "extra time the batcher waits to fill a batch, seconds")
     max_sessions: int = _f(4096, "open episodes; the least recently used is evicted beyond")
     session_memory_bytes: int = _f(64 * 2**20, "accounted bytes of all open sessions (ids, task, "
@@ -75,6 +79,8 @@ class ServeConfig:
             if value != DISABLED and not (sep and port.isdigit()):
                 raise InsightError(name, f"host:port or {DISABLED!r}", value)
         self.core_config()
+        if self.workers < 0:
+            raise InsightError("workers", "an integer >= 0 (0: one per CPU core)", self.workers)
         self.grpc_options()
 
     # The transports' own option classes are imported here, not at module level, so that
@@ -89,9 +95,13 @@ class ServeConfig:
 
         return GrpcOptions(
             address=self.grpc_address if self.grpc_address != DISABLED else "127.0.0.1:0",
-            max_message_bytes=self.max_message_bytes, workers=self.grpc_workers,
-            max_concurrent_rpcs=self.max_concurrent_rpcs, keepalive_time_s=self.keepalive_time_s,
-            keepalive_timeout_s=self.keepalive_timeout_s)
+            max_message_bytes=self.max_message_bytes, max_concurrent_rpcs=self.max_concurrent_rpcs,
+            keepalive_time_s=self.keepalive_time_s, keepalive_timeout_s=self.keepalive_timeout_s,
+            reflection=self.reflection, so_reuseport=self.worker_count() > 1)
+
+    def worker_count(self) -> int:
+        """Worker processes to run (`workers`, with 0 meaning one per usable CPU core)."""
+        return self.workers or len(os.sched_getaffinity(0))
 
 
 def _check_type(name: str, value: Any, hint: Any) -> None:

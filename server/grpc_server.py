@@ -1,33 +1,45 @@
-"""The gRPC transport: HelpService + AdminService over the scoring core, with health,
-reflection, message-size limits, keepalive, deadlines and graceful shutdown.
+"""The gRPC transport on `grpc.aio`: HelpService + AdminService over the scoring core, with health,
+optional reflection, message-size limits, keepalive, deadlines and graceful shutdown.
 
-The servicer only translates: proto -> `insight_server.wire` -> `ScoringCore` -> proto, and any
-exception -> `core.failure` -> `context.abort(code, message)`. Health reports SERVING for the
-services once the server is built around a loaded model, NOT_SERVING while draining.
+No thread per call: every RPC is a coroutine on one event loop (its own thread), and an open but
+idle stream costs a few KiB, not a worker. Scoring never runs the model on the loop (the
+batcher's model thread does), so health and other calls answer while the model is busy.
+
+The servicer only translates: bytes -> proto -> `insight_server.wire` -> `ScoringCore` -> proto,
+and any exception -> `core.failure` -> `context.abort(code, message)`. Requests arrive as raw
+bytes and are parsed here, so that an undecodable message is an INVALID_ARGUMENT (reason
+`malformed`, logged at most once a second) instead of a traceback inside gRPC. A step whose
+caller gave up (deadline, cancellation) is counted as reason `deadline`. Health reports SERVING
+for the services once the server is built around a loaded model, NOT_SERVING while draining.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import threading
 import time
-from collections.abc import Callable, Iterator
-from concurrent import futures
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import grpc
+import grpc.aio
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.errors import InsightError
 from insight_server import wire
+from insight_server.errors import DeadlineExceeded, Malformed
+from insight_server.models import ReloadResult
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
 SERVICES = (pb.DESCRIPTOR.services_by_name["HelpService"].full_name,
             pb.DESCRIPTOR.services_by_name["AdminService"].full_name)
+START_TIMEOUT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -36,14 +48,15 @@ class GrpcOptions:
 
     address: str = "127.0.0.1:50051"  # host:port; port 0 picks a free one
     max_message_bytes: int = 4 * 1024 * 1024  # receive/send limit; beyond: RESOURCE_EXHAUSTED
-    workers: int = 16  # handler threads (each open stream holds one)
-    max_concurrent_rpcs: int = 64  # beyond: RESOURCE_EXHAUSTED at once
+    max_concurrent_rpcs: int = 4096  # calls open at once (idle streams too); beyond: RESOURCE_EXHAUSTED
     keepalive_time_s: float = 30.0  # server pings an idle connection this often
     keepalive_timeout_s: float = 10.0  # and drops it when a ping is not answered in time
     min_client_ping_s: float = 5.0  # clients may ping this often without being told off
+    reflection: bool = False  # serve grpc.reflection (service discovery for grpcurl & co.)
+    so_reuseport: bool = False  # share the port with sibling worker processes
 
     def __post_init__(self) -> None:
-        for name in ("max_message_bytes", "workers", "max_concurrent_rpcs"):
+        for name in ("max_message_bytes", "max_concurrent_rpcs"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InsightError(name, "an integer >= 1", v)
@@ -61,98 +74,202 @@ class GrpcOptions:
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_recv_ping_interval_without_data_ms", int(self.min_client_ping_s * 1000)),
             ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.so_reuseport", int(self.so_reuseport)),
         ]
 
 
-class HelpServicer(pb_grpc.HelpServiceServicer, pb_grpc.AdminServiceServicer):
-    def __init__(self, core: ScoringCore):
+class _EveryNSeconds:
+    """Rate limit for a log line: at most once per `period_s`, saying how many were suppressed."""
+
+    def __init__(self, period_s: float = 1.0):
+        self.period_s, self.last, self.suppressed = period_s, -float("inf"), 0
+
+    def __call__(self, emit: Callable[[int], None]) -> None:
+        now = time.monotonic()
+        if now - self.last < self.period_s:
+            self.suppressed += 1
+            return
+        emit(self.suppressed)
+        self.last, self.suppressed = now, 0
+
+
+class HelpServicer:
+    """Both services' methods as coroutines over raw request bytes."""
+
+    def __init__(self, core: ScoringCore, reload: Callable[[], ReloadResult] | None = None):
         self.core = core
+        self.reload_fn = reload or core.reload
+        self._malformed_log = _EveryNSeconds()
 
-    def _guard(self, context: grpc.ServicerContext, fn: Callable[[], Any]) -> Any:
+    def parse(self, cls: type, data: bytes) -> Any:
         try:
-            return fn()
-        except Exception as e:  # every failure becomes a status with a message, never a traceback
-            f = self.core.failure(e)
-            context.abort(getattr(grpc.StatusCode, f.code), f.message)
+            return cls.FromString(data)
+        except DecodeError:
+            self._malformed_log(lambda n: log.warning(
+                "undecodable gRPC request", extra={"message_type": cls.DESCRIPTOR.full_name,
+                                                   "bytes": len(data), "suppressed": n}))
+            raise Malformed("message", f"a serialized {cls.DESCRIPTOR.full_name}",
+                            f"{len(data)} undecodable bytes") from None
 
-    def _score(self, request: pb.StepRequest, context: grpc.ServicerContext, transport: str,
-               received: float) -> pb.StepReply:
-        step = wire.step_from_proto(request)
-        result = self.core.score_step(step, transport, received, context.time_remaining())
-        return wire.reply_to_proto(result)
+    async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException) -> None:
+        f = self.core.failure(exc)  # every failure becomes a status with a message, never a traceback
+        await context.abort(getattr(grpc.StatusCode, f.code), f.message)
 
-    def ScoreStep(self, request, context):
+    async def _score(self, data: bytes, context: grpc.aio.ServicerContext, transport: str) -> pb.StepReply:
         t0 = time.perf_counter()
-        return self._guard(context, lambda: self._score(request, context, "grpc", t0))
+        try:
+            request = self.parse(pb.StepRequest, data)
+            result = await self.core.score_step_async(wire.step_from_proto(request), transport, t0,
+                                                      context.time_remaining())
+            return wire.reply_to_proto(result)
+        except asyncio.CancelledError:  # the client cancelled, or its deadline passed: counted
+            self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the reply, "
+                                               "got a cancelled call"))
+            raise
+        except Exception as e:
+            await self._abort(context, e)
+            raise  # not reached: abort raises
 
-    def StreamSteps(self, request_iterator: Iterator[pb.StepRequest], context):
+    async def ScoreStep(self, data: bytes, context):
+        return await self._score(data, context, "grpc")
+
+    async def StreamSteps(self, requests: AsyncIterator[bytes], context):
         # One reply per request, in order; a bad step ends the stream with its status.
-        for request in request_iterator:
-            t0 = time.perf_counter()
-            yield self._guard(context, lambda r=request, t=t0: self._score(r, context, "grpc_stream", t))
+        async for data in requests:
+            yield await self._score(data, context, "grpc_stream")
 
-    def StartEpisode(self, request, context):
+    async def _call(self, context, fn: Callable[[], Any]) -> Any:
+        # In a thread: these take an episode's lock, which a scoring coroutine may hold.
+        try:
+            return await asyncio.to_thread(fn)
+        except Exception as e:
+            await self._abort(context, e)
+
+    async def StartEpisode(self, data: bytes, context):
         def start() -> pb.StartEpisodeReply:
+            request = self.parse(pb.StartEpisodeRequest, data)
             state = self.core.start_episode(request.robot_id, request.episode_id, request.task)
             return pb.StartEpisodeReply(episode=wire.episode_to_proto(state),
                                         model_version=self.core.models.current.version)
-        return self._guard(context, start)
+        return await self._call(context, start)
 
-    def EndEpisode(self, request, context):
-        return self._guard(context, lambda: wire.summary_to_proto(self.core.end_episode(
-            request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome))))
+    async def EndEpisode(self, data: bytes, context):
+        def end() -> pb.EpisodeSummary:
+            request = self.parse(pb.EndEpisodeRequest, data)
+            return wire.summary_to_proto(self.core.end_episode(
+                request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome)))
+        return await self._call(context, end)
 
-    def GetModelInfo(self, request, context):
-        return self._guard(context, lambda: wire.model_info_to_proto(self.core.models.current))
+    async def GetModelInfo(self, data: bytes, context):
+        def info() -> pb.ModelInfo:
+            self.parse(pb.GetModelInfoRequest, data)
+            return wire.model_info_to_proto(self.core.models.current)
+        return await self._call(context, info)
 
-    def ReloadModel(self, request, context):
-        def reload() -> pb.ReloadModelReply:
-            r = self.core.reload()
+    async def ReloadModel(self, data: bytes, context):
+        try:
+            self.parse(pb.ReloadModelRequest, data)
+            r = await asyncio.to_thread(self.reload_fn)  # loads and warms up: off the loop
             return pb.ReloadModelReply(reloaded=r.reloaded, model_version=r.version, error=r.error)
-        return self._guard(context, reload)
+        except Exception as e:
+            await self._abort(context, e)
+
+
+def _handlers(servicer: HelpServicer) -> list[grpc.GenericRpcHandler]:
+    """Both services from the proto descriptors, with raw-bytes requests (parsed by the servicer)."""
+    out = []
+    for name in SERVICES:
+        service = pb.DESCRIPTOR.services_by_name[name.rpartition(".")[2]]
+        methods = {}
+        for m in service.methods:
+            serialize = getattr(pb, m.output_type.name).SerializeToString
+            kind = (grpc.stream_stream_rpc_method_handler if m.client_streaming
+                    else grpc.unary_unary_rpc_method_handler)
+            methods[m.name] = kind(getattr(servicer, m.name), request_deserializer=None,
+                                   response_serializer=serialize)
+        out.append(grpc.method_handlers_generic_handler(name, methods))
+    return out
 
 
 class GrpcServer:
-    """A started grpc.Server with its health servicer; `stop` drains it gracefully."""
+    """A started grpc.aio server on its own event-loop thread; `stop` drains it gracefully."""
 
-    def __init__(self, server: grpc.Server, health_servicer: health.HealthServicer, core: ScoringCore):
+    def __init__(self, loop: asyncio.AbstractEventLoop, thread: threading.Thread,
+                 server: grpc.aio.Server, health_servicer: health.aio.HealthServicer, core: ScoringCore):
+        self.loop = loop
+        self.thread = thread
         self.server = server
         self.health = health_servicer
         self.core = core
+        self._stopped = False
+
+    def call(self, coro: Any, timeout_s: float | None = None) -> Any:
+        """Run a coroutine on the server's loop from another thread and return its result."""
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
+
+    def status(self, service: str = "") -> int:
+        """The health status of `service` (health_pb2.HealthCheckResponse.SERVING, ...)."""
+        return self.call(self.health.Check(health_pb2.HealthCheckRequest(service=service), None)).status
 
     def stop(self, grace_s: float = 5.0, drain_s: float = 0.0) -> None:
         """NOT_SERVING and refuse new steps (UNAVAILABLE) for `drain_s`, so that health checks
         and load balancers notice; then close the listener and let in-flight calls finish for
-        up to `grace_s`."""
-        self.health.enter_graceful_shutdown()
+        up to `grace_s`. Idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self.call(self.health.enter_graceful_shutdown())
         self.core.drain()
         if drain_s > 0:
             time.sleep(drain_s)
-        self.server.stop(grace_s).wait()
+        try:
+            self.call(self.server.stop(grace_s), timeout_s=grace_s + 5.0)
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self.thread.join(5.0)
 
 
-def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions()) -> tuple[GrpcServer, int]:
-    """Build, bind and start the server; returns it and the bound port."""
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=options.workers,
-                                                    thread_name_prefix="insight-grpc"),
-                         options=options.channel_options(),
-                         maximum_concurrent_rpcs=options.max_concurrent_rpcs)
-    servicer = HelpServicer(core)
-    pb_grpc.add_HelpServiceServicer_to_server(servicer, server)
-    pb_grpc.add_AdminServiceServicer_to_server(servicer, server)
-    health_servicer = health.HealthServicer()
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (*SERVICES, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
-        server)
+def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
+                      server_credentials: grpc.ServerCredentials | None = None,
+                      interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
+                      reload: Callable[[], ReloadResult] | None = None) -> tuple[GrpcServer, int]:
+    """Build, bind and start the server on a new event-loop thread; returns it and the bound port.
+
+    `server_credentials` None listens in plaintext; `interceptors` run around every call;
+    `reload` replaces `core.reload` for ReloadModel (several workers reload together)."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="insight-grpc-loop", daemon=True)
+    thread.start()
+
+    async def start() -> tuple[grpc.aio.Server, health.aio.HealthServicer, int]:
+        server = grpc.aio.server(options=options.channel_options(), interceptors=tuple(interceptors),
+                                 maximum_concurrent_rpcs=options.max_concurrent_rpcs)
+        server.add_generic_rpc_handlers(_handlers(HelpServicer(core, reload)))
+        health_servicer = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+        if options.reflection:
+            reflection.enable_server_reflection(
+                (*SERVICES, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+                 reflection.SERVICE_NAME), server)
+        try:
+            port = (server.add_insecure_port(options.address) if server_credentials is None
+                    else server.add_secure_port(options.address, server_credentials))
+        except RuntimeError:
+            port = 0
+        if port == 0:
+            raise InsightError("grpc_address", "an address this process can bind (is the port free?)",
+                               options.address)
+        await server.start()
+        for name in ("", *SERVICES):
+            await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+        return server, health_servicer, port
+
     try:
-        port = server.add_insecure_port(options.address)
-    except RuntimeError:
-        port = 0
-    if port == 0:
-        raise InsightError("grpc_address", "an address this process can bind", options.address)
-    server.start()
-    for name in ("", *SERVICES):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+        server, health_servicer, port = asyncio.run_coroutine_threadsafe(start(), loop).result(
+            START_TIMEOUT_S)
+    except BaseException:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+        raise
     log.info("gRPC listening", extra={"address": options.address, "port": port})
-    return GrpcServer(server, health_servicer, core), port
+    return GrpcServer(loop, thread, server, health_servicer, core), port

@@ -1,5 +1,9 @@
 """The sidecar's Prometheus metrics, on an injected registry (no global state).
 
+With several worker processes, prometheus_client's multiprocess mode (PROMETHEUS_MULTIPROC_DIR,
+set by the parent before it starts the workers) makes them one coherent /metrics, served by the
+parent: counters and histograms add up, gauges say how they combine (`multiprocess_mode`).
+
 Latency buckets run from 50 us to 100 ms with boundaries at the 1 ms / 2 ms / 5 ms objectives:
 prometheus_client's defaults start at 5 ms, useless for a millisecond service. Label values are
 bounded: transports, reasons and outcomes are fixed sets; per-robot counts are opt-in with a cap.
@@ -9,7 +13,7 @@ from __future__ import annotations
 
 import threading
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 LATENCY_BUCKETS = (50e-6, 100e-6, 200e-6, 300e-6, 500e-6, 750e-6, 1e-3, 1.5e-3, 2e-3, 3e-3, 5e-3,
                    7.5e-3, 10e-3, 20e-3, 50e-3, 100e-3)
@@ -43,17 +47,23 @@ class Metrics:
             ["outcome"], buckets=STEP_BUCKETS, **r)
         self.episode_triggers = Histogram("insight_episode_triggers", "Flags per ended episode",
                                           ["outcome"], buckets=TRIGGER_BUCKETS, **r)
-        self.active_episodes = Gauge("insight_active_episodes", "Open episode sessions", **r)
-        self.queue_depth = Gauge("insight_queue_depth", "Steps waiting for the model", **r)
+        self.active_episodes = Gauge("insight_active_episodes", "Open episode sessions",
+                                     multiprocess_mode="livesum", **r)
+        self.queue_depth = Gauge("insight_queue_depth", "Steps waiting for the model",
+                                 multiprocess_mode="livesum", **r)
         self.rejected = Counter("insight_requests_rejected", "Refused requests, by reason",
                                 ["reason"], **r)
         self.non_finite = Counter("insight_non_finite_scores", "Steps whose model score was NaN or inf "
                                   "(answered fail-safe help, or refused)", **r)
-        self.model_info = Info("insight_model", "The model serving now", **r)
+        # A gauge rather than an Info (which multiprocess mode does not carry): same series,
+        # insight_model_info{version, kind} = 1.
+        self.model_info = Gauge("insight_model_info", "The model serving now", ["version", "kind"],
+                                multiprocess_mode="max", **r)
+        self._model_labels: tuple[str, str] | None = None
         self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result (ok, failure)",
                                ["result"], **r)
         self.serving = Gauge("insight_serving", "1 while a model is loaded and new work is taken, "
-                             "0 while draining", **r)
+                             "0 while draining", multiprocess_mode="livemin", **r)
         self._robot_cap = robot_label_cap
         self._robots: set[str] = set()
         self._robots_lock = threading.Lock()
@@ -65,7 +75,11 @@ class Metrics:
                            if robot_label_cap > 0 else None)
 
     def set_model(self, version: str, kind: str) -> None:
-        self.model_info.info({"version": version, "kind": kind})
+        if self._model_labels is not None and self._model_labels != (version, kind):
+            self.model_info.labels(*self._model_labels).set(0)  # 0 in a multiprocess file,
+            self.model_info.remove(*self._model_labels)  # gone from this registry
+        self._model_labels = (version, kind)
+        self.model_info.labels(version, kind).set(1)
 
     def count_robot_step(self, robot_id: str, help_: bool) -> None:
         """Per-robot steps and help triggers, only when opted in; robots past the cap share one label."""

@@ -4,6 +4,7 @@ session -> metrics -> result. Transports only translate messages and call `failu
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import logging
 import math
@@ -34,6 +35,7 @@ class CoreConfig:
 
     max_batch: int = 16  # most steps in one forward pass
     max_queue: int = 64  # most steps waiting for the model; beyond: RESOURCE_EXHAUSTED
+    max_queue_per_robot: int = 8  # most waiting steps of one robot (fairness); beyond: the same
     batch_wait_s: float = 0.0  # extra time the batcher waits to fill a batch
     max_sessions: int = 4096  # open episodes; the least recently used is evicted beyond
     session_memory_bytes: int = 64 * 2**20  # accounted bytes of all sessions; LRU evicted beyond
@@ -43,7 +45,8 @@ class CoreConfig:
     request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_sessions", "retry_window", "session_memory_bytes"):
+        for name in ("max_batch", "max_queue", "max_queue_per_robot", "max_sessions", "retry_window",
+                     "session_memory_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InsightError(name, "an integer >= 1", v)
@@ -109,15 +112,56 @@ class ScoringCore:
         self.models = models
         self.metrics = metrics
         self.config = config
-        self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s)
+        self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s,
+                                    config.max_queue_per_robot)
         self.sessions = SessionTable(config.max_sessions, config.session_idle_s, config.retry_window,
                                      self._closed, max_bytes=config.session_memory_bytes)
         self.draining = False
+        self.recorder = None  # an insight_server.recorder.Recorder when recording (--record DIR)
         metrics.serving.set(1)  # built around a loaded model
 
     def score_step(self, step: StepInput, transport: str, received: float,
                    timeout_s: float | None = None) -> StepResult:
-        """Score one step; `received` is time.perf_counter() when the request arrived."""
+        """Score one step (blocking caller); `received` is time.perf_counter() when it arrived."""
+        scorer, feats, deadline, session, digest = self._begin(step, timeout_s)
+        with session.lock:
+            stored = session.replay(step.step_index, digest)
+            if stored is not None:
+                return dataclasses.replace(stored, replayed=True,
+                                           server_seconds=time.perf_counter() - received)
+            try:
+                logit = self.batcher.score(scorer, feats.values, deadline, step.robot_id)
+            except ModelFailure:
+                if not self.config.fail_safe:
+                    raise
+                logit = None
+            result = self._decide(step, scorer, feats, session, digest, logit, received)
+        return self._count(step, transport, result)
+
+    async def score_step_async(self, step: StepInput, transport: str, received: float,
+                               timeout_s: float | None = None) -> StepResult:
+        """The same for the event loop: the model runs off the loop. An episode's steps keep
+        their order: a step whose session is busy (a concurrent retry, say) waits in a thread."""
+        scorer, feats, deadline, session, digest = self._begin(step, timeout_s)
+        if not session.lock.acquire(blocking=False):
+            return await asyncio.to_thread(self.score_step, step, transport, received, timeout_s)
+        try:
+            stored = session.replay(step.step_index, digest)
+            if stored is not None:
+                return dataclasses.replace(stored, replayed=True,
+                                           server_seconds=time.perf_counter() - received)
+            try:
+                logit = await self.batcher.score_async(scorer, feats.values, deadline, step.robot_id)
+            except ModelFailure:
+                if not self.config.fail_safe:
+                    raise
+                logit = None
+            result = self._decide(step, scorer, feats, session, digest, logit, received)
+        finally:
+            session.lock.release()
+        return self._count(step, transport, result)
+
+    def _begin(self, step: StepInput, timeout_s: float | None):
         if self.draining:
             raise ShuttingDown("server: expected to be serving, got draining (shutting down)")
         scorer = self.models.current
@@ -128,35 +172,39 @@ class ScoringCore:
                                                                               self.config.request_timeout_s)
         deadline = time.monotonic() + budget
         session = self.sessions.open(step.robot_id, step.episode_id, step.task)
-        digest = step.digest()
-        with session.lock:
-            stored = session.replay(step.step_index, digest)
-            if stored is not None:
-                return dataclasses.replace(stored, replayed=True,
-                                           server_seconds=time.perf_counter() - received)
-            try:
-                logit = self.batcher.score(scorer, feats.values, deadline)
-                if not math.isfinite(logit):  # never a decision: fail-safe help or a refusal
-                    self.metrics.non_finite.inc()
-                    raise NonFiniteScore(f"model: expected a finite score, got {logit}")
-                reason = "decode_failure" if step.decode_failed else "model"
-                help_ = step.decode_failed or bool(scorer.meta.threshold.decide([logit])[0])
-            except ModelFailure:
-                if not self.config.fail_safe:
-                    raise
-                logit, help_, reason = math.nan, True, "fail_safe"
-            session.record(step.step_index, help_, None if math.isnan(logit) else logit,
-                           pool_fn(scorer))
-            self.metrics.active_episodes.set(len(self.sessions))
-            result = StepResult(
-                step.robot_id, step.episode_id, step.step_index, _sigmoid(logit), logit, help_, reason,
-                scorer.meta.threshold.value, scorer.meta.threshold.applies_to, scorer.version,
-                feats.approximate, session.state(), time.perf_counter() - received)
-            session.remember(step.step_index, digest, result)
+        return scorer, feats, deadline, session, step.digest()
+
+    def _decide(self, step: StepInput, scorer: Scorer, feats, session: Session, digest: bytes,
+                logit: float | None, received: float) -> StepResult:
+        """The decision for a scored step (logit None: the model failed, fail-safe help);
+        recorded in the session (whose lock the caller holds)."""
+        if logit is not None and not math.isfinite(logit):  # never a decision: fail-safe or refusal
+            self.metrics.non_finite.inc()
+            if not self.config.fail_safe:
+                raise NonFiniteScore(f"model: expected a finite score, got {logit}")
+            logit = None
+        if logit is None:
+            logit, help_, reason = math.nan, True, "fail_safe"
+        else:
+            reason = "decode_failure" if step.decode_failed else "model"
+            help_ = step.decode_failed or bool(scorer.meta.threshold.decide([logit])[0])
+        session.record(step.step_index, help_, None if math.isnan(logit) else logit,
+                       pool_fn(scorer))
+        self.metrics.active_episodes.set(len(self.sessions))
+        result = StepResult(
+            step.robot_id, step.episode_id, step.step_index, _sigmoid(logit), logit, help_, reason,
+            scorer.meta.threshold.value, scorer.meta.threshold.applies_to, scorer.version,
+            feats.approximate, session.state(), time.perf_counter() - received)
+        session.remember(step.step_index, digest, result)
+        if self.recorder is not None:  # a queue put: never blocks scoring
+            self.recorder.record_step(step, feats.values, result, scorer.contract, digest)
+        return result
+
+    def _count(self, step: StepInput, transport: str, result: StepResult) -> StepResult:
         self.metrics.steps_scored.labels(transport).inc()
-        self.metrics.count_robot_step(step.robot_id, help_)
-        if help_:
-            self.metrics.help_triggers.labels(reason).inc()
+        self.metrics.count_robot_step(step.robot_id, result.help)
+        if result.help:
+            self.metrics.help_triggers.labels(result.reason).inc()
         self.metrics.score_duration.labels(transport).observe(result.server_seconds)
         return result
 
@@ -172,8 +220,19 @@ class ScoringCore:
             raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
         session = self.sessions.end(robot_id, episode_id)
         self._closed(session, outcome)
+        if self.recorder is not None:  # waits (bounded) until the end row is on disk
+            with session.lock:
+                scored = session.state().steps
+            self.recorder.record_end(robot_id, episode_id, outcome, scored)
         with session.lock:
             return EpisodeEnd(robot_id, episode_id, outcome, session.state())
+
+    def label_steps(self, robot_id: str, episode_id: str, first_step: int, last_step: int, help_: bool,
+                    labeller: str):
+        """A strong label for recorded steps (the LabelSteps RPC); needs recording on."""
+        if self.recorder is None:
+            raise InsightError("record", "a sidecar started with --record DIR", "recording off")
+        return self.recorder.label_steps(robot_id, episode_id, first_step, last_step, help_, labeller)
 
     def reload(self) -> ReloadResult:
         return self.models.reload()

@@ -102,7 +102,7 @@ def serve(scorer: Scorer, path: Path | None = None, config: CoreConfig | None = 
     registry = CollectorRegistry()
     metrics = Metrics(registry)
     core = ScoringCore(ModelHolder(scorer, path, metrics), metrics, config or CoreConfig())
-    server, port = build_grpc_server(core, options or GrpcOptions(address="127.0.0.1:0", workers=8))
+    server, port = build_grpc_server(core, options or GrpcOptions(address="127.0.0.1:0", reflection=True))
     served = Served(core, registry, server, port)
     if zenoh:
         from insight_server.zenoh_bridge import ZenohBridge

@@ -81,38 +81,33 @@ def _wait_depth(s, depth: int) -> None:
 def test_batching_overload_and_identical_logits(checkpoint):
     inner = Scorer.from_checkpoint(checkpoint)
     gated = GatedScorer(inner)
-    steps = make_steps(6, seed=5)
+    # One token-count bucket (one batch); au within its bound of log(top_k).
+    steps = [x for x in make_steps(40, seed=5, tokens=(20, 30)) if x[:, 0].max() < 3.0][:6]
     s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16))
     gated.armed = True
     try:
         with HelpClient(s.address, deadline_s=1.0) as c:
-            outs: list[list] = [[] for _ in range(5)]
-            # step 0: nothing queued, model idle -> scored inline, held at the gate
+            outs: list[list] = [[] for _ in range(4)]
+            # step 0: nothing queued, model idle -> the model thread takes it at once (a batch
+            # of one), held at the gate
             threads = [_call_async(c, features_request(steps[0], "b0", "e", 0), outs[0])]
             assert gated.entered.wait(5)
-            # step 1: the model is busy -> queued; the worker takes it and waits for the model
-            threads.append(_call_async(c, features_request(steps[1], "b1", "e", 0), outs[1]))
-            queue_ = s.core.batcher._queue  # unfinished_tasks counts every put (no task_done)
-            deadline = time.monotonic() + 5
-            while queue_.unfinished_tasks < 1 or queue_.qsize() > 0:  # queued, then taken
-                assert time.monotonic() < deadline
-                time.sleep(0.005)
             _wait_depth(s, 0)
-            # steps 2-4 fill the queue (3)
+            # steps 1-3: the model is busy -> they fill the queue (3)
             threads += [_call_async(c, features_request(steps[i], f"b{i}", "e", 0), outs[i])
-                        for i in (2, 3, 4)]
+                        for i in (1, 2, 3)]
             _wait_depth(s, 3)
             with pytest.raises(grpc.RpcError) as err:  # queue full: refused at once
-                c.score(features_request(steps[5], "b5", "e", 0))
+                c.score(features_request(steps[4], "b4", "e", 0))
             assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
             assert s.counter("insight_requests_rejected_total", reason="overload") == 1
             gated.gate.set()
             for t in threads:
                 t.join(10)
-        assert gated.batches == [1, 1, 3]  # the three queued steps went through in one batch
+        assert gated.batches == [1, 3]  # the three queued steps went through in one batch
         got = [o[0].logit for o in outs]
-        np.testing.assert_allclose(got, inner.step_logits(steps[:5]), atol=1e-5)
-        assert s.registry.get_sample_value("insight_batch_size_sum") == 5
+        np.testing.assert_allclose(got, inner.step_logits(steps[:4]), atol=1e-5)
+        assert s.registry.get_sample_value("insight_batch_size_sum") == 4
     finally:
         gated.gate.set()
         s.stop()
@@ -208,8 +203,7 @@ def test_graceful_shutdown_finishes_in_flight(checkpoint):
         stopper = threading.Thread(target=s.grpc.stop, args=(5.0, 1.0))
         stopper.start()
         deadline = time.monotonic() + 5
-        while s.grpc.health.Check(health_pb2.HealthCheckRequest(service=""), None).status != \
-                health_pb2.HealthCheckResponse.NOT_SERVING:
+        while s.grpc.status("") != health_pb2.HealthCheckResponse.NOT_SERVING:
             assert time.monotonic() < deadline
             time.sleep(0.01)
         with pytest.raises(grpc.RpcError) as err:  # new work is refused while draining
