@@ -58,6 +58,8 @@ class ServeConfig:
     robot_label_cap: int = _f(0, "per-robot step counter for the first N robots (0: off)")
     drain_s: float = _f(1.0, "on shutdown, NOT_SERVING this long before the listener closes, seconds")
     grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
+    record: str | None = _f(None, "folder to record every scored step and episode end into (off when unset)")
+    record_max_bytes: int = _f(1 << 30, "most bytes of recorded segments kept; the oldest are deleted beyond")
     log_level: str = _f("INFO", "DEBUG, INFO, WARNING or ERROR")
     log_format: str = _f("json", "json (one object per line) or text")
 
@@ -71,6 +73,8 @@ class ServeConfig:
             raise InsightError("log_format", "json or text", self.log_format)
         if self.torch_threads < 1:
             raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
+        if self.record_max_bytes < 1:
+            raise InsightError("record_max_bytes", "an integer >= 1 (bytes)", self.record_max_bytes)
         if self.robot_label_cap < 0:
             raise InsightError("robot_label_cap", "an integer >= 0", self.robot_label_cap)
         for name in ("grpc_address", "metrics_address"):

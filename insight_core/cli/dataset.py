@@ -1,4 +1,5 @@
-"""`insight dataset import-npz | export-npz | info`: rollout datasets and their npz interchange."""
+"""`insight dataset import-npz | export-npz | from-recordings | export-lerobot | import-lerobot | info`:
+rollout datasets, their npz interchange, sidecar recordings and LeRobotDataset v3."""
 
 from __future__ import annotations
 
@@ -27,6 +28,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("data", help="dataset folder")
     exp.add_argument("--out", required=True, help="folder to write the .npz files into")
     exp.set_defaults(func=_export)
+
+    rec = cmds.add_parser("from-recordings", help="build a dataset from a sidecar recording (--record DIR)")
+    rec.add_argument("dir", help="recording folder")
+    rec.add_argument("--out", required=True, help="dataset folder to create")
+    rec.add_argument("--split", default="recorded", help="setting tag of the episodes")
+    rec.add_argument("--policy-id", default="", help="the robot policy that produced the rollouts")
+    rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    rec.set_defaults(func=_from_recordings)
 
     info = cmds.add_parser("info", help="episodes, steps, labels and outcomes by split")
     info.add_argument("data", nargs="+", help="dataset folder(s); several are merged")
@@ -66,6 +75,26 @@ def _export(args: argparse.Namespace) -> int:
     for i, ep in enumerate(ds.episodes):
         episode_to_npz(ep, out / npz_filename(i, ep.episode_id))
     print(f"wrote {len(ds.episodes)} episode files to {out}")
+    return 0
+
+
+def _from_recordings(args: argparse.Namespace) -> int:
+    from insight_core.datasets import write_dataset
+    from insight_core.from_recordings import dataset_from_recording
+    from insight_core.recordings import read_recording
+
+    ds, summary = dataset_from_recording(read_recording(args.dir), args.split, args.policy_id)
+    if not ds.episodes:
+        raise InsightError("dir", "a recording with at least one complete episode",
+                           f"none ({json.dumps(summary.as_dict())})")
+    write_dataset(args.out, ds, overwrite=args.overwrite)
+    s = summary
+    print(f"wrote {args.out}: {s.episodes_kept} of {s.episodes_seen} recorded episodes, {s.steps_kept} steps "
+          f"(labels: {s.episodes_strong} strong, {s.episodes_partial} partial, {s.episodes_weak} weak)")
+    print(f"left out: {s.dropped_no_end} without EndEpisode, {s.dropped_steps_missing} with lost steps; "
+          f"{s.retries_deduplicated} retried steps deduplicated, {s.conflicting_duplicates} conflicting; "
+          f"{s.torn_segments} torn segment tails skipped; {s.labels_unmatched} labels unmatched")
+    print(json.dumps(summary.as_dict()))
     return 0
 
 

@@ -1,0 +1,239 @@
+"""Sidecar recordings on disk: the segment schema, the labels files, and the reader that merges them.
+
+Layout of a recording folder `DIR/` (written by `insight_server.recorder.Recorder`, torch-free to
+read):
+
+- `segments/w<worker>-<start_ns>-<seq>.arrows`: a closed segment, an Arrow IPC *stream* (schema,
+  record batches, end-of-stream marker). `...arrows.open` is the segment being written, or the one a
+  crashed process left behind. One row per event (`kind` "step" or "end"), columns `SCHEMA`.
+  The schema's metadata holds the feature contract (`contract`, JSON) and the worker id.
+- `labels/<source>.jsonl`: strong labels, one JSON object per line (`LabelRecord`), append-only;
+  a later label wins where intervals overlap.
+
+Crash safety: every record batch is a length-framed IPC message whose body length is in its
+header, so a batch cut short by `kill -9` fails to decode. `scan_segment` reads the complete
+batches of a segment and reports the bytes after the last one as the torn tail; a segment is
+never half-read. A torn last line of a labels file fails to parse and is skipped the same way.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from insight_core.config_io import from_dict, to_dict
+from insight_core.contract import FeatureContract
+from insight_core.errors import InsightError
+
+SEGMENTS = "segments"
+LABELS = "labels"
+CLOSED_SUFFIX = ".arrows"
+OPEN_SUFFIX = ".arrows.open"
+EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # the IPC stream's end-of-stream marker
+OUTCOMES = ("success", "failure", "unknown")
+
+SCHEMA = pa.schema([
+    ("kind", pa.string()),  # "step" | "end"
+    ("time_ns", pa.int64()),  # server wall clock (Unix ns) when the event was recorded
+    ("worker", pa.string()),  # the worker process that recorded it
+    ("robot_id", pa.string()),
+    ("episode_id", pa.string()),
+    ("step_index", pa.int32()),  # null for "end"
+    ("task", pa.string()),
+    ("form", pa.string()),  # the payload form that came in (features | top_k | top_k_only)
+    ("decode_failed", pa.bool_()),
+    ("n_tokens", pa.int32()),  # T of the trimmed features
+    ("features", pa.list_(pa.float32())),  # T*4 values, row-major [T, 4] = [AU, EU, entropy, logp]
+    ("help", pa.bool_()),
+    ("probability", pa.float64()),  # NaN for a fail-safe answer
+    ("logit", pa.float64()),
+    ("reason", pa.string()),  # model | decode_failure | fail_safe
+    ("threshold", pa.float64()),
+    ("threshold_applies_to", pa.string()),
+    ("model_version", pa.string()),  # the model that decided this step
+    ("approximate", pa.bool_()),
+    ("server_seconds", pa.float64()),  # request received to reply built
+    ("digest", pa.binary()),  # payload identity: tells an idempotent retry from a conflict
+    ("outcome", pa.string()),  # "end" only: success | failure | unknown
+    ("scored_steps", pa.int32()),  # "end" only: steps the episode's session scored
+])
+
+
+def segment_name(worker: str, start_ns: int, seq: int) -> str:
+    return f"w{worker}-{start_ns:020d}-{seq:06d}"
+
+
+def segment_files(directory: str | Path) -> list[Path]:
+    """Every segment (closed or open) under `directory`, oldest first (by start time)."""
+    folder = Path(directory) / SEGMENTS
+    files = [p for p in folder.glob("w*") if p.name.endswith((CLOSED_SUFFIX, OPEN_SUFFIX))]
+    return sorted(files, key=lambda p: (p.name.split("-")[-2], p.name))
+
+
+@dataclass(frozen=True)
+class SegmentScan:
+    """What reading one segment found."""
+
+    path: str
+    rows: int  # rows in complete batches
+    batches: int  # complete batches read
+    closed: bool  # the writer closed it (end-of-stream marker present)
+    torn_bytes: int  # bytes after the last complete batch (0: nothing was cut)
+    error: str  # why reading stopped early ("" when it did not)
+
+
+def scan_segment(path: str | Path) -> tuple[pa.Table | None, SegmentScan]:
+    """The complete batches of one segment and what was found; a torn tail is skipped, never read."""
+    path = Path(path)
+    data = pa.memory_map(str(path), "r")
+    size = data.size()
+    batches: list[pa.RecordBatch] = []
+    good_end, error, schema = 0, "", None
+    try:
+        reader = pa.ipc.open_stream(data)
+        schema = reader.schema
+        good_end = data.tell()
+        while True:
+            batches.append(reader.read_next_batch())
+            good_end = data.tell()
+    except StopIteration:
+        pass
+    except (pa.ArrowInvalid, OSError) as e:  # a cut-short message: the torn tail
+        error = str(e).splitlines()[0][:200]
+    finally:
+        data.close()
+    tail = size - good_end
+    closed = tail == len(EOS) and _last_bytes(path, len(EOS)) == EOS
+    torn = 0 if closed else tail
+    table = pa.Table.from_batches(batches, schema) if schema is not None else None
+    return table, SegmentScan(str(path), sum(b.num_rows for b in batches), len(batches), closed, torn,
+                              error)
+
+
+def _last_bytes(path: Path, n: int) -> bytes:
+    with path.open("rb") as fh:
+        fh.seek(-n, 2)
+        return fh.read(n)
+
+
+def contract_of(table: pa.Table) -> FeatureContract:
+    raw = (table.schema.metadata or {}).get(b"contract")
+    if raw is None:
+        raise InsightError("segment.schema.metadata.contract", "the feature contract (JSON)", "nothing")
+    return from_dict(FeatureContract, json.loads(raw), "contract")
+
+
+def contract_metadata(contract: FeatureContract, worker: str) -> dict[bytes, bytes]:
+    return {b"contract": json.dumps(to_dict(contract), sort_keys=True).encode(), b"worker": worker.encode()}
+
+
+@dataclass(frozen=True)
+class LabelRecord:
+    """A strong label for the steps first_step..last_step (inclusive) of one recorded episode."""
+
+    robot_id: str
+    episode_id: str
+    first_step: int
+    last_step: int
+    help: bool  # True: these steps should have asked for help
+    labeller: str  # who gave it (an operator id, a credential's subject, "import:<file>")
+    time_ns: int = 0  # when it was given (Unix ns); later labels win where intervals overlap
+
+    def __post_init__(self) -> None:
+        for name in ("robot_id", "episode_id", "labeller"):
+            v = getattr(self, name)
+            if not isinstance(v, str) or not v:
+                raise InsightError(name, "a non-empty string", repr(v))
+        for name in ("first_step", "last_step", "time_ns"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InsightError(name, "an integer >= 0", repr(v))
+        if self.last_step < self.first_step:
+            raise InsightError("last_step", f">= first_step ({self.first_step})", self.last_step)
+        if not isinstance(self.help, bool):
+            raise InsightError("help", "true or false", repr(self.help))
+
+    def to_line(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True, separators=(",", ":")) + "\n"
+
+
+def read_labels(directory: str | Path) -> tuple[list[LabelRecord], int]:
+    """Every label under `directory/labels` in time order, and the count of unreadable lines."""
+    labels, bad = [], 0
+    for f in sorted((Path(directory) / LABELS).glob("*.jsonl")):
+        for line in f.read_text(errors="replace").splitlines():
+            try:
+                labels.append(LabelRecord(**json.loads(line)))
+            except (ValueError, TypeError):  # a torn or foreign line: skipped and counted
+                bad += 1
+    labels.sort(key=lambda lab: lab.time_ns)
+    return labels, bad
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Every complete row of a recording folder, merged over workers, in time order."""
+
+    table: pa.Table  # columns SCHEMA, sorted by time_ns
+    contracts: tuple[FeatureContract, ...]  # distinct contracts found, oldest first
+    segments: tuple[SegmentScan, ...]
+    labels: tuple[LabelRecord, ...]
+    bad_label_lines: int
+
+    @property
+    def torn_segments(self) -> int:
+        return sum(s.torn_bytes > 0 for s in self.segments)
+
+    def episode_steps(self) -> dict[tuple[str, str], np.ndarray]:
+        """(robot_id, episode_id) -> the recorded step indices (sorted, unique)."""
+        t = self.table.filter(pa.compute.equal(self.table["kind"], "step"))
+        out: dict[tuple[str, str], set[int]] = {}
+        for r, e, i in zip(t["robot_id"].to_pylist(), t["episode_id"].to_pylist(),
+                           t["step_index"].to_pylist(), strict=True):
+            out.setdefault((r, e), set()).add(i)
+        return {k: np.array(sorted(v), dtype=np.int64) for k, v in out.items()}
+
+
+def read_recording(directory: str | Path) -> Recording:
+    """Read and merge every segment and label file of a recording folder (torn tails skipped)."""
+    import pyarrow.compute  # noqa: F401  (pa.compute)
+
+    directory = Path(directory)
+    if not (directory / SEGMENTS).is_dir():
+        raise InsightError("recording", f"a folder with a {SEGMENTS}/ subfolder (insight serve --record)",
+                           str(directory))
+    tables, scans, contracts = [], [], []
+    for f in segment_files(directory):
+        table, scan = scan_segment(f)
+        scans.append(scan)
+        if table is None or table.num_rows == 0:
+            continue
+        if table.schema.remove_metadata() != SCHEMA:
+            raise InsightError(f"{f.name}.schema", f"the recording schema {SCHEMA.names}",
+                               table.schema.names)
+        contract = contract_of(table)
+        if contract not in contracts:
+            contracts.append(contract)
+        tables.append(table.replace_schema_metadata(None))
+    table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
+    table = table.sort_by([("time_ns", "ascending")])
+    labels, bad = read_labels(directory)
+    return Recording(table, tuple(contracts), tuple(scans), tuple(labels), bad)
+
+
+def check_label(label: LabelRecord, steps: dict[tuple[str, str], np.ndarray], where: str) -> None:
+    """Raise InsightError (naming `where`) unless `label` fits a recorded episode's step range."""
+    key = (label.robot_id, label.episode_id)
+    if key not in steps:
+        raise InsightError(f"{where}.episode_id", f"an episode recorded for robot {label.robot_id!r}",
+                           f"unknown episode {label.episode_id!r}")
+    idx = steps[key]
+    lo, hi = int(idx[0]), int(idx[-1])
+    for name in ("first_step", "last_step"):
+        v = getattr(label, name)
+        if not lo <= v <= hi:
+            raise InsightError(f"{where}.{name}", f"a step index in the recorded range {lo}..{hi}", v)
