@@ -23,7 +23,13 @@ from insight_client.decision import (
     from_reply,
     pick_deadline,
 )
-from insight_client.grpc_client import DEFAULT_MAX_MESSAGE_BYTES, channel_options, status_of
+from insight_client.grpc_client import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    auth_metadata,
+    channel_credentials,
+    channel_options,
+    status_of,
+)
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 
@@ -33,27 +39,37 @@ class AsyncHelpClient:
 
     def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 reconnect_max_s: float = 1.0):
+                 reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
+                 client_cert: str | None = None, client_key: str | None = None,
+                 token: str | None = None):
+        """Security arguments as `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
         self.fail_safe = check_fail_safe(fail_safe)
-        self.channel = grpc.aio.insecure_channel(address, options=channel_options(max_message_bytes,
-                                                                                  reconnect_max_s))
+        options = channel_options(max_message_bytes, reconnect_max_s)
+        if tls or root_cert is not None or client_cert is not None:
+            creds = channel_credentials(root_cert, client_cert, client_key)
+            self.channel = grpc.aio.secure_channel(address, creds, options=options)
+        else:
+            self.channel = grpc.aio.insecure_channel(address, options=options)
+        self.metadata = auth_metadata(token)
         self.stub = pb_grpc.HelpServiceStub(self.channel)
 
     async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         start = time.monotonic()
         try:
-            reply = await self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s))
+            reply = await self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s),
+                                              metadata=self.metadata)
         except grpc.RpcError as e:
             return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
         return from_reply(reply, time.monotonic() - start)
 
     def open_stream(self, deadline_s: float | None = None) -> AsyncHelpStream:
-        return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe)
+        return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe,
+                               self.metadata)
 
     async def score(self, request: pb.StepRequest) -> pb.StepReply:
         """The plain RPC (raises grpc.aio.AioRpcError)."""
-        return await self.stub.ScoreStep(request, timeout=self.deadline_s)
+        return await self.stub.ScoreStep(request, timeout=self.deadline_s, metadata=self.metadata)
 
     async def close(self) -> None:
         await self.channel.close()
@@ -68,8 +84,10 @@ class AsyncHelpClient:
 class AsyncHelpStream:
     """One StreamSteps call with a per-step deadline; not for concurrent use."""
 
-    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, fail_safe: str):
+    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, fail_safe: str,
+                 metadata: tuple[tuple[str, str], ...] = ()):
         self._stub, self.deadline_s, self.fail_safe = stub, deadline_s, fail_safe
+        self._metadata = metadata
         self._call: grpc.aio.StreamStreamCall | None = None
         self.opened = 0  # streams opened so far (1 + reconnects)
 
@@ -77,7 +95,7 @@ class AsyncHelpStream:
         start = time.monotonic()
         budget = pick_deadline(self.deadline_s, deadline_s)
         if self._call is None:
-            self._call = self._stub.StreamSteps()
+            self._call = self._stub.StreamSteps(metadata=self._metadata)
             self.opened += 1
         call = self._call
         key = (request.robot_id, request.episode_id, request.step_index)

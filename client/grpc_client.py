@@ -47,24 +47,85 @@ def channel_options(max_message_bytes: int, reconnect_max_s: float) -> list[tupl
             ("grpc.max_reconnect_backoff_ms", backoff_ms)]
 
 
+def _read_pem(path: str | None, field: str) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as fh:
+            return fh.read()
+    except OSError as e:
+        raise ValueError(f"{field}: expected a readable PEM file, got {path}: {e}") from None
+
+
+def channel_credentials(root_cert: str | None = None, client_cert: str | None = None,
+                        client_key: str | None = None) -> grpc.ChannelCredentials:
+    """TLS credentials from PEM files: the CA to verify the sidecar by (None: the system roots),
+    and for mutual TLS this client's certificate and key."""
+    if (client_cert is None) != (client_key is None):
+        raise ValueError("client_cert, client_key: expected both or neither, got only one")
+    return grpc.ssl_channel_credentials(_read_pem(root_cert, "root_cert"),
+                                        _read_pem(client_key, "client_key"),
+                                        _read_pem(client_cert, "client_cert"))
+
+
+def auth_metadata(token: str | None) -> tuple[tuple[str, str], ...]:
+    """Call metadata carrying a bearer token (empty without one)."""
+    return () if token is None else (("authorization", f"Bearer {token}"),)
+
+
+class _Details(grpc.ClientCallDetails):
+    def __init__(self, d: grpc.ClientCallDetails, metadata: list):
+        self.method, self.timeout, self.credentials = d.method, d.timeout, d.credentials
+        self.wait_for_ready, self.compression, self.metadata = d.wait_for_ready, d.compression, metadata
+
+
+class TokenAuth(grpc.UnaryUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds `authorization: Bearer <token>` to every call of a channel (TLS or not)."""
+
+    def __init__(self, token: str):
+        self._md = auth_metadata(token)
+
+    def _details(self, d: grpc.ClientCallDetails) -> grpc.ClientCallDetails:
+        return _Details(d, [*(d.metadata or ()), *self._md])
+
+    def intercept_unary_unary(self, continuation, client_call_details, request):  # noqa: ANN001
+        return continuation(self._details(client_call_details), request)
+
+    def intercept_stream_stream(self, continuation, client_call_details, request_iterator):  # noqa: ANN001
+        return continuation(self._details(client_call_details), request_iterator)
+
+
 def status_of(err: grpc.RpcError) -> tuple[str, str]:
     """(status code name, details) of a failed call (a grpc.Call, or grpc.aio.AioRpcError)."""
     return err.code().name, err.details() or ""
 
 
 class HelpClient:
-    """`HelpClient("127.0.0.1:50051", deadline_s=0.05, fail_safe="ask_for_help")`; a context manager."""
+    """`HelpClient("127.0.0.1:50051", deadline_s=0.05, fail_safe="ask_for_help")`; a context manager.
+
+    Security (the sidecar's --tls-* and --auth-token-file): `tls=True` (implied by `root_cert`)
+    connects over TLS, verifying the sidecar by `root_cert` (PEM path; default the system roots);
+    `client_cert` and `client_key` for mutual TLS; `token` is sent as `authorization: Bearer` on
+    every call (the AdminService token, for `reload_model`, is a separate client's `token`).
+    """
 
     def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 reconnect_max_s: float = 1.0):
+                 reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
+                 client_cert: str | None = None, client_key: str | None = None,
+                 token: str | None = None):
         self.address = address
         self.deadline_s = check_deadline(deadline_s)
         self.fail_safe = check_fail_safe(fail_safe)
-        self.channel = grpc.insecure_channel(address, options=channel_options(max_message_bytes,
-                                                                              reconnect_max_s))
-        self.stub = pb_grpc.HelpServiceStub(self.channel)
-        self.admin = pb_grpc.AdminServiceStub(self.channel)
+        options = channel_options(max_message_bytes, reconnect_max_s)
+        if tls or root_cert is not None or client_cert is not None:
+            creds = channel_credentials(root_cert, client_cert, client_key)
+            self.channel = grpc.secure_channel(address, creds, options=options)
+        else:
+            self.channel = grpc.insecure_channel(address, options=options)
+        calls = self.channel if token is None else grpc.intercept_channel(self.channel, TokenAuth(token))
+        self.stub = pb_grpc.HelpServiceStub(calls)
+        self.admin = pb_grpc.AdminServiceStub(calls)
 
     @property
     def timeout_s(self) -> float:

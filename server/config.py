@@ -60,6 +60,14 @@ class ServeConfig:
     grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
     record: str | None = _f(None, "folder to record every scored step and episode end into (off when unset)")
     record_max_bytes: int = _f(1 << 30, "most bytes of recorded segments kept; the oldest are deleted beyond")
+    tls_cert: str | None = _f(None, "PEM certificate chain of the gRPC listener (and a tls/ Zenoh endpoint)")
+    tls_key: str | None = _f(None, "PEM private key of --tls-cert")
+    tls_client_ca: str | None = _f(None, "PEM CA bundle clients' certificates must chain to (mutual TLS)")
+    auth_token_file: str | None = _f(None, "file holding the bearer token scoring calls must carry")
+    admin_token_file: str | None = _f(None, "file holding the AdminService token (without one, "
+                                      "AdminService runs only on a loopback-only listener)")
+    allow_insecure: tuple[str, ...] = _f((), "listeners (grpc, zenoh, metrics, all) allowed on a "
+                                         "non-loopback address without TLS and a token")
     log_level: str = _f("INFO", "DEBUG, INFO, WARNING or ERROR")
     log_format: str = _f("json", "json (one object per line) or text")
 
