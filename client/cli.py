@@ -7,8 +7,35 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import uuid
+
+from insight_core.errors import InsightError
+
+
+def seconds(text: str) -> float:
+    """An argparse type: a positive finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number of seconds, got {text!r}")
+    return value
+
+
+def check_address(address: str, transport: str) -> str:
+    """`host:port` (port 1..65535) for gRPC, `<protocol>/<address>` for Zenoh."""
+    if transport == "zenoh":
+        if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", address):
+            raise InsightError("--address", "a Zenoh endpoint such as tcp/127.0.0.1:7447 (--transport "
+                               "zenoh)", repr(address))
+        return address
+    _, sep, port = address.rpartition(":")
+    if not sep or (port.isdigit() and not 1 <= int(port) <= 65535):
+        raise InsightError("--address", "host:port with a port in 1..65535", repr(address))
+    return address
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,22 +51,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--episode-id", default=None, help="default: a fresh random id")
     s.add_argument("--end", choices=["success", "failure", "unknown"], default=None,
                    help="end the episode with this outcome afterwards (gRPC only) and print its summary")
-    s.add_argument("--timeout", type=float, default=2.0, help="per-call deadline, seconds")
+    s.add_argument("--timeout", type=seconds, default=2.0, help="per-call deadline, seconds")
     s.set_defaults(func=_score)
     for name, text in (("info", "print the serving model's version, kind, contract and threshold"),
                        ("reload", "reload the sidecar's checkpoint (as SIGHUP does); a bad file keeps "
                                   "the old model")):
         c = csub.add_parser(name, help=text)
         c.add_argument("--address", default="127.0.0.1:50051", help="gRPC host:port")
-        c.add_argument("--timeout", type=float, default=30.0, help="deadline, seconds")
+        c.add_argument("--timeout", type=seconds, default=30.0, help="deadline, seconds")
         c.set_defaults(func=_admin, client_command=name)
-
-
-def _steps(path: str) -> list[tuple[str, object]]:
-    import numpy as np
-
-    with np.load(path, allow_pickle=False) as npz:
-        return [(key, npz[key]) for key in npz.files]
 
 
 def reply_json(step: int, key: str, r: object) -> str:
@@ -61,14 +81,19 @@ def _score(args: argparse.Namespace) -> int:
 
     from insight_client.payload import features_request
     from insight_client.zenoh_client import ZenohCallError
+    from insight_core.cli.npz_input import read_feature_steps
 
-    try:
-        steps = _steps(args.features)
-    except (OSError, ValueError) as e:
-        print(f"insight client score: error: --features: {e}", file=sys.stderr)
-        return 2
+    check_address(args.address, args.transport)
+    if args.end and args.transport == "zenoh":
+        raise InsightError("--end", "the grpc or stream transport (EndEpisode is a gRPC call)", "zenoh")
+    steps = read_feature_steps(args.features)
     episode = args.episode_id or uuid.uuid4().hex[:12]
-    reqs = [features_request(a, args.robot_id, episode, i) for i, (_, a) in enumerate(steps)]
+    reqs = []
+    for i, (key, a) in enumerate(steps):
+        try:
+            reqs.append(features_request(a, args.robot_id, episode, i))
+        except ValueError as e:
+            raise InsightError(f"--features[{key!r}]", "a [T, 4] features array", str(e)) from None
     summary = None
     try:
         if args.transport == "zenoh":
@@ -107,6 +132,7 @@ def _admin(args: argparse.Namespace) -> int:
 
     from insight_client.grpc_client import HelpClient
 
+    check_address(args.address, "grpc")
     try:
         with HelpClient(args.address, deadline_s=args.timeout) as gc:
             reply = gc.model_info() if args.client_command == "info" else gc.reload_model()

@@ -30,7 +30,7 @@ def _f(default: Any, help_: str) -> Any:
 class ServeConfig:
     """Every setting of the sidecar; `metadata["help"]` documents each field (and its flag)."""
 
-    model: str | None = _f(None, "checkpoint folder (default: the shipped model, once there is one)")
+    model: str | None = _f(None, "checkpoint folder (default: the model shipped in the package)")
     grpc_address: str = _f("127.0.0.1:50051", "gRPC host:port ('none' disables gRPC)")
     zenoh_endpoint: str = _f("tcp/127.0.0.1:7447", "Zenoh listen endpoint ('none' disables Zenoh)")
     zenoh_connect: tuple[str, ...] = _f((), "Zenoh router endpoints to connect to (comma-separated)")
@@ -88,8 +88,8 @@ class ServeConfig:
         for name in ("grpc_address", "metrics_address"):
             value = getattr(self, name)
             _, sep, port = value.rpartition(":")
-            if value != DISABLED and not (sep and port.isdigit()):
-                raise InsightError(name, f"host:port or {DISABLED!r}", value)
+            if value != DISABLED and not (sep and port.isdigit() and int(port) <= 65535):
+                raise InsightError(name, f"host:port with a port in 0..65535, or {DISABLED!r}", value)
         self.core_config()
         if self.workers < 0:
             raise InsightError("workers", "an integer >= 0 (0: one per CPU core)", self.workers)

@@ -46,17 +46,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _features(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from insight_core.cli.npz_input import check_out_path, read_npz
     from insight_core.features import features_from_logits
 
     contract = contract_from_args(args)
-    try:
-        with np.load(args.logits, allow_pickle=False) as npz:
-            if "logits" not in npz.files:
-                raise InsightError("--logits", "an .npz holding `logits` [T, V]", f"keys {npz.files}")
-            logits = npz["logits"]
-            chosen = npz["chosen"] if "chosen" in npz.files else None
-    except (OSError, ValueError) as e:
-        raise InsightError("--logits", "an .npz file of numeric arrays", str(e)) from None
+    check_out_path(args.out)
+    arrays = read_npz(args.logits, "--logits")
+    if "logits" not in arrays:
+        raise InsightError("--logits", "an .npz holding `logits` [T, V]", f"keys {list(arrays)}")
+    logits, chosen = arrays["logits"], arrays.get("chosen")
     feats = features_from_logits(logits, contract, chosen)
     np.savez(args.out, features=feats.values)
     print(

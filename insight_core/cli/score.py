@@ -19,18 +19,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_score)
 
 
-def load_feature_steps(path: str) -> list[tuple[str, object]]:
-    """The steps of a features .npz, in file order (never unpickles)."""
-    import numpy as np
-
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            return [(key, npz[key]) for key in npz.files]
-    except (OSError, ValueError) as e:
-        raise InsightError("--features", "an .npz file of numeric arrays", str(e)) from None
-
-
 def _score(args: argparse.Namespace) -> int:
+    from insight_core.cli.npz_input import read_feature_steps
     from insight_core.default_model import default_model_path
     from insight_core.scoring import Scorer
 
@@ -38,9 +28,7 @@ def _score(args: argparse.Namespace) -> int:
     if model is None:
         raise InsightError("--model", "a checkpoint folder (this install ships no default model)", "nothing")
     scorer = Scorer.from_checkpoint(model)
-    steps = load_feature_steps(args.features)
-    if not steps:
-        raise InsightError("--features", "at least one step array", "an empty .npz")
+    steps = read_feature_steps(args.features)
     scores = scorer.score([arr for _, arr in steps])
     for i, (key, _) in enumerate(steps):
         print(
