@@ -26,7 +26,7 @@ def main(model: str, directory: str, max_bytes: str = str(1 << 30)) -> None:
     core = ScoringCore(ModelHolder(Scorer.from_checkpoint(model), model, metrics), metrics, CoreConfig())
     # Small, often-closed segments so that a kill lands among closed and open ones.
     core.recorder = Recorder(directory, int(max_bytes), registry, "0", segment_s=0.5)
-    _, port = build_grpc_server(core, GrpcOptions(address="127.0.0.1:0", workers=8))
+    _, port = build_grpc_server(core, GrpcOptions(address="127.0.0.1:0"))
     print(json.dumps({"grpc_port": port}), flush=True)
     threading.Event().wait()
 

@@ -235,6 +235,28 @@ class ReloadModelReply(_message.Message):
     error: str
     def __init__(self, reloaded: _Optional[bool] = ..., model_version: _Optional[str] = ..., error: _Optional[str] = ...) -> None: ...
 
+class LabelStepsRequest(_message.Message):
+    __slots__ = ("robot_id", "episode_id", "first_step", "last_step", "help", "labeller")
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    FIRST_STEP_FIELD_NUMBER: _ClassVar[int]
+    LAST_STEP_FIELD_NUMBER: _ClassVar[int]
+    HELP_FIELD_NUMBER: _ClassVar[int]
+    LABELLER_FIELD_NUMBER: _ClassVar[int]
+    robot_id: str
+    episode_id: str
+    first_step: int
+    last_step: int
+    help: bool
+    labeller: str
+    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., first_step: _Optional[int] = ..., last_step: _Optional[int] = ..., help: _Optional[bool] = ..., labeller: _Optional[str] = ...) -> None: ...
+
+class LabelStepsReply(_message.Message):
+    __slots__ = ("steps_labelled",)
+    STEPS_LABELLED_FIELD_NUMBER: _ClassVar[int]
+    steps_labelled: int
+    def __init__(self, steps_labelled: _Optional[int] = ...) -> None: ...
+
 class Error(_message.Message):
     __slots__ = ("code", "message", "reason")
     CODE_FIELD_NUMBER: _ClassVar[int]

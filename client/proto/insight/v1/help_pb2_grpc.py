@@ -344,3 +344,81 @@ class AdminService:
             timeout,
             metadata,
             _registered_method=True)
+
+
+class LabelServiceStub:
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    def __init__(self, channel):
+        """Constructor.
+
+        Args:
+            channel: A grpc.Channel.
+        """
+        self.LabelSteps = channel.unary_unary(
+                '/insight.v1.LabelService/LabelSteps',
+                request_serializer=insight_dot_v1_dot_help__pb2.LabelStepsRequest.SerializeToString,
+                response_deserializer=insight_dot_v1_dot_help__pb2.LabelStepsReply.FromString,
+                _registered_method=True)
+
+
+class LabelServiceServicer:
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    def LabelSteps(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+
+def add_LabelServiceServicer_to_server(servicer, server):
+    rpc_method_handlers = {
+            'LabelSteps': grpc.unary_unary_rpc_method_handler(
+                    servicer.LabelSteps,
+                    request_deserializer=insight_dot_v1_dot_help__pb2.LabelStepsRequest.FromString,
+                    response_serializer=insight_dot_v1_dot_help__pb2.LabelStepsReply.SerializeToString,
+            ),
+    }
+    generic_handler = grpc.method_handlers_generic_handler(
+            'insight.v1.LabelService', rpc_method_handlers)
+    server.add_generic_rpc_handlers((generic_handler,))
+    server.add_registered_method_handlers('insight.v1.LabelService', rpc_method_handlers)
+
+
+ # This class is part of an EXPERIMENTAL API.
+class LabelService:
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    @staticmethod
+    def LabelSteps(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/insight.v1.LabelService/LabelSteps',
+            insight_dot_v1_dot_help__pb2.LabelStepsRequest.SerializeToString,
+            insight_dot_v1_dot_help__pb2.LabelStepsReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)

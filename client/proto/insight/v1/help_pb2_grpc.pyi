@@ -125,3 +125,37 @@ class AdminServiceServicer(metaclass=_abc_1.ABCMeta):
         """Re-read the configured checkpoint; a bad file keeps the old model."""
 
 def add_AdminServiceServicer_to_server(servicer: AdminServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
+
+class LabelServiceStub:
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    @_typing.overload
+    def __new__(cls, channel: _grpc.Channel) -> _Self: ...
+    @_typing.overload
+    def __new__(cls, channel: _aio.Channel) -> LabelServiceAsyncStub: ...
+    LabelSteps: _grpc.UnaryUnaryMultiCallable[_help_pb2.LabelStepsRequest, _help_pb2.LabelStepsReply]
+
+@_typing.type_check_only
+class LabelServiceAsyncStub(LabelServiceStub):
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    def __init__(self, channel: _aio.Channel) -> None: ...
+    LabelSteps: _aio.UnaryUnaryMultiCallable[_help_pb2.LabelStepsRequest, _help_pb2.LabelStepsReply]  # type: ignore[assignment]
+
+class LabelServiceServicer(metaclass=_abc_1.ABCMeta):
+    """Operator labels for the data flywheel. A service of its own, so that it takes a credential of
+    its own (like AdminService) once credentials are on.
+    """
+
+    @_abc_1.abstractmethod
+    def LabelSteps(
+        self,
+        request: _help_pb2.LabelStepsRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_help_pb2.LabelStepsReply, _abc.Awaitable[_help_pb2.LabelStepsReply]]: ...
+
+def add_LabelServiceServicer_to_server(servicer: LabelServiceServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
