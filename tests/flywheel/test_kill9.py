@@ -1,0 +1,104 @@
+"""kill -9 of a recording sidecar mid-run, driven by the fleet simulator and a scripted robot.
+
+A real process (`record_host`: a ScoringCore with a Recorder behind gRPC, what `insight serve
+--record` runs) records while 4 simulated robots replay episodes and one scripted robot ends
+episodes one by one. After the scripted robot's EndEpisode calls returned for K episodes and a
+further episode is half sent, the sidecar gets SIGKILL. Every episode whose EndEpisode was
+answered is then read back complete (features equal to what was sent), the half-sent one is left
+out, and a segment the process never closed is reported, its tail (if torn) skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insight_client.grpc_client import HelpClient
+from insight_client.payload import features_request
+from insight_core.contract import FeatureContract
+from insight_core.datasets import write_dataset
+from insight_core.from_recordings import dataset_from_recording
+from insight_core.recordings import OPEN_SUFFIX, read_recording
+from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_server.fleet import FleetConfig, run_fleet
+
+ROOT = Path(__file__).resolve().parents[2]
+K = 6  # scripted episodes acknowledged before the kill
+
+
+@pytest.fixture
+def fleet_data(tmp_path, steps) -> Path:
+    episodes = tuple(EpisodeRecord(f"ep{e}", "", "reach", "in_distribution", e % 2, "",
+                                   tuple(StepRecord(i, steps[(e + i) % len(steps)], -1) for i in range(6)))
+                     for e in range(8))
+    return write_dataset(tmp_path / "fleet-ds", RolloutDataset(FeatureContract(), episodes))
+
+
+@pytest.mark.slow
+def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, checkpoint, steps, fleet_data):
+    rec_dir = tmp_path / "rec"
+    cmd = [sys.executable, "-m", "tests.flywheel.record_host", str(checkpoint), str(rec_dir)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line, f"record_host exited with {proc.wait(10)}"
+        address = f"127.0.0.1:{json.loads(line)['grpc_port']}"
+        report: dict = {}
+        fleet = threading.Thread(target=lambda: report.update(run_fleet(FleetConfig(
+            address, str(fleet_data), robots=4, rate_hz=40.0, duration_s=20.0, timeout_s=2.0))))
+        fleet.start()
+        client = HelpClient(address, deadline_s=5.0)
+        client.wait_ready(10)
+        sent: dict[str, list[np.ndarray]] = {}
+        for e in range(K):
+            xs = [steps[(3 * e + i) % len(steps)] for i in range(4 + e % 3)]
+            for i, x in enumerate(xs):
+                client.score(features_request(x, "scripted", f"s{e}", i, task="push"))
+            client.end_episode("scripted", f"s{e}", "failure" if e % 2 else "success")
+            sent[f"s{e}"] = xs
+        for i in range(3):  # an episode in flight at the kill
+            client.score(features_request(steps[i], "scripted", "in-flight", i, task="push"))
+        for _ in range(300):  # read while it writes, until a fleet robot's episode end is on disk
+            t = read_recording(rec_dir).table
+            if any(k == "end" and r.startswith("sim-robot") for k, r in zip(
+                    t["kind"].to_pylist(), t["robot_id"].to_pylist(), strict=True)):
+                break
+            threading.Event().wait(0.1)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        client.close()
+        fleet.join(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    rec = read_recording(rec_dir)
+    ds, summary = dataset_from_recording(rec)
+    kept = {ep.episode_id: ep for ep in ds.episodes}
+    # every scripted episode whose EndEpisode was answered: complete, features as sent
+    for e, xs in sent.items():
+        ep = kept[f"scripted/{e}"]
+        assert [s.index for s in ep.steps] == list(range(len(xs)))
+        assert all(np.array_equal(s.features, x) for s, x in zip(ep.steps, xs, strict=True))
+        assert ep.outcome == (1 if int(e[1:]) % 2 else 0) and ep.task == "push"
+    assert "scripted/in-flight" not in kept and summary.dropped_no_end >= 1
+    # fleet episodes: at least every one whose EndEpisode came back before the kill
+    fleet_ended = sum(v for k, v in report["episodes"].items() if k.startswith("ended_"))
+    fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
+    assert 1 <= fleet_ended <= fleet_kept <= fleet_ended + 4  # + at most one in flight per robot
+    # the killed process never closed its last segment; its tail, if cut, was skipped
+    open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
+    assert not any(s.closed for s in open_segments)
+    print(json.dumps({"kill9": {"scripted_ended": len(sent), "scripted_recovered": sum(
+        f"scripted/{e}" in kept for e in sent), "fleet_ended_acknowledged": fleet_ended,
+        "fleet_recovered_complete": fleet_kept, "incomplete_dropped": summary.dropped_no_end,
+        "segments": len(rec.segments), "open_segments": len(open_segments),
+        "torn_bytes_skipped": sum(s.torn_bytes for s in rec.segments)}}))
