@@ -14,6 +14,7 @@ import logging
 import queue
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from insight_client.decision import (
@@ -47,13 +48,39 @@ def _zenoh() -> Any:
     return zenoh
 
 
-def zenoh_config(listen: Sequence[str], connect: Sequence[str] = ()) -> Any:
-    """A peer-mode zenoh.Config with explicit endpoints and multicast scouting off."""
+@dataclass(frozen=True)
+class ZenohTls:
+    """zenoh's own TLS settings (`transport/link/tls/*`) for `tls/host:port` endpoints."""
+
+    root_ca: str | None = None  # PEM CA the other side's certificate must chain to
+    cert: str | None = None  # PEM certificate chain of this side (a listener's, or mTLS)
+    key: str | None = None  # PEM private key of `cert`
+    mtls: bool = False  # mutual TLS: a listener requires, a connector presents, a certificate
+
+    def __post_init__(self) -> None:
+        if (self.cert is None) != (self.key is None):
+            raise ValueError("zenoh tls: expected cert and key together, got only one of them")
+
+    def settings(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"enable_mtls": self.mtls}
+        if self.root_ca is not None:
+            out["root_ca_certificate"] = self.root_ca
+        if self.cert is not None:  # one identity whether this side listens or connects
+            out.update(listen_certificate=self.cert, listen_private_key=self.key,
+                       connect_certificate=self.cert, connect_private_key=self.key)
+        return out
+
+
+def zenoh_config(listen: Sequence[str], connect: Sequence[str] = (), tls: ZenohTls | None = None) -> Any:
+    """A peer-mode zenoh.Config with explicit endpoints and multicast scouting off (and TLS
+    settings for tls/ endpoints)."""
     config = _zenoh().Config()
     config.insert_json5("mode", '"peer"')
     config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     config.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in (tls.settings() if tls is not None else {}).items():
+        config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return config
 
 
@@ -67,12 +94,14 @@ class ZenohHelpClient:
     """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
 
     def __init__(self, endpoint: str, deadline_s: float = DEFAULT_DEADLINE_S,
-                 fail_safe: str = "ask_for_help", prefix: str = "insight"):
+                 fail_safe: str = "ask_for_help", prefix: str = "insight", tls: ZenohTls | None = None):
+        """`tls` for a `tls/host:port` endpoint: the CA to verify the sidecar by, and for mutual
+        TLS this robot's certificate and key (`ZenohTls(ca, cert, key, mtls=True)`)."""
         self.deadline_s = check_deadline(deadline_s)
         self.fail_safe = check_fail_safe(fail_safe)
         self.prefix = prefix
         # a peer keeps retrying its connect endpoint: a sidecar that starts later is found
-        self.session = _zenoh().open(zenoh_config([], [endpoint]))
+        self.session = _zenoh().open(zenoh_config([], [endpoint], tls))
         self._subscribers: list[Any] = []
 
     @property

@@ -7,8 +7,9 @@ Wiring (server/app.py):
     auth = AuthInterceptor(read_token(config.auth_token_file), read_token(config.admin_token_file),
                            admin_allowed=is_loopback(config.grpc_address),
                            on_reject=lambda reason: metrics.rejected.labels(reason).inc())
-    check_exposure(config)                                    # before anything listens
+    check_serve_exposure(config)                              # before anything listens
     build_grpc_server(core, options, server_credentials=creds, interceptors=[auth])
+    ZenohBridge(core, [config.zenoh_endpoint], ..., tls=zenoh_tls(config))
 
 What a token grants, rotation and logging: deploy/SECURITY.md.
 """
@@ -285,6 +286,17 @@ def serve_listeners(config: Any) -> list[Listener]:
     if config.metrics_address != "none":
         out.append(Listener("metrics", config.metrics_address, False, False))
     return out
+
+
+def zenoh_tls(config: Any) -> Any:
+    """The bridge's ZenohTls for a ServeConfig: the --tls-* files on a tls/ (or quic/) endpoint,
+    mutual with --tls-client-ca; None for a plain endpoint."""
+    from insight_client.zenoh_client import ZenohTls
+
+    tls = TlsFiles.of(config)
+    if not (config.zenoh_endpoint.startswith(("tls/", "quic/")) and tls.enabled):
+        return None
+    return ZenohTls(root_ca=tls.client_ca, cert=tls.cert, key=tls.key, mtls=tls.client_ca is not None)
 
 
 def check_serve_exposure(config: Any) -> None:

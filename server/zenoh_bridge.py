@@ -8,6 +8,11 @@ Peer mode; listens only on the configured endpoint (loopback by default), multic
 off, optional router endpoints to connect to; `insight/health` answers SERVING / NOT_SERVING.
 Work leaves Zenoh's callback threads at once: queries go to a small pool, samples to one ordered
 worker, each behind a bounded count of waiting messages (beyond it: RESOURCE_EXHAUSTED, counted).
+A key that is not `<prefix>/<robot_id>/score|steps` (e.g. a query on `insight/**`) is
+INVALID_ARGUMENT. Size: zenoh itself reassembles a whole message before the callback runs (that
+copy, the message's size, is zenoh's and cannot be refused earlier); the bridge checks
+`len(payload)` against `max_message_bytes` before copying it into Python.
+With `tls` and a `tls/` endpoint, zenoh's own TLS (mutual with `ZenohTls(mtls=True)`) guards the link.
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ from typing import Any
 from google.protobuf.message import DecodeError
 
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.zenoh_client import zenoh_config
+from insight_client.zenoh_client import ZenohTls, zenoh_config
 from insight_core.errors import InsightError
 from insight_server import wire
-from insight_server.errors import MessageTooLarge, Overloaded
+from insight_server.errors import Malformed, MessageTooLarge, Overloaded
+from insight_server.payload import check_id
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
@@ -57,7 +63,7 @@ class ZenohBridge:
 
     def __init__(self, core: ScoringCore, listen: Sequence[str], connect: Sequence[str] = (),
                  prefix: str = "insight", max_message_bytes: int = 4 * 1024 * 1024,
-                 workers: int = 4, capacity: int = 64):
+                 workers: int = 4, capacity: int = 64, tls: ZenohTls | None = None):
         import zenoh
 
         self.core = core
@@ -65,7 +71,7 @@ class ZenohBridge:
         self.max_message_bytes = max_message_bytes
         self._queries = _Lane(workers, capacity, "insight-zenoh-query")
         self._samples = _Lane(1, capacity, "insight-zenoh-steps")
-        self.session = zenoh.open(zenoh_config(listen, connect))
+        self.session = zenoh.open(zenoh_config(listen, connect, tls))
         self._queryable = self.session.declare_queryable(f"{prefix}/*/score", self._on_query)
         self._subscriber = self.session.declare_subscriber(f"{prefix}/*/steps", self._on_sample)
         self._health = self.session.declare_queryable(f"{prefix}/health", self._on_health)
@@ -82,23 +88,40 @@ class ZenohBridge:
     def _on_sample(self, sample: Any) -> None:
         t0 = time.perf_counter()
         key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
+        data = self._bytes(sample.payload)
         if not self._samples.try_submit(self._answer_sample, key, data, t0):
             self._publish(key, self._refuse())
 
+    def _bytes(self, payload: Any) -> bytes | int:
+        """The payload's bytes, or its size alone when over the limit (never copied then)."""
+        if payload is None:
+            return b""
+        n = len(payload)
+        return n if n > self.max_message_bytes else payload.to_bytes()
+
     def _answer_query(self, query: Any, t0: float) -> None:
         try:
-            data = query.payload.to_bytes() if query.payload is not None else b""
-            reply = self.handle(str(query.key_expr), data, "zenoh_query", t0)
+            reply = self.handle(str(query.key_expr), self._bytes(query.payload), "zenoh_query", t0)
             query.reply(query.key_expr, reply.SerializeToString())
         finally:
             query.drop()
 
-    def _answer_sample(self, key: str, data: bytes, t0: float) -> None:
+    def _answer_sample(self, key: str, data: bytes | int, t0: float) -> None:
         self._publish(key, self.handle(key, data, "zenoh_pubsub", t0))
 
+    def robot_of(self, key: str) -> str:
+        """The robot segment of `<prefix>/<robot_id>/score|steps` (InsightError otherwise)."""
+        head, _, rest = key.partition(f"{self.prefix}/")
+        robot, _, kind = rest.partition("/")
+        if head or kind not in ("score", "steps"):
+            raise InsightError("key", f"'{self.prefix}/<robot_id>/score' or '.../steps'", repr(key[:160]))
+        return check_id(robot, "key (robot_id segment)")
+
     def _publish(self, key: str, reply: pb.ZenohReply) -> None:
-        robot = key.split("/")[-2]
+        try:
+            robot = self.robot_of(key)
+        except InsightError:  # nowhere to answer: the refusal was counted by `handle`
+            return
         self.session.put(f"{self.prefix}/{robot}/help", reply.SerializeToString())
 
     def _refuse(self) -> pb.ZenohReply:
@@ -111,18 +134,20 @@ class ZenohBridge:
             out.robot_id, out.episode_id, out.step_index = req.robot_id, req.episode_id, req.step_index
         return out
 
-    def handle(self, key: str, data: bytes, transport: str, t0: float) -> pb.ZenohReply:
-        """Decode, score and answer one StepRequest arriving on `key`."""
+    def handle(self, key: str, data: bytes | int, transport: str, t0: float) -> pb.ZenohReply:
+        """Decode, score and answer one StepRequest arriving on `key` (`data` an int: the size of
+        a payload too large to copy)."""
         req = pb.StepRequest()
         try:
-            if len(data) > self.max_message_bytes:
-                raise MessageTooLarge("message", f"at most {self.max_message_bytes} bytes", len(data))
+            size = data if isinstance(data, int) else len(data)
+            if size > self.max_message_bytes:
+                raise MessageTooLarge("message", f"at most {self.max_message_bytes} bytes", size)
+            key_robot = self.robot_of(key)
             try:
                 req.ParseFromString(data)
             except DecodeError:
-                raise InsightError("message", "a serialized insight.v1.StepRequest",
-                                   f"{len(data)} undecodable bytes") from None
-            key_robot = key.split("/")[-2]
+                raise Malformed("message", "a serialized insight.v1.StepRequest",
+                                f"{len(data)} undecodable bytes") from None
             if req.robot_id != key_robot:
                 raise InsightError("robot_id", f"{key_robot!r} (the key's robot segment)",
                                    repr(req.robot_id))
