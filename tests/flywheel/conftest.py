@@ -53,12 +53,12 @@ class RecordingCore:
         return self.registry.get_sample_value(name, labels) or 0.0
 
 
-def recording_core(checkpoint: Path, directory: Path, **recorder_kw) -> RecordingCore:
+def recording_core(checkpoint: Path, directory: Path, worker: str = "0", **recorder_kw) -> RecordingCore:
     registry = CollectorRegistry()
     metrics = Metrics(registry)
     core = ScoringCore(ModelHolder(Scorer.from_checkpoint(checkpoint), checkpoint, metrics), metrics,
                        CoreConfig())
-    recorder = Recorder(directory, recorder_kw.pop("max_bytes", 1 << 30), registry, "0", **recorder_kw)
+    recorder = Recorder(directory, recorder_kw.pop("max_bytes", 1 << 30), registry, worker, **recorder_kw)
     core.recorder = recorder
     return RecordingCore(core, recorder, registry, directory)
 

@@ -8,9 +8,9 @@ import pyarrow as pa
 import pytest
 
 from insight_core.errors import InsightError
+from insight_core.from_recordings import dataset_from_recording
 from insight_core.recordings import CLOSED_SUFFIX, OPEN_SUFFIX, read_recording, scan_segment, segment_files
 from insight_server.errors import UnknownEpisode
-from insight_server.recorder import Recorder
 
 from .conftest import recording_core
 
@@ -36,21 +36,28 @@ def test_a_step_row_holds_the_payload_features_and_the_decision(recording, steps
 
 
 def test_workers_write_their_own_segments_and_the_reader_merges_them(checkpoint, tmp_path, steps):
-    a = recording_core(checkpoint, tmp_path / "rec")
-    b = Recorder(tmp_path / "rec", 1 << 30, None, "1")  # a second worker process's recorder
-    c2 = recording_core(checkpoint, tmp_path / "unused")
-    c2.core.recorder = b
-    a.episode("r1", "e1", steps[:2])
-    c2.episode("r2", "e2", steps[2:5], "failure")
-    for x in (a.recorder, b, c2.recorder):
-        x.close()
-    names = {p.name.split("-")[0] for p in segment_files(tmp_path / "rec")}
-    assert names == {"w0", "w1"}
-    rec = read_recording(tmp_path / "rec")
-    assert {k: v.tolist() for k, v in rec.episode_steps().items()} == {("r1", "e1"): [0, 1],
-                                                                     ("r2", "e2"): [0, 1, 2]}
-    for x in (a, c2):
+    """Worker 1 is a restarted sidecar that gets a retry of step 1 (same payload), a conflicting
+    step 1 of another episode, and the rest: the merged reading keeps one of each step."""
+    a, b = (recording_core(checkpoint, tmp_path / "rec", worker=w) for w in ("0", "1"))
+    for e in ("dup", "conflict"):
+        a.step("r1", e, 0, steps[0])
+        a.step("r1", e, 1, steps[1])
+    b.step("r1", "dup", 1, steps[1])
+    b.step("r1", "conflict", 1, steps[7])
+    for e in ("dup", "conflict"):
+        b.step("r1", e, 2, steps[2])
+        b.core.end_episode("r1", e, "success")
+    for x in (a, b):
+        x.recorder.close()
         x.core.close()
+    assert {p.name.split("-")[0] for p in segment_files(tmp_path / "rec")} == {"w0", "w1"}
+    rec = read_recording(tmp_path / "rec")
+    assert {k: v.tolist() for k, v in rec.episode_steps().items()} == {("r1", "dup"): [0, 1, 2],
+                                                                     ("r1", "conflict"): [0, 1, 2]}
+    ds, summary = dataset_from_recording(rec)
+    assert (summary.retries_deduplicated, summary.conflicting_duplicates, summary.episodes_kept) == (1, 1, 2)
+    conflict = next(ep for ep in ds.episodes if ep.episode_id == "r1/conflict")
+    assert np.array_equal(conflict.steps[1].features, steps[1])  # the first one recorded
 
 
 def test_rotation_keeps_the_folder_under_max_bytes(checkpoint, tmp_path, steps):
