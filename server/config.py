@@ -20,6 +20,8 @@ if typing.TYPE_CHECKING:
     from insight_server.service import CoreConfig
 
 DISABLED = "none"
+# insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
+RUNTIMES = ("auto", "eager", "compiled", "bf16")
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -55,6 +57,10 @@ class ServeConfig:
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
     request_timeout_s: float = _f(1.0, "longest a step waits for the model, s (a shorter deadline wins)")
     torch_threads: int = _f(1, "torch intra-op threads of the model (1: steady latency on few cores)")
+    runtime: str = _f("auto", "model runtime: auto (compiled), eager, compiled (AOTInductor float32) or "
+                      "bf16 (reduced precision); a failed compile serves eager (docs/runtime.md)")
+    runtime_cache: str | None = _f(None, "folder of compiled model packages "
+                                   "(default ~/.cache/insight/runtime)")
     robot_label_cap: int = _f(0, "per-robot step counter for the first N robots (0: off)")
     drain_s: float = _f(1.0, "on shutdown, NOT_SERVING this long before the listener closes, seconds")
     grace_s: float = _f(5.0, "graceful-shutdown time for in-flight calls, seconds")
@@ -81,6 +87,8 @@ class ServeConfig:
             raise InsightError("log_format", "json or text", self.log_format)
         if self.torch_threads < 1:
             raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
+        if self.runtime not in RUNTIMES:
+            raise InsightError("runtime", f"one of {list(RUNTIMES)}", self.runtime)
         if self.record_max_bytes < 1:
             raise InsightError("record_max_bytes", "an integer >= 1 (bytes)", self.record_max_bytes)
         if self.robot_label_cap < 0:

@@ -7,8 +7,10 @@ Requests already holding the old scorer finish with it (the batcher groups by sc
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +30,25 @@ class ReloadResult:
     error: str  # why it failed ("" on success)
 
 
+def checkpoint_loader(runtime: str = "eager",
+                      cache_dir: str | Path | None = None) -> Callable[[str | Path], Scorer]:
+    """`Scorer.from_checkpoint` with the configured runtime: what the first load and every reload use."""
+    return functools.partial(Scorer.from_checkpoint, runtime=runtime, cache_dir=cache_dir)
+
+
 def warm_up(scorer: Scorer) -> None:
-    """One forward pass on a dummy step, so the first real step does not pay torch's first-call cost."""
-    step = np.tile(np.array([[0.5, 0.5, 1.0, -0.5]], np.float32), (16, 1))  # (16, 4)
-    scorer.step_logits([step])
+    """Forward passes on dummy steps of a few token counts and batch sizes, so that the first real
+    steps do not pay one-off costs (allocator growth, oneDNN primitives, first-call paths)."""
+    t0 = time.perf_counter()
+    token = np.array([[0.5, 0.5, 1.0, -0.5]], np.float32)  # (1, 4)
+    for n_tokens in (8, 16, 64, 256):
+        for batch in (1, 8, 16):
+            scorer.step_logits([np.tile(token, (n_tokens, 1))] * batch)  # batch x (T, 4)
+    log.info("model warmed up", extra={"version": scorer.version, "runtime": scorer.runtime.name,
+                                       "runtime_requested": scorer.runtime.requested,
+                                       "runtime_note": scorer.runtime.note,
+                                       "runtime_startup_s": round(scorer.runtime.startup_s, 3),
+                                       "warm_up_s": round(time.perf_counter() - t0, 3)})
 
 
 class ModelHolder:

@@ -1,0 +1,114 @@
+"""Model runtimes (insight_core.runtime): the AOTInductor package against the eager reference.
+
+The float32 package is compiled once for the module (tens of seconds) into a temporary cache.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from insight_core.default_model import DEFAULT_CHECKPOINT
+from insight_core.errors import InsightError
+from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key
+from insight_core.scoring import Scorer
+from insight_core.synthetic import synthetic_features
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def eager() -> Scorer:
+    return Scorer.from_checkpoint(DEFAULT_CHECKPOINT)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("runtime-cache")
+
+
+@pytest.fixture(scope="module")
+def compiled(cache: Path) -> Scorer:
+    scorer = Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="compiled", cache_dir=cache)
+    assert scorer.runtime.name == "compiled", scorer.runtime.note
+    return scorer
+
+
+def _dataset_steps() -> list[np.ndarray]:
+    """Synthetic steps as the fixture datasets draw them: 1-100 tokens, good to bad."""
+    rng = np.random.default_rng(7)
+    return [synthetic_features(rng, int(rng.integers(1, 101)), float(rng.uniform(0, 1.5))) for _ in range(80)]
+
+
+def test_compiled_matches_eager_alone_and_in_padded_batches(eager: Scorer, compiled: Scorer) -> None:
+    steps = _dataset_steps()
+    assert len(steps) > 50 and len({s.shape[0] for s in steps}) > 5
+    alone = np.array([compiled.step_logits([s])[0] for s in steps])
+    reference = np.array([eager.step_logits([s])[0] for s in steps])
+    assert np.abs(alone - reference).max() <= 1e-4
+    for size in (8, 16, 33):
+        batch = steps[:size]
+        assert np.abs(compiled.step_logits(batch) - eager.step_logits(batch)).max() <= 1e-4
+    long = [np.tile(steps[0], (20, 1))[:256]]  # (256, 4): the contract's longest step
+    assert np.abs(compiled.step_logits(long) - eager.step_logits(long)).max() <= 1e-4
+
+
+def test_compiled_keeps_the_version_and_reports_what_it_runs(eager: Scorer, compiled: Scorer) -> None:
+    assert compiled.version == eager.version  # float32 matches eager: same decisions
+    assert compiled.runtime.requested == "compiled" and compiled.runtime.note == ""
+    assert eager.runtime.name == "eager"
+
+
+def test_second_load_comes_from_the_cache(cache: Path, compiled: Scorer) -> None:
+    again = Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="auto", cache_dir=cache)
+    assert again.runtime.name == "compiled" and again.runtime.cached
+    steps = _dataset_steps()[:16]
+    np.testing.assert_array_equal(again.step_logits(steps), compiled.step_logits(steps))
+
+
+def test_a_broken_package_falls_back_to_eager_logged(
+        tmp_path: Path, eager: Scorer, caplog: pytest.LogCaptureFixture) -> None:
+    key = package_key(eager.model, _weights_sha(), "compiled")
+    (tmp_path / f"strong-compiled-{key[:24]}.pt2").write_bytes(b"not a package")  # a corrupt cache entry
+    with caplog.at_level(logging.WARNING, logger="insight_core.runtime"):
+        scorer = Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="compiled", cache_dir=tmp_path)
+    assert scorer.runtime.name == "eager" and scorer.runtime.requested == "compiled"
+    assert "compiled runtime failed" in scorer.runtime.note
+    assert any("serving the eager model" in r.getMessage() for r in caplog.records)
+    steps = _dataset_steps()[:8]
+    np.testing.assert_array_equal(scorer.step_logits(steps), eager.step_logits(steps))
+    assert scorer.version == eager.version
+
+
+def test_an_unknown_runtime_is_refused_naming_the_field() -> None:
+    with pytest.raises(InsightError, match=r"^runtime: expected one of .*'compiled'.*, got fast$"):
+        Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="fast")
+
+
+def test_serve_config_offers_the_same_runtimes() -> None:
+    from insight_server.config import RUNTIMES as SERVE_RUNTIMES
+    from insight_server.config import ServeConfig
+
+    assert SERVE_RUNTIMES == RUNTIMES
+    assert ServeConfig().runtime == "auto"
+    with pytest.raises(InsightError, match="^runtime: "):
+        ServeConfig(runtime="int4")
+
+
+@pytest.mark.skipif(not has_bf16(), reason="this CPU has no bf16 support")
+def test_bf16_is_close_and_says_so_in_its_version(tmp_path: Path, eager: Scorer) -> None:
+    scorer = Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="bf16", cache_dir=tmp_path)
+    assert scorer.runtime.name == "bf16", scorer.runtime.note
+    assert scorer.version == eager.version + "+bf16"
+    steps = _dataset_steps()
+    delta = np.abs(scorer.step_logits(steps) - eager.step_logits(steps)).max()
+    assert 0 < delta <= PARITY_TOLERANCE["bf16"]
+
+
+def _weights_sha() -> str:
+    from insight_core.checkpoint import read_meta
+
+    return read_meta(DEFAULT_CHECKPOINT)[1]
