@@ -132,13 +132,16 @@ class Sidecar:
 
 
 class Signals:
-    """SIGTERM/SIGINT -> `on_stop` (once; the second exits at once) and a watchdog that ends the
-    process `deadline_s` later; SIGHUP -> `on_reload` in a thread. Call from the main thread."""
+    """SIGTERM/SIGINT -> `on_stop` (once; the second exits at once unless `second_exits` is off)
+    and a watchdog that ends the process `deadline_s` later; SIGHUP -> `on_reload` in a thread.
+    Call from the main thread."""
 
     def __init__(self, on_stop: Callable[[], None], on_reload: Callable[[], object] | None,
-                 deadline_s: float, stop_signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT)):
+                 deadline_s: float, stop_signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT),
+                 second_exits: bool = True, on_force: Callable[[], None] | None = None):
         self.on_stop, self.on_reload, self.deadline_s = on_stop, on_reload, deadline_s
-        self.stop_signals = stop_signals
+        self.on_force = on_force  # before a forced exit (second signal, watchdog)
+        self.stop_signals, self.second_exits = stop_signals, second_exits
         self.stopping = False
         r, w = os.pipe()
         os.set_blocking(w, False)
@@ -155,9 +158,11 @@ class Signals:
                 if self.on_reload is not None:
                     threading.Thread(target=self.on_reload, name="insight-reload").start()
             elif sig in self.stop_signals:
+                if self.stopping and not self.second_exits:
+                    continue  # the same stop again (a process group's and the parent's SIGTERM)
                 if self.stopping:
                     log.warning("second stop signal: exiting now", extra={"signal": sig})
-                    os._exit(128 + sig)
+                    self._exit(128 + sig)
                 self.stopping = True
                 log.info("stop signal: draining", extra={"signal": sig})
                 threading.Thread(target=self._watchdog, name="insight-watchdog", daemon=True).start()
@@ -167,8 +172,12 @@ class Signals:
         time.sleep(self.deadline_s)
         log.error("shutdown watchdog: drain and grace are over, exiting",
                   extra={"after_s": self.deadline_s})
-        logging.shutdown()
-        os._exit(1)
+        self._exit(1)
+
+    def _exit(self, code: int) -> None:
+        if self.on_force is not None:
+            self.on_force()
+        os._exit(code)
 
 
 def _deadline_s(config: ServeConfig) -> float:
@@ -300,7 +309,8 @@ class _Supervisor:
         from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
-        Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S)
+        Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S,
+                on_force=self._kill_workers)
         http = None
         try:
             for i in range(self.n):
@@ -348,6 +358,11 @@ class _Supervisor:
             shutil.rmtree(metrics_dir, ignore_errors=True)
             log.info("sidecar stopped")
 
+    def _kill_workers(self) -> None:
+        for p in self.procs:
+            with contextlib.suppress(OSError):
+                p.kill()
+
     def _wait_ready(self) -> bool:
         end = time.monotonic() + WORKER_START_TIMEOUT_S
         while not self.ready_event.wait(0.2):
@@ -385,7 +400,9 @@ def _worker_main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the parent, which stops us
     signal.signal(signal.SIGHUP, signal.SIG_IGN)  # the parent broadcasts reloads
     stop = threading.Event()
-    Signals(stop.set, None, _deadline_s(config), stop_signals=(signal.SIGTERM,))
+    # A worker may get SIGTERM twice (the process group's and the parent's): the parent alone
+    # decides that a second signal means "now" (it then kills the workers).
+    Signals(stop.set, None, _deadline_s(config), stop_signals=(signal.SIGTERM,), second_exits=False)
     holder: list[Sidecar] = []
 
     def handle(msg: dict) -> dict:

@@ -85,6 +85,8 @@ class ServeConfig:
             raise InsightError("log_level", "DEBUG, INFO, WARNING or ERROR", self.log_level)
         if self.log_format not in ("json", "text"):
             raise InsightError("log_format", "json or text", self.log_format)
+        if self.workers < 0:
+            raise InsightError("workers", "an integer >= 0 (0: one per CPU core)", self.workers)
         if self.torch_threads < 1:
             raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
         if self.runtime not in RUNTIMES:
@@ -99,8 +101,6 @@ class ServeConfig:
             if value != DISABLED and not (sep and port.isdigit() and int(port) <= 65535):
                 raise InsightError(name, f"host:port with a port in 0..65535, or {DISABLED!r}", value)
         self.core_config()
-        if self.workers < 0:
-            raise InsightError("workers", "an integer >= 0 (0: one per CPU core)", self.workers)
         self.grpc_options()
 
     # The transports' own option classes are imported here, not at module level, so that

@@ -1,0 +1,265 @@
+"""Serving engine v2 on real servers: idle streams and channels cost no worker, the batcher is
+robot-fair and buckets by token count, a cancelled step is counted, and the multi-process
+sidecar (`--workers 2`) refuses a held port, reloads every worker before the RPC returns, drains
+on SIGTERM under load without losing an accepted step, exits at once on a second signal, and
+answers each Zenoh message exactly once."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import grpc
+import grpc.aio
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from insight_client.grpc_client import HelpClient
+from insight_client.payload import features_request
+from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
+from insight_core.scoring import Scorer
+from insight_server.batcher import MicroBatcher
+from insight_server.errors import Overloaded
+from insight_server.metrics import Metrics
+from insight_server.process import spawn_sidecar
+
+from .conftest import free_port, serve, write_checkpoint
+
+PROMPT_S = 5.0  # "promptly": a generous bound for a loaded 2-core CI machine, not a latency target
+
+
+def _step(seed: int = 0, tokens: int = 24) -> np.ndarray:
+    """A valid (T, 4) feature step (au < log 30, eu in (0, 1], entropy small, logp <= 0)."""
+    rng = np.random.default_rng(seed)
+    return np.stack([rng.uniform(0.0, 2.0, tokens), rng.uniform(0.05, 1.0, tokens),
+                     rng.uniform(0.0, 2.0, tokens), -rng.uniform(0.0, 3.0, tokens)],
+                    axis=1).astype(np.float32)
+
+
+def _health(address: str, timeout: float) -> int:
+    with grpc.insecure_channel(address) as ch:
+        return health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=timeout).status
+
+
+def test_idle_streams_and_channels_do_not_block_health_or_scoring(checkpoint):
+    s = serve(Scorer.from_checkpoint(checkpoint), checkpoint)
+
+    async def hold_idle() -> None:
+        streams = [grpc.aio.insecure_channel(s.address) for _ in range(10)]
+        unary = [grpc.aio.insecure_channel(s.address) for _ in range(1000)]
+        calls = []
+        try:
+            for ch in streams:  # 10 connections x 100 open StreamSteps calls that send nothing
+                stub = pb_grpc.HelpServiceStub(ch)
+                calls += [stub.StreamSteps() for _ in range(100)]
+            await asyncio.gather(*(ch.channel_ready() for ch in streams + unary))
+            await asyncio.sleep(0.5)  # the server has seen every call open
+            t0 = time.monotonic()
+            status = await asyncio.to_thread(_health, s.address, PROMPT_S)
+            with HelpClient(s.address, deadline_s=PROMPT_S) as c:
+                reply = await asyncio.to_thread(c.score, features_request(_step(), "busy", "e", 0))
+            assert status == health_pb2.HealthCheckResponse.SERVING
+            assert reply.model_version == s.core.models.current.version
+            assert time.monotonic() - t0 < 2 * PROMPT_S
+        finally:
+            for call in calls:
+                call.cancel()
+            await asyncio.gather(*(ch.close() for ch in streams + unary))
+
+    try:
+        asyncio.run(hold_idle())
+    finally:
+        s.stop()
+
+
+def test_batcher_is_fair_per_robot_and_buckets_by_tokens(checkpoint):
+    from prometheus_client import CollectorRegistry
+
+    scorer = Scorer.from_checkpoint(checkpoint)
+    b = MicroBatcher(Metrics(CollectorRegistry()), max_batch=4, max_queue=16, max_per_robot=3)
+    with b._model_lock:  # the model is busy: everything queues
+        far = time.monotonic() + 30
+        flood = [b.submit(scorer, _step(i), far, "flooder") for i in range(3)]
+        with pytest.raises(Overloaded, match="flooder"):  # its own lane is full ...
+            b.submit(scorer, _step(9), far, "flooder")
+        others = [b.submit(scorer, _step(10 + i), far, f"r{i}") for i in range(3)]  # ... not the queue
+        long_ = b.submit(scorer, _step(20, tokens=60), far, "long")  # another token bucket
+        with b._cv:
+            first = b._take()
+    assert [i.robot for i in first] == ["flooder", "r0", "r1", "r2"]  # one per robot in turn
+    assert all(abs(len(i.features) - 24) <= 16 for i in first)  # the 60-token step waits
+    for item in first:
+        item.future.set_result(0.0)
+    for fut in (*flood[1:], *others, long_):
+        assert np.isfinite(fut.result(timeout=PROMPT_S))  # the rest is scored when the model frees
+    b.stop()
+
+
+def test_cancelled_step_is_counted_as_deadline(checkpoint):
+    from .test_core import GatedScorer
+
+    gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
+    s = serve(gated)
+    gated.armed = True
+    try:
+        with HelpClient(s.address, deadline_s=5.0) as c:
+            held = c.stub.ScoreStep.future(features_request(_step(1), "c0", "e", 0))
+            assert gated.entered.wait(5)  # the model is busy with c0
+            queued = c.stub.ScoreStep.future(features_request(_step(2), "c1", "e", 0), timeout=5)
+            time.sleep(0.3)  # c1 is queued on the server
+            queued.cancel()  # the client gives up
+            end = time.monotonic() + PROMPT_S
+            while s.counter("insight_requests_rejected_total", reason="deadline") < 1:
+                assert time.monotonic() < end, "a cancelled step left no trace in the metrics"
+                time.sleep(0.02)
+            gated.gate.set()
+            assert held.result(timeout=5).step_index == 0
+    finally:
+        gated.gate.set()
+        s.stop()
+
+
+def test_malformed_request_is_invalid_argument_and_counted(served):
+    with grpc.insecure_channel(served.address) as ch:
+        raw = ch.unary_unary("/insight.v1.HelpService/ScoreStep")  # bytes in, bytes out
+        with pytest.raises(grpc.RpcError) as err:
+            raw(b"\xff\xff\xff\xff", timeout=5)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "insight.v1.StepRequest" in err.value.details() and "Traceback" not in err.value.details()
+    assert served.counter("insight_requests_rejected_total", reason="malformed") >= 1
+
+
+def _serve_cmd(model: Path, *flags: str) -> list[str]:
+    return [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(model), *flags]
+
+
+@pytest.mark.slow
+def test_a_held_port_refuses_to_start(checkpoint):
+    with spawn_sidecar(checkpoint, "--workers", "2") as sidecar:
+        for workers in ("2", "1"):
+            done = subprocess.run(_serve_cmd(checkpoint, "--workers", workers, "--grpc-address",
+                                             sidecar.grpc_address, "--metrics-address", "none",
+                                             "--zenoh-endpoint", "none"),
+                                  capture_output=True, text=True, timeout=60)
+            assert done.returncode == 2
+            lines = done.stderr.strip().splitlines()
+            assert len(lines) == 1 and "grpc_address" in lines[0] and "in use" in lines[0], done.stderr
+
+
+def _model_info_fresh(address: str) -> str:
+    """GetModelInfo on a new connection (SO_REUSEPORT may hand it to any worker)."""
+    with HelpClient(address, deadline_s=PROMPT_S) as c:
+        return c.model_info().version
+
+
+@pytest.mark.slow
+def test_reload_reaches_every_worker_before_the_rpc_returns(tmp_path):
+    model = write_checkpoint(tmp_path / "model", seed=21)
+    with spawn_sidecar(model, "--workers", "2") as sidecar:
+        old = _model_info_fresh(sidecar.grpc_address)
+        write_checkpoint(model, seed=22)
+        with HelpClient(sidecar.grpc_address, deadline_s=60) as c:
+            r = c.reload_model()
+        assert r.reloaded and r.model_version != old, r.error
+        # Every worker logged its reload before the RPC returned; every connection sees it now.
+        versions = {_model_info_fresh(sidecar.grpc_address) for _ in range(20)}
+        assert versions == {r.model_version}
+        end = time.monotonic() + PROMPT_S
+        while sum(e.get("msg") == "model reloaded" for e in sidecar.log) < 2:
+            assert time.monotonic() < end, "not every worker reloaded"
+            time.sleep(0.05)
+
+
+async def _robot(address: str, robot: str, steps: int, out: dict) -> None:
+    """A control loop on one stream: step i+1 goes out after step i's reply."""
+    async with grpc.aio.insecure_channel(address) as ch:
+        call = pb_grpc.HelpServiceStub(ch).StreamSteps(timeout=60)
+        try:
+            for i in range(steps):
+                await call.write(features_request(_step(i), robot, "e", i))
+                out["sent"] += 1
+                reply = await call.read()
+                if reply is grpc.aio.EOF:
+                    break
+                out["replies"] += 1
+        except grpc.aio.AioRpcError as e:
+            out["errors"][e.code().name] = out["errors"].get(e.code().name, 0) + 1
+        except asyncio.InvalidStateError:  # the server ended the call between our write and read
+            out["errors"]["ENDED"] = out["errors"].get("ENDED", 0) + 1
+
+
+@pytest.mark.slow
+def test_sigterm_under_load_drains_without_losing_an_accepted_step(checkpoint):
+    with spawn_sidecar(checkpoint, "--workers", "2", "--drain-s", "0.5", "--grace-s", "5") as sidecar:
+        out = {"sent": 0, "replies": 0, "errors": {}}
+
+        async def fleet() -> None:
+            robots = [asyncio.ensure_future(_robot(sidecar.grpc_address, f"t{r}", 100000, out))
+                      for r in range(16)]
+            while out["replies"] < 200:  # both workers are busy scoring
+                await asyncio.sleep(0.05)
+            sidecar.proc.send_signal(signal.SIGTERM)
+            await asyncio.wait_for(asyncio.gather(*robots), timeout=60)
+
+        asyncio.run(fleet())
+        assert sidecar.proc.wait(timeout=30) == 0
+    # Each robot's last step is either answered or refused as UNAVAILABLE (draining); a step the
+    # server had accepted is never cut off.
+    assert set(out["errors"]) <= {"UNAVAILABLE"}, out
+    assert out["replies"] >= out["sent"] - 16 and out["replies"] > 200
+    msgs = [e.get("msg") for e in sidecar.log]
+    assert "sidecar draining" in msgs and "sidecar stopped" in msgs
+
+
+@pytest.mark.slow
+def test_a_second_signal_exits_at_once(checkpoint):
+    with spawn_sidecar(checkpoint, "--workers", "2", "--drain-s", "60") as sidecar:
+        sidecar.proc.send_signal(signal.SIGTERM)
+        end = time.monotonic() + PROMPT_S
+        while not any(e.get("msg") == "stop signal: draining" for e in sidecar.log):
+            assert time.monotonic() < end
+            time.sleep(0.02)
+        sidecar.proc.send_signal(signal.SIGTERM)
+        assert sidecar.proc.wait(timeout=PROMPT_S * 2) == 128 + signal.SIGTERM
+
+
+def _scrape(port: int) -> dict[tuple[str, str], float]:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+        text = r.read().decode()
+    return {(s.name, json.dumps(s.labels, sort_keys=True)): s.value
+            for f in text_string_to_metric_families(text) for s in f.samples}
+
+
+@pytest.mark.slow
+def test_zenoh_with_workers_scores_each_step_once(checkpoint):
+    pytest.importorskip("zenoh")
+    from insight_client.zenoh_client import ZenohHelpClient
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    n = 30
+    with spawn_sidecar(checkpoint, "--workers", "2", "--zenoh-endpoint", endpoint) as sidecar:
+        with ZenohHelpClient(endpoint, deadline_s=PROMPT_S) as z:
+            z.wait_ready(PROMPT_S * 2)
+            replies = [z.score(features_request(_step(i), "zq", "e", i)) for i in range(n)]
+            published = z.replies("zp")
+            for i in range(n):
+                z.publish(features_request(_step(i), "zp", "e", i))
+            answers = [published.get(timeout=PROMPT_S) for _ in range(n)]
+            time.sleep(0.5)  # a second owner would have answered by now
+            assert published.empty()
+        assert [r.step_index for r in replies] == list(range(n))  # in order, none refused
+        assert len(answers) == n
+        m = _scrape(sidecar.metrics_port)
+    scored = {json.loads(k[1]).get("transport"): v for k, v in m.items()
+              if k[0] == "insight_steps_scored_total"}
+    assert scored.get("zenoh_query") == n, scored  # one owner: each query scored exactly once
+    assert scored.get("zenoh_pubsub") == n, scored  # and each published step
