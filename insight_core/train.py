@@ -5,7 +5,12 @@ bag augmentation, see `insight_core.batches`), up to 100 epochs, early stop with
 validation loss (the best epoch's weights are kept), gradient clip 1.0, seed 1337, a 12%
 validation split of episodes stratified by outcome. The decision threshold is probability 0.5,
 or the best validation F1 (strong: steps; weak: episodes, flagged when any step is).
-The loop knows nothing about the architecture beyond `step_logits` and the weak `forward`.
+
+Speed without touching the recipe (bench/train_speed.py measures it against the release's loop):
+a fold's steps are padded into tensors once (`insight_core.batches`), the feed-forward blocks of
+the encoder run on real tokens only (`packed_step_logits`: padding costs attention, not the
+64 x 2048 feed-forward that dominates), Adam is the fused kernel, validation scores all steps
+in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) autocasts the forward.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import copy
 import logging
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,16 +26,26 @@ import torch
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.batches import augmented_bags, bag_batches, chunked_logits, labelled_steps, step_batches
+from insight_core.batches import (
+    BagTable,
+    StepTable,
+    bag_batches,
+    bag_indices,
+    chunked_logits,
+    labelled_steps,
+    step_batches,
+)
 from insight_core.checkpoint import Threshold
 from insight_core.errors import InsightError
 from insight_core.metrics import confusion, from_confusion
-from insight_core.models import EpisodeScorer, StepScorer, build_model, pad_steps
+from insight_core.models import EpisodeScorer, StepScorer, build_model, pad_steps, pool_episode
 from insight_core.records import EpisodeRecord
 from insight_core.splits import stratified_split
 from insight_core.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
+
+
 @dataclass(frozen=True)
 class TrainResult:
     """A trained model (eval mode, best epoch's weights) and how it got there."""
@@ -45,6 +61,57 @@ def _bce(logits: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(np.logaddexp(0.0, logits) - y * logits))
 
 
+class MaskDropout:
+    """Inverted dropout with masks drawn from a numpy PCG64 stream (about 3x cheaper per element
+    than torch's CPU Bernoulli, which dominated a training step): zero with probability `p`,
+    scale the rest by 1 / (1 - p), as `nn.Dropout` does."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng([seed, 1])
+
+    def __call__(self, x: torch.Tensor, p: float) -> torch.Tensor:
+        if p == 0.0:
+            return x
+        keep = torch.from_numpy(self.rng.random(x.shape, dtype=np.float32))
+        return x * keep.ge_(p).mul_(1.0 / (1.0 - p)).to(x.dtype)
+
+
+def packed_step_logits(
+    model: StepScorer | EpisodeScorer,
+    x: torch.Tensor,
+    mask: torch.Tensor,
+    dropout: MaskDropout | None = None,
+) -> torch.Tensor:
+    """`model.step_logits(x, mask)` (N,), with each encoder layer's feed-forward block applied to
+    the real tokens only.
+
+    Same function of the real tokens as the model's own forward (padded positions are never
+    attended to nor pooled; tests check equal logits and gradients), using the layer's own
+    attention block, linears, norms and dropouts; with `dropout` (training) the feed-forward's
+    inner dropout, on the largest activation, draws its mask from `dropout` instead. Falls back
+    to `model.step_logits` for a pre-norm or final-norm encoder.
+    """
+    enc = model.token_enc if isinstance(model, EpisodeScorer) else model
+    layers = enc.enc.layers
+    if enc.enc.norm is not None or any(layer.norm_first for layer in layers):
+        return model.step_logits(x, mask)
+    h = enc.pos(enc.proj(x))  # (N, T, D)
+    pad, cells = ~mask, mask[..., None]
+    for layer in layers:
+        h = layer.norm1(h + layer._sa_block(h, None, pad))
+        real = h[mask]  # (n_real, D)
+        if dropout is not None and model.training:
+            inner = dropout(layer.activation(layer.linear1(real)), layer.dropout.p)  # (n_real, d_ff)
+            ff = layer.dropout2(layer.linear2(inner))
+        else:
+            ff = layer._ff_block(real)
+        real = layer.norm2(real + ff)
+        h = torch.zeros_like(h).masked_scatter(cells, real)
+    score = enc.w(torch.tanh(enc.v(h)))[..., 0]  # (N, T)
+    attn = torch.softmax(score.masked_fill(pad, float("-inf")), dim=1)
+    return model.head((attn[..., None] * h).sum(dim=1))[:, 0]
+
+
 def step_logits(model: StepScorer | EpisodeScorer, steps: Sequence[np.ndarray]) -> np.ndarray:
     """Step logits (N,) in eval mode (restores the previous mode)."""
     was_training = model.training
@@ -55,6 +122,18 @@ def step_logits(model: StepScorer | EpisodeScorer, steps: Sequence[np.ndarray]) 
     return out
 
 
+def episode_logits(model: EpisodeScorer, episodes: Sequence[EpisodeRecord]) -> tuple[np.ndarray, np.ndarray]:
+    """(episode logits (E,), max step logit (E,)) of whole episodes, from one chunked pass over
+    their steps (eval mode)."""
+    logits = step_logits(model, [s.features for ep in episodes for s in ep.steps])
+    sizes = np.array([len(ep.steps) for ep in episodes])
+    step_mask = np.arange(sizes.max())[None, :] < sizes[:, None]  # (E, S)
+    padded = np.zeros(step_mask.shape)
+    padded[step_mask] = logits
+    pooled = pool_episode(torch.from_numpy(padded), torch.from_numpy(step_mask), model.config).numpy()
+    return pooled, np.where(step_mask, padded, -np.inf).max(axis=1)
+
+
 def _validation(model, episodes: Sequence[EpisodeRecord], kind: str) -> tuple[float, np.ndarray, np.ndarray]:
     """(loss, probabilities, labels) on validation: steps (strong) or whole episodes (weak)."""
     if kind == "strong":
@@ -62,18 +141,9 @@ def _validation(model, episodes: Sequence[EpisodeRecord], kind: str) -> tuple[fl
         logits = step_logits(model, feats)
         return _bce(logits, y), expit(logits), y
     eps = [ep for ep in episodes if ep.outcome in (0, 1)]
-    model.eval()
-    losses, scores, ys = [], [], []
-    with torch.inference_mode():
-        for x, tm, sm, y in bag_batches([(ep, np.arange(len(ep.steps))) for ep in eps], 4, None):
-            ep_logit, steps = model(x, tm, sm)
-            losses.append(
-                torch.nn.functional.binary_cross_entropy_with_logits(ep_logit, y, reduction="sum").item()
-            )
-            scores.extend(steps.masked_fill(~sm, float("-inf")).amax(dim=1).double().numpy())
-            ys.extend(y.numpy())
-    model.train()
-    return sum(losses) / max(len(eps), 1), expit(np.array(scores)), np.array(ys)
+    ep_logit, max_step = episode_logits(model, eps)
+    y = np.array([float(ep.outcome) for ep in eps])
+    return _bce(ep_logit, y), expit(max_step), y
 
 
 def best_f1_threshold(prob: np.ndarray, y: np.ndarray) -> float:
@@ -102,41 +172,55 @@ def train_model(
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
     model = build_model(config.model).train()
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
+    params = list(model.parameters())
     loss_fn = torch.nn.BCEWithLogitsLoss()
-    feats, labels = labelled_steps(episodes) if kind == "strong" else ([], None)
-    if kind == "strong" and not feats:
-        raise InsightError("data", "training steps with a known strong label (0 or 1)", "none")
-    if kind == "weak" and not any(ep.outcome in (0, 1) for ep in episodes):
-        raise InsightError("data", "training episodes with a known outcome (0 or 1)", "none")
+    if kind == "strong":
+        feats, labels = labelled_steps(episodes)
+        if not feats:
+            raise InsightError("data", "training steps with a known strong label (0 or 1)", "none")
+        table = StepTable(feats)
+    else:
+        if not any(ep.outcome in (0, 1) for ep in episodes):
+            raise InsightError("data", "training episodes with a known outcome (0 or 1)", "none")
+        bag_table = BagTable(episodes)
     has_val = (
         bool(labelled_steps(val_episodes)[0])
         if kind == "strong"
         else any(ep.outcome in (0, 1) for ep in val_episodes)
     )
+    autocast = (
+        (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if config.precision == "bf16" else nullcontext
+    )
+    dropout = MaskDropout(config.seed)
     best = (float("inf"), 0, copy.deepcopy(model.state_dict()))
     history: list[dict[str, float]] = []
     bar = tqdm(range(1, config.max_epochs + 1), desc=desc, disable=not progress or None, leave=False)
     for epoch in bar:
         if kind == "strong":
-            batches = step_batches(feats, labels, config.batch_steps, rng)
+            batches = step_batches(table, labels, config.batch_steps, rng)
         else:
-            batches = bag_batches(augmented_bags(episodes, config.augment, rng), config.batch_episodes, rng)
-        total, n = 0.0, 0
+            bags = bag_indices(episodes, config.augment, rng)
+            batches = bag_batches(bag_table, bags, config.batch_episodes, rng)
+        total, n = torch.zeros((), dtype=torch.float64), 0
         for batch in batches:
-            if kind == "strong":
-                x, mask, y = batch
-                out = model.step_logits(x, mask)
-            else:
-                x, tm, sm, y = batch
-                out = model(x, tm, sm)[0]
+            with autocast():
+                if kind == "strong":
+                    x, mask, y = batch
+                    out = packed_step_logits(model, x, mask, dropout).float()
+                else:
+                    x, mask, step_mask, y = batch
+                    steps = packed_step_logits(model, x, mask, dropout).float()
+                    padded = torch.zeros(step_mask.shape).masked_scatter(step_mask, steps)  # (B, S)
+                    out = pool_episode(padded, step_mask, model.config)
             loss = loss_fn(out, y)
             opt.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip)
+            torch.nn.utils.clip_grad_norm_(params, config.clip, foreach=True)
             opt.step()
-            total, n = total + loss.item() * len(y), n + len(y)
-        row = {"epoch": epoch, "loss": total / max(n, 1)}
+            total += loss.detach() * len(y)
+            n += len(y)
+        row = {"epoch": epoch, "loss": float(total) / max(n, 1)}
         if has_val:
             val_loss, prob, y_val = _validation(model, val_episodes, kind)
             row |= {"val_loss": val_loss, "val_f1": from_confusion(confusion(y_val, prob >= 0.5))["f1"]}

@@ -11,6 +11,7 @@ from insight_core.errors import InsightError
 from insight_core.model_config import ModelConfig
 
 THRESHOLD_MODES = ("fixed", "best_f1")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,8 @@ class TrainConfig:
     threshold_value: float = 0.5
     # Weak only: extra sub-sequence bags per episode per epoch.
     augment: int = 1
+    # Training forward pass: "fp32", or "bf16" CPU autocast (opt-in; see bench/train_speed.py).
+    precision: str = "fp32"
     # Model hyperparameters (the kind is set from `supervision`).
     model: ModelConfig = field(default_factory=ModelConfig)
 
@@ -49,6 +52,8 @@ class TrainConfig:
             raise InsightError("supervision", "one of ['strong', 'weak']", self.supervision)
         if self.threshold not in THRESHOLD_MODES:
             raise InsightError("threshold", f"one of {list(THRESHOLD_MODES)}", self.threshold)
+        if self.precision not in PRECISIONS:
+            raise InsightError("precision", f"one of {list(PRECISIONS)}", self.precision)
         for name in ("batch_steps", "batch_episodes", "max_epochs", "patience"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise InsightError(name, "an integer >= 1", getattr(self, name))

@@ -32,6 +32,12 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--threshold-value", type=float, default=c.threshold_value, help="fixed probability")
     p.add_argument("--augment", type=int, default=c.augment, help="extra bags per episode and epoch (weak)")
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default=c.precision,
+        help="training forward pass: fp32, or bf16 autocast (faster on AVX-512/AMX CPUs)",
+    )
     p.add_argument("--layers", type=int, default=m.n_layers, help="encoder layers")
     p.add_argument("--d-ff", type=int, default=m.d_ff, help="feed-forward width of the encoder")
     p.add_argument(
@@ -66,6 +72,7 @@ def train_config_from_args(args: argparse.Namespace, supervision: str) -> TrainC
         threshold=args.threshold,
         threshold_value=args.threshold_value,
         augment=args.augment,
+        precision=args.precision,
         model=model,
     )
 

@@ -1,0 +1,84 @@
+"""The fast training path computes the model's own function: packed feed-forward, batch tables,
+mask dropout, chunked weak validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from insight_core.batches import BagTable, StepTable, augmented_bags, bag_indices, pad_bags
+from insight_core.models import ModelConfig, build_model, pad_steps
+from insight_core.synthetic import synthetic_dataset
+from insight_core.train import MaskDropout, episode_logits, packed_step_logits
+
+SMALL = ModelConfig(d_ff=128)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _steps(n=12, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.normal(size=(int(rng.integers(2, 15)), 4)).astype(np.float32) for _ in range(n)]
+
+
+@pytest.mark.parametrize("kind", ["strong", "weak"])
+@pytest.mark.parametrize("layers", [1, 2])
+def test_packed_logits_and_gradients_equal_the_models_own(kind, layers):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(kind=kind, d_ff=128, n_layers=layers)).eval()  # no dropout
+    x, mask = pad_steps(_steps())
+    ref = model.step_logits(x, mask)
+    ref.sum().backward()
+    ref_grads = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    got = packed_step_logits(model, x, mask)
+    got.sum().backward()
+    assert torch.allclose(got, ref, atol=1e-5)
+    for p, g in zip(model.parameters(), ref_grads):
+        assert torch.allclose(p.grad, g, atol=1e-5)
+
+
+def test_step_table_slices_to_the_batch_longest_step():
+    steps = _steps()
+    table = StepTable(steps)
+    idx = np.array([3, 0, 7])
+    x, mask = table.take(idx)
+    ref_x, ref_mask = pad_steps([steps[i] for i in idx])
+    assert torch.equal(x, ref_x) and torch.equal(mask, ref_mask)
+
+
+def test_bag_table_matches_the_weak_forward_layout():
+    eps = list(synthetic_dataset(8, seed=1, steps=(3, 7), tokens=(4, 9), separation=0.5).episodes)
+    bags = bag_indices(eps, 1, np.random.default_rng(0))
+    same = augmented_bags(eps, 1, np.random.default_rng(0))
+    assert all(eps[e] is ep and np.array_equal(i, j) for (e, i), (ep, j) in zip(bags, same, strict=True))
+    model = build_model(ModelConfig(kind="weak", d_ff=128)).eval()
+    batch = bags[:4]
+    x, mask, step_mask, y = BagTable(eps).take(batch)
+    ref_ep, ref_steps = model(*pad_bags([(eps[e], i) for e, i in batch])[:3])
+    steps = torch.zeros(step_mask.shape).masked_scatter(step_mask, model.step_logits(x, mask))
+    assert torch.allclose(steps[step_mask], ref_steps[step_mask], atol=1e-5)
+    assert y.tolist() == [float(eps[e].outcome) for e, _ in batch]
+    # whole episodes scored in one chunked pass give the forward's episode logits
+    whole = [(e, np.arange(len(ep.steps))) for e, ep in enumerate(eps)]
+    ref_whole, _ = model(*pad_bags([(eps[e], i) for e, i in whole])[:3])
+    pooled, max_step = episode_logits(model, eps)
+    assert np.allclose(pooled, ref_whole.detach().numpy(), atol=1e-5)
+    assert np.all(max_step <= pooled + 1e-6)  # log-sum-exp pooling is at least the max
+
+
+def test_mask_dropout_is_inverted_dropout_under_a_seed():
+    x = torch.ones(400, 500)
+    a, b = MaskDropout(3)(x, 0.1), MaskDropout(3)(x, 0.1)
+    assert torch.equal(a, b)
+    assert torch.unique(a).tolist() == pytest.approx([0.0, 1 / 0.9])
+    assert abs(float((a == 0).float().mean()) - 0.1) < 0.005
+    assert not torch.equal(a, MaskDropout(4)(x, 0.1))
+    assert MaskDropout(0)(x, 0.0) is x
