@@ -1,12 +1,15 @@
-"""The fleet simulator: dataset episodes replayed as N robots at a fixed step rate, open loop.
+"""The fleet simulator: dataset episodes replayed as N robots at a fixed step rate.
 
-Each robot sends its steps on a fixed schedule (step k is due at t0 + k / rate) whether or not
-the previous reply came back, so a slow sidecar shows up as latency instead of silently lowering
-the offered load. Latency is measured from the intended send time. Every episode is opened with
-StartEpisode and closed with EndEpisode carrying the episode's real outcome. The replayed
-payload is the recorded top-K logits with log-normaliser and entropy (form 2, exact) where the
-dataset has them, else the features (form 1). Bounded: robots, rate and duration are capped and
-only loopback addresses are accepted unless `allow_remote` is set (e.g. inside compose).
+Each robot is a control loop: step k is due at t0 + k / rate, and goes out at its due time or,
+when step k-1's reply (or its deadline, `timeout_s`) came later than that, right after it; a
+robot never has two steps in flight, as a real one waits for its answer before it acts. A step
+sent more than one period after its due time counts in `late_steps`, so a slow sidecar shows
+up in the report instead of as refusals of overtaking steps. Latency is measured from the
+actual send. Every episode is opened with StartEpisode and closed with EndEpisode carrying the
+episode's real outcome. The replayed payload is the recorded top-K logits with log-normaliser
+and entropy (form 2, exact) where the dataset has them, else the features (form 1). Bounded:
+robots, rate and duration are capped and only loopback addresses are accepted unless
+`allow_remote` is set (e.g. inside compose).
 """
 
 from __future__ import annotations
@@ -102,17 +105,18 @@ def step_template(step) -> pb.StepRequest:
 
 
 class Recorder:
-    """Latencies from the intended send time, errors by status code, help flags."""
+    """Latencies from the send, errors by status code, help flags, late sends."""
 
     def __init__(self) -> None:
         self.latencies: list[float] = []
         self.errors: collections.Counter[str] = collections.Counter()
         self.offered = 0
+        self.late = 0
         self.help = 0
         self.episodes: collections.Counter[str] = collections.Counter()
 
-    def reply(self, due: float, reply: pb.StepReply) -> None:
-        self.latencies.append(time.perf_counter() - due)
+    def reply(self, sent: float, reply: pb.StepReply) -> None:
+        self.latencies.append(time.perf_counter() - sent)
         self.help += reply.help
 
     def error(self, code: str) -> None:
@@ -131,9 +135,9 @@ class _Unary:
     def __init__(self, stub, timeout_s: float):
         self.stub, self.timeout_s = stub, timeout_s
 
-    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
         try:
-            rec.reply(due, await self.stub.ScoreStep(req, timeout=self.timeout_s))
+            rec.reply(sent, await self.stub.ScoreStep(req, timeout=self.timeout_s))
         except grpc.aio.AioRpcError as e:
             rec.error(e.code().name)
 
@@ -141,37 +145,56 @@ class _Unary:
         pass
 
 
+class _StreamEnded(Exception):
+    def __init__(self, code: str):
+        super().__init__(code)
+        self.code = code
+
+
 class _Stream:
-    """One StreamSteps call per robot; replies come in order, so due times queue up."""
+    """One StreamSteps call per robot; replies come in order, one per step. A step whose reply
+    misses its deadline counts as DEADLINE_EXCEEDED and its late reply is ignored."""
 
     def __init__(self, stub, timeout_s: float, stream_deadline_s: float):
         self.stub, self.timeout_s, self.stream_deadline_s = stub, timeout_s, stream_deadline_s
         self.call = None
-        self.pending: collections.deque[float] = collections.deque()
+        self.pending: collections.deque[asyncio.Future] = collections.deque()
         self.reader: asyncio.Task | None = None
 
-    async def _read(self, call, rec: Recorder) -> None:
+    async def _read(self, call) -> None:
+        code = "UNAVAILABLE"  # the stream ended without a status (closed under us)
         try:
             async for reply in call:
-                rec.reply(self.pending.popleft(), reply)
+                fut = self.pending.popleft()
+                if not fut.done():
+                    fut.set_result(reply)
         except grpc.aio.AioRpcError as e:
-            for _ in range(len(self.pending)):
-                self.pending.popleft()
-                rec.error(e.code().name)
+            code = e.code().name
+        if self.call is call:
             self.call = None
+        while self.pending:
+            fut = self.pending.popleft()
+            if not fut.done():
+                fut.set_exception(_StreamEnded(code))
 
-    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
         if self.call is None:
             # The stream's own deadline only bounds a hung sidecar; steps are timed one by one.
             self.call = self.stub.StreamSteps(timeout=self.stream_deadline_s)
-            self.reader = asyncio.ensure_future(self._read(self.call, rec))
-        self.pending.append(due)
+            self.reader = asyncio.ensure_future(self._read(self.call))
+        fut = asyncio.get_running_loop().create_future()
+        self.pending.append(fut)
         try:
             await self.call.write(req)
+            rec.reply(sent, await asyncio.wait_for(asyncio.shield(fut), self.timeout_s))
+        except TimeoutError:
+            fut.cancel()  # its reply, when it comes, is dropped
+            rec.error("DEADLINE_EXCEEDED")
+        except _StreamEnded as e:
+            rec.error(e.code)
         except (grpc.aio.AioRpcError, asyncio.InvalidStateError):
-            if self.pending and self.pending[-1] == due:  # the reader had already given up
-                self.pending.pop()
-                rec.error("UNAVAILABLE")
+            fut.cancel()
+            rec.error("UNAVAILABLE")
             self.call = None
 
     async def close(self) -> None:
@@ -187,7 +210,7 @@ class _Zenoh:
     def __init__(self, session, timeout_s: float):
         self.session, self.timeout_s = session, timeout_s
 
-    async def send(self, req: pb.StepRequest, due: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
         import zenoh
 
         loop = asyncio.get_running_loop()
@@ -214,7 +237,7 @@ class _Zenoh:
         if answer.WhichOneof("result") == "error":
             rec.error(answer.error.code)
         else:
-            rec.reply(due, answer.reply)
+            rec.reply(sent, answer.reply)
 
     async def close(self) -> None:
         pass
@@ -230,7 +253,8 @@ async def _robot(
     end: float,
     rec: Recorder,
 ) -> None:
-    """Step k of this robot is due at t0 + k / rate; StartEpisode and EndEpisode take no slot."""
+    """Step k of this robot is due at t0 + k / rate and goes out once step k-1 is answered (or
+    timed out); StartEpisode and EndEpisode take no slot."""
     period = 1.0 / cfg.rate_hz
     robot_id = f"sim-robot-{r:04d}"
     slot, cycle = 0, 0
@@ -248,17 +272,19 @@ async def _robot(
                 cfg.timeout_s,
             )
         rec.episodes["started"] += 1
-        inflight = []
         for template in templates:
             due = t0 + slot * period
-            await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            now = time.perf_counter()
+            if now < due:
+                await asyncio.sleep(due - now)
+            elif now > due + period:  # the previous reply came back after this step was due
+                rec.late += 1
             req = pb.StepRequest()
             req.CopyFrom(template)
             req.robot_id, req.episode_id, req.task = robot_id, episode_id, episode.task
             rec.offered += 1
-            inflight.append(asyncio.ensure_future(sender.send(req, due, rec)))
+            await sender.send(req, time.perf_counter(), rec)
             slot += 1
-        await asyncio.gather(*inflight)
         if control is not None:
             summary = await _control(
                 control,
@@ -355,6 +381,7 @@ def run_fleet(cfg: FleetConfig) -> dict:
         "duration_s": cfg.duration_s,
         "elapsed_s": round(elapsed, 3),
         "offered_steps": rec.offered,
+        "late_steps": rec.late,
         "offered_rate_hz": rec.offered / elapsed,
         "completed_steps": len(rec.latencies),
         "achieved_rate_hz": len(rec.latencies) / elapsed,
