@@ -10,22 +10,32 @@ Per recorded episode (robot id, episode id):
 - labels: strong step labels where the labels files cover a step (the later label wins), -1
   (unknown) elsewhere; the outcome (the weak label) from EndEpisode. The metadata key
   `label_source.<episode_id>` marks each episode `strong` (every step), `partial` or `weak`.
-Dataset episode ids are `<robot_id>/<episode_id>` (robot ids cannot hold a '/').
+Dataset episode ids are `<robot_id>/<episode_id>` (robot ids cannot hold a '/'). The sidecar's
+decisions on the kept steps (help, probability, logit, reason, threshold, model version) are written
+beside the dataset as `decisions.parquet`, so before and after a model change compare from the
+recording alone.
 """
 
 from __future__ import annotations
 
 import collections
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from insight_core.errors import InsightError
 from insight_core.recordings import Recording
 from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
 
 OUTCOME_CODES = {"success": 0, "failure": 1, "unknown": -1}
+DECISIONS_FILE = "decisions.parquet"
+DECISION_COLUMNS = ("help", "probability", "logit", "reason", "threshold", "model_version")
+DECISIONS_SCHEMA = pa.schema([("episode_id", pa.string()), ("index", pa.int32()), ("help", pa.bool_()),
+                              ("probability", pa.float64()), ("logit", pa.float64()), ("reason", pa.string()),
+                              ("threshold", pa.float64()), ("model_version", pa.string())])
 
 
 @dataclass
@@ -60,8 +70,9 @@ def _by_episode(table: pa.Table) -> dict[tuple[str, str], list[int]]:
 
 
 def dataset_from_recording(rec: Recording, split: str = "recorded",
-                           policy_id: str = "") -> tuple[RolloutDataset, BuildSummary]:
-    """The complete episodes of `rec` as a dataset, and the summary of what was kept."""
+                           policy_id: str = "") -> tuple[RolloutDataset, BuildSummary, pa.Table]:
+    """The complete episodes of `rec` as a dataset, the summary of what was kept, and the
+    sidecar's decisions on the kept steps (`DECISIONS_SCHEMA`)."""
     if len(rec.contracts) > 1:
         raise InsightError("recording", "one feature contract across all segments",
                            f"{len(rec.contracts)} different contracts")
@@ -76,7 +87,7 @@ def dataset_from_recording(rec: Recording, split: str = "recorded",
                                       strict=True):
         ends.setdefault((r, e), (outcome, n, when))  # a repeated end (another worker's) keeps the first
     cols = {c: steps_t[c].to_pylist()
-            for c in ("step_index", "task", "decode_failed", "digest", "model_version")}
+            for c in ("step_index", "task", "decode_failed", "digest", *DECISION_COLUMNS)}
     feats = steps_t["features"].combine_chunks()
     offsets, values = feats.offsets.to_numpy(), feats.values.to_numpy(zero_copy_only=False)
     labels_by_ep: dict[tuple[str, str], list] = collections.defaultdict(list)
@@ -85,6 +96,7 @@ def dataset_from_recording(rec: Recording, split: str = "recorded",
     groups = _by_episode(steps_t)
     summary.episodes_seen = len(groups)
     kept: list[tuple[int, EpisodeRecord, str]] = []
+    decisions: list[dict] = []
     versions: set[str] = set()
     for key, rows in groups.items():
         seen: dict[int, bytes] = {}
@@ -118,6 +130,8 @@ def dataset_from_recording(rec: Recording, split: str = "recorded",
             summary.labels_applied += 1
         steps = []
         for i in chosen:
+            decisions.append({"episode_id": f"{key[0]}/{key[1]}", "index": cols["step_index"][i],
+                              **{c: cols[c][i] for c in DECISION_COLUMNS}})
             idx = cols["step_index"][i]
             x = values[offsets[i]:offsets[i + 1]].reshape(-1, 4)  # (T, 4)
             steps.append(StepRecord(idx, x, label[idx], bool(cols["decode_failed"][i])))
@@ -136,5 +150,24 @@ def dataset_from_recording(rec: Recording, split: str = "recorded",
         raise InsightError("recording", "at least one recorded step", "an empty recording")
     metadata = {"source": "from-recordings", "model_versions": ",".join(sorted(versions))}
     metadata.update({f"label_source.{ep.episode_id}": source for _, ep, source in kept})
-    return RolloutDataset(rec.contracts[0], tuple(ep for _, ep, _ in kept), metadata), summary
+    order = {ep.episode_id: n for n, (_, ep, _) in enumerate(kept)}
+    decisions.sort(key=lambda d: (order.get(d["episode_id"], -1), d["index"]))
+    table = pa.Table.from_pylist([d for d in decisions if d["episode_id"] in order], DECISIONS_SCHEMA)
+    return RolloutDataset(rec.contracts[0], tuple(ep for _, ep, _ in kept), metadata), summary, table
+
+
+def write_decisions(folder: str | Path, table: pa.Table) -> None:
+    """The sidecar's decisions beside a dataset (`DS/decisions.parquet`; readers of DS ignore it)."""
+    pq.write_table(table, Path(folder) / DECISIONS_FILE)
+
+
+def read_decisions(folder: str | Path) -> pa.Table | None:
+    """`DS/decisions.parquet`, or None where the dataset has none (it was not built from recordings)."""
+    path = Path(folder) / DECISIONS_FILE
+    if not path.exists():
+        return None
+    table = pq.read_table(path)
+    if table.schema != DECISIONS_SCHEMA:
+        raise InsightError(str(path), f"the columns {DECISIONS_SCHEMA.names}", table.schema.names)
+    return table
 

@@ -37,6 +37,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
     rec.set_defaults(func=_from_recordings)
 
+    lre = cmds.add_parser("export-lerobot", help="write a LeRobotDataset v3 (needs lerobot, in its own venv)")
+    lre.add_argument("data", help="dataset folder")
+    lre.add_argument("--out", required=True, help="new folder for the LeRobotDataset (its root)")
+    lre.add_argument("--repo-id", required=True, help="LeRobot repo id to name it by (nothing is uploaded)")
+    lre.add_argument("--fps", type=int, default=10, help="control steps per second of the rollouts")
+    lre.set_defaults(func=_export_lerobot)
+
+    lri = cmds.add_parser("import-lerobot", help="read a LeRobotDataset written by export-lerobot back")
+    lri.add_argument("dir", help="the LeRobotDataset's root folder")
+    lri.add_argument("--out", required=True, help="dataset folder to create")
+    lri.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    lri.set_defaults(func=_import_lerobot)
+
     info = cmds.add_parser("info", help="episodes, steps, labels and outcomes by split")
     info.add_argument("data", nargs="+", help="dataset folder(s); several are merged")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -80,14 +93,15 @@ def _export(args: argparse.Namespace) -> int:
 
 def _from_recordings(args: argparse.Namespace) -> int:
     from insight_core.datasets import write_dataset
-    from insight_core.from_recordings import dataset_from_recording
+    from insight_core.from_recordings import dataset_from_recording, write_decisions
     from insight_core.recordings import read_recording
 
-    ds, summary = dataset_from_recording(read_recording(args.dir), args.split, args.policy_id)
+    ds, summary, decisions = dataset_from_recording(read_recording(args.dir), args.split, args.policy_id)
     if not ds.episodes:
         raise InsightError("dir", "a recording with at least one complete episode",
                            f"none ({json.dumps(summary.as_dict())})")
     write_dataset(args.out, ds, overwrite=args.overwrite)
+    write_decisions(args.out, decisions)
     s = summary
     print(f"wrote {args.out}: {s.episodes_kept} of {s.episodes_seen} recorded episodes, {s.steps_kept} steps "
           f"(labels: {s.episodes_strong} strong, {s.episodes_partial} partial, {s.episodes_weak} weak)")
@@ -95,6 +109,23 @@ def _from_recordings(args: argparse.Namespace) -> int:
           f"{s.retries_deduplicated} retried steps deduplicated, {s.conflicting_duplicates} conflicting; "
           f"{s.torn_segments} torn segment tails skipped; {s.labels_unmatched} labels unmatched")
     print(json.dumps(summary.as_dict()))
+    return 0
+
+
+def _export_lerobot(args: argparse.Namespace) -> int:
+    from insight_core.lerobot_io import export_lerobot
+
+    n = export_lerobot(args.data, args.out, args.repo_id, args.fps)
+    print(f"wrote LeRobotDataset {args.repo_id} at {args.out}: {n['episodes']} episodes, "
+          f"{n['frames']} frames (token features padded to {n['max_tokens']})")
+    return 0
+
+
+def _import_lerobot(args: argparse.Namespace) -> int:
+    from insight_core.lerobot_io import import_lerobot
+
+    n = import_lerobot(args.dir, args.out, overwrite=args.overwrite)
+    print(f"wrote {args.out}: {n['episodes']} episodes, {n['frames']} steps")
     return 0
 
 

@@ -81,7 +81,7 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
             proc.kill()
             proc.wait()
     rec = read_recording(rec_dir)
-    ds, summary = dataset_from_recording(rec)
+    ds, summary, _ = dataset_from_recording(rec)
     kept = {ep.episode_id: ep for ep in ds.episodes}
     # every scripted episode whose EndEpisode was answered: complete, features as sent
     for e, xs in sent.items():

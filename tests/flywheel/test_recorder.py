@@ -54,7 +54,7 @@ def test_workers_write_their_own_segments_and_the_reader_merges_them(checkpoint,
     rec = read_recording(tmp_path / "rec")
     assert {k: v.tolist() for k, v in rec.episode_steps().items()} == {("r1", "dup"): [0, 1, 2],
                                                                      ("r1", "conflict"): [0, 1, 2]}
-    ds, summary = dataset_from_recording(rec)
+    ds, summary, _ = dataset_from_recording(rec)
     assert (summary.retries_deduplicated, summary.conflicting_duplicates, summary.episodes_kept) == (1, 1, 2)
     conflict = next(ep for ep in ds.episodes if ep.episode_id == "r1/conflict")
     assert np.array_equal(conflict.steps[1].features, steps[1])  # the first one recorded
