@@ -1,17 +1,25 @@
-"""Fleet benchmark: the simulator at 1, 10 and 100 robots at 10 Hz against one sidecar process.
+"""Fleet benchmark: the old engine (v1, the previous commit's sidecar) beside the new one (v2),
+in one run, against the same model and data.
 
-    python bench/fleet.py [--data DS] [--duration 30] [--out bench/results/fleet.json]
+    python bench/fleet.py [--quick] [--engines v1,v2] [--v1-tree /tmp/v1] [--out bench/results/fleet.json]
 
-Sidecar and fleet run as two processes, pinned to one core each where there are two. Without
-`--data` the fixture `synthetic_replay_dataset` (64 action tokens per step, recorded top-K
-payloads) is replayed. Each row also carries the in-process model time of the same checkpoint
-measured in this run (a batch of one 64-token step), as the baseline the round trip is compared
-against.
+For each engine: startup time (process start to "sidecar serving"), resident memory (parent and
+workers) after warm-up and after the runs, the fleet simulator (control-loop robots, 10 Hz, unary
+gRPC) at each `--robots` count, closed-loop throughput (`--throughput-robots` robots on streams
+sending as fast as their replies come), and 1,000 idle StreamSteps calls with health and
+ScoreStep timed beside them. The in-process baselines of this run: the eager model's batch-1
+forward (p50/p99 at 10 Hz and back to back) and a single-threaded batch-1 scoring loop (steps/s).
+
+v1 runs from a checkout of the previous engine: `git worktree add /tmp/v1 d1b54d3`. Sidecar and
+fleet share the machine's cores (nothing pinned): numbers taken while other work runs are noisy.
+Without `--data` the fixture `synthetic_replay_dataset` (64 action tokens per step, recorded
+top-K payloads) is replayed.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import platform
@@ -21,9 +29,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import grpc
+import grpc.aio
 import numpy as np
 import torch
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from insight_client.payload import features_request
+from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
 from insight_core.datasets import write_dataset
 from insight_core.default_model import default_model_path
@@ -35,31 +48,134 @@ from insight_server.process import spawn_sidecar
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def model_time_ms(model: Path, repeats: int = 300) -> dict:
+def _step64() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return np.stack([rng.uniform(0, 2, 64), rng.uniform(0.05, 1, 64), rng.uniform(0, 2, 64),
+                     -rng.uniform(0, 3, 64)], axis=1).astype(np.float32)  # (64, 4)
+
+
+def in_process(model: Path, seconds: float) -> dict:
+    """The eager model alone, batch 1, 64 tokens, one thread: at 10 Hz and back to back."""
     scorer = Scorer.from_checkpoint(model)
     torch.set_num_threads(1)
-    step = np.abs(np.random.default_rng(0).normal(size=(64, 4))).astype(np.float32) * [1, 0.1, 1, -1]
-    step = step.astype(np.float32)
+    step = _step64()
     for _ in range(20):
         scorer.step_logits([step])
-    times = []
-    for _ in range(repeats):
+    at_rate = []
+    for _ in range(int(seconds * 10)):
+        time.sleep(0.1)
         t = time.perf_counter()
         scorer.step_logits([step])
-        times.append((time.perf_counter() - t) * 1e3)
-    return {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))}
+        at_rate.append((time.perf_counter() - t) * 1e3)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        scorer.step_logits([step])
+        n += 1
+    rate = n / (time.perf_counter() - t0)
+    return {"forward_ms_at_10hz": {"p50": float(np.percentile(at_rate, 50)),
+                                   "p99": float(np.percentile(at_rate, 99))},
+            "batch1_loop_steps_per_s": rate}
+
+
+def run_fleet(address: str, data: str, robots: int, rate: float, duration: float, transport: str,
+              tmp: Path) -> dict:
+    out = tmp / f"fleet-{robots}-{rate}-{transport}.json"
+    cmd = [sys.executable, "-m", "insight_core.cli.main", "fleet", "--address", address, "--data", data,
+           "--robots", str(robots), "--rate", str(rate), "--duration", str(duration),
+           "--transport", transport, "--out", str(out)]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())
+
+
+def _quantiles(seconds: list[float]) -> dict | None:
+    a = np.asarray(seconds) * 1e3
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))} if a.size else None
+
+
+async def idle_streams(address: str, n: int = 1000, probes: int = 100) -> dict:
+    """Open `n` idle StreamSteps calls, then time health checks and ScoreStep beside them."""
+    chans = [grpc.aio.insecure_channel(address) for _ in range(max(1, n // 100))]
+    calls = []
+    try:
+        for ch in chans:
+            stub = pb_grpc.HelpServiceStub(ch)
+            calls += [stub.StreamSteps(timeout=600) for _ in range(n // len(chans))]
+        await asyncio.sleep(1.0)
+        async with grpc.aio.insecure_channel(address) as probe:
+            health = health_pb2_grpc.HealthStub(probe)
+            stub = pb_grpc.HelpServiceStub(probe)
+            req = features_request(_step64(), "idle-probe", "e", 0)
+            h, s, errors = [], [], 0
+            for i in range(probes):
+                t = time.perf_counter()
+                try:
+                    await health.Check(health_pb2.HealthCheckRequest(), timeout=5)
+                    h.append(time.perf_counter() - t)
+                except grpc.aio.AioRpcError:
+                    errors += 1
+                req.step_index = i
+                t = time.perf_counter()
+                try:
+                    await stub.ScoreStep(req, timeout=5)
+                    s.append(time.perf_counter() - t)
+                except grpc.aio.AioRpcError:
+                    errors += 1
+                await asyncio.sleep(0.01)
+        return {"idle_streams": len(calls), "health": _quantiles(h), "score_step": _quantiles(s),
+                "errors": errors}
+    finally:
+        for c in calls:
+            c.cancel()
+        await asyncio.gather(*(ch.close() for ch in chans))
+
+
+def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
+    flags = [] if engine == "v1" else ["--workers", str(args.workers)]
+    tree = args.v1_tree if engine == "v1" else None
+    out: dict = {"engine": engine}
+    with spawn_sidecar(model, *flags, v1_tree=tree) as sc:
+        out["startup_s"] = sc.started_s
+        time.sleep(1.0)
+        rss = lambda: {"total_mib": sc.total_rss_bytes() / 2**20,  # noqa: E731
+                       "per_worker_mib": [sc.rss_bytes(p) / 2**20 for p in sc.worker_pids] or
+                       [sc.rss_bytes() / 2**20]}
+        out["rss_after_warmup"] = rss()
+        out["fleet"] = []
+        for robots in [int(r) for r in args.robots.split(",")]:
+            r = run_fleet(sc.grpc_address, data, robots, 10.0, args.duration, "grpc", tmp)
+            out["fleet"].append(r)
+            print(json.dumps({"engine": engine, "robots": robots, "achieved_rate_hz": r["achieved_rate_hz"],
+                              "error_count": r["error_count"], "latency_ms": r["latency_ms"]}))
+        r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
+        out["throughput"] = {"robots": args.throughput_robots, "transport": "stream",
+                             "steps_per_s": r["achieved_rate_hz"], "error_count": r["error_count"],
+                             "errors": r["errors"], "latency_ms": r["latency_ms"]}
+        print(json.dumps({"engine": engine, "throughput": out["throughput"]}))
+        out["rss_after_runs"] = rss()
+        if engine == "v1":  # v1 has 16 handler threads: 16 idle streams already block it
+            out["idle"] = asyncio.run(idle_streams(sc.grpc_address, n=16, probes=2))
+        else:
+            out["idle"] = asyncio.run(idle_streams(sc.grpc_address, n=1000))
+        print(json.dumps({"engine": engine, "idle": out["idle"], "rss_after_runs": out["rss_after_runs"]}))
+    return out
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="rollout dataset to replay (default: a 64-token fixture)")
     ap.add_argument("--model", help="checkpoint (default: the shipped model, else a random one)")
-    ap.add_argument("--duration", type=float, default=30.0)
-    ap.add_argument("--robots", default="1,10,100")
-    ap.add_argument("--rate", type=float, default=10.0)
-    ap.add_argument("--transport", default="grpc", choices=["grpc", "stream"])
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per fleet run")
+    ap.add_argument("--robots", default="1,10,100,200")
+    ap.add_argument("--throughput-robots", type=int, default=64)
+    ap.add_argument("--workers", type=int, default=0, help="v2 worker processes (0: one per core)")
+    ap.add_argument("--engines", default="v1,v2")
+    ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
+    ap.add_argument("--quick", action="store_true", help="10 s runs at 1,10,200 robots (a few minutes)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "fleet.json"))
     args = ap.parse_args()
+    if args.quick:
+        args.duration, args.robots = 10.0, "1,10,200"
+    load_before = os.getloadavg()[0]
     tmp = Path(tempfile.mkdtemp(prefix="insight-bench-"))
     model = Path(args.model) if args.model else default_model_path()
     if model is None:
@@ -68,31 +184,24 @@ def main() -> int:
         model = save_checkpoint(tmp / "model", net, CheckpointMeta(model=net.config))
     data = args.data or str(write_dataset(tmp / "data", synthetic_replay_dataset(
         24, seed=0, steps=(20, 40), action_tokens=(64, 65), vocab=2048)))
-    cpus = sorted(os.sched_getaffinity(0))
-    sidecar_cpu, fleet_cpu = (cpus[0], cpus[1]) if len(cpus) >= 2 else (None, None)
-    rows = []
-    for robots in [int(r) for r in args.robots.split(",")]:
-        with spawn_sidecar(model, cpu=sidecar_cpu) as sidecar:
-            out = tmp / f"fleet-{robots}.json"
-            cmd = [sys.executable, "-m", "insight_core.cli.main", "fleet", "--address", sidecar.grpc_address,
-                   "--data", data, "--robots", str(robots), "--rate", str(args.rate),
-                   "--duration", str(args.duration), "--transport", args.transport, "--out", str(out)]
-            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL,
-                           preexec_fn=(lambda: os.sched_setaffinity(0, {fleet_cpu})) if fleet_cpu is not None
-                           else None)
-            report = json.loads(out.read_text())
-        rows.append(report)
-        print(json.dumps({k: report[k] for k in ("robots", "offered_rate_hz", "achieved_rate_hz",
-                                                  "error_count", "latency_ms")}))
+    engines = [measure_engine(e, args, model, data, tmp) for e in args.engines.split(",")]
+    baseline = in_process(model, 5.0 if args.quick else 15.0)
+    print(json.dumps({"in_process": baseline}))
     result = {
         "benchmark": "fleet",
         "command": "python bench/fleet.py " + " ".join(sys.argv[1:]),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+                    "load_average_1m_before": load_before},
+        "note": "sidecar, fleet client and baselines share the machine's cores; taken while other "
+                "work ran on the machine unless load_average_1m_before is near 0",
         "data": "synthetic_replay_dataset (64 action tokens, top-K payloads)" if not args.data else args.data,
         "model": str(model),
-        "in_process_model_ms_batch1_64_tokens": model_time_ms(model),
-        "rows": rows,
+        "in_process_eager": baseline,
+        "engines": engines,
     }
+    for e in engines:
+        t = e["throughput"]
+        t["x_batch1_loop"] = t["steps_per_s"] / baseline["batch1_loop_steps_per_s"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

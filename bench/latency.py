@@ -1,13 +1,15 @@
 """Round-trip latency of the sidecar at 64 action tokens, at a 10 Hz step rate, open loop.
 
-    python bench/latency.py [--steps 300] [--rate-hz 10] [--out bench/results/latency.json]
+    python bench/latency.py [--quick] [--engines v1,v2] [--steps 300] [--rate-hz 10]
 
-Starts `insight serve` as its own process on free loopback ports with a random-init paper-sized
-strong model (seeded; no shipped model is needed), then for each transport sends one step every
-1/rate seconds on a fixed schedule (open loop: a slow reply does not delay the next send) and
-records the client-side round trip: gRPC unary, gRPC bidirectional stream, Zenoh query. Each step
-is the exact top-K payload (69 generated tokens = 64 action tokens + the 3 + 2 trimmed, K = 30).
-In the same run and on the same schedule it times the in-process costs: model forward alone,
+For each engine (v1: the previous commit's sidecar from a checkout, `git worktree add /tmp/v1
+d1b54d3`; v2: this one, default workers) starts `insight serve` as its own process on free
+loopback ports with a random-init paper-sized strong model (seeded; no shipped model is
+needed), then for each transport sends one step every 1/rate seconds on a fixed schedule (open
+loop: a slow reply does not delay the next send) and records the client-side round trip: gRPC
+unary, gRPC bidirectional stream, Zenoh query. Each step is the exact top-K payload (69
+generated tokens = 64 action tokens + the 3 + 2 trimmed, K = 30). In the same run and on the
+same schedule it times the in-process costs: model forward alone (the eager baseline),
 features + model, and the whole scoring core without a transport.
 """
 
@@ -18,9 +20,7 @@ import json
 import os
 import platform
 import queue
-import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -41,6 +41,7 @@ from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
 from insight_server.payload import StepInput
+from insight_server.process import spawn_sidecar
 from insight_server.service import ScoringCore
 
 ACTION_TOKENS = 64
@@ -65,7 +66,7 @@ def payload(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def summarize(seconds: list[float]) -> dict:
     a = np.asarray(seconds) * 1e3
     return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+            "p99_9_ms": float(np.percentile(a, 99.9)), "mean_ms": float(a.mean()), "max_ms": float(a.max())}
 
 
 def scheduled(fn, n: int, rate_hz: float) -> list:
@@ -115,17 +116,24 @@ def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
         core.close()
 
 
-def wait_serving(client: HelpClient, proc: subprocess.Popen, timeout_s: float = 120) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise SystemExit(f"insight serve exited with {proc.returncode}")
-        try:
-            client.model_info()
-            return
-        except Exception:
-            time.sleep(0.2)
-    raise SystemExit("insight serve did not come up")
+def transports(sidecar, zenoh_port: int, steps: list, n: int, rate_hz: float) -> dict:
+    """Round trips (and the replies' server-side times) of the three transports, one after the other."""
+    results = {}
+    with HelpClient(sidecar.grpc_address, deadline_s=2.0) as gc:
+        def req(i: int, episode: str):
+            lg, lse, ent = steps[i % len(steps)]
+            return top_k_request(lg, lse, ent, "bench", episode, i)
+
+        results["grpc_unary"] = open_loop(lambda i: gc.score(req(i, "unary")), n, rate_hz)
+        q: queue.Queue = queue.Queue()
+        replies = gc.stream(iter(q.get, None))
+        results["grpc_stream"] = open_loop(lambda i: (q.put(req(i, "stream")), next(replies))[1], n, rate_hz)
+        q.put(None)
+        with ZenohHelpClient(f"tcp/127.0.0.1:{zenoh_port}", deadline_s=2.0) as zc:
+            zc.wait_ready(10)
+            results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), n, rate_hz)
+    return {"round_trip": {k: summarize(v[0]) for k, v in results.items()},
+            "server_side": {k: summarize(v[1]) for k, v in results.items()}}
 
 
 def main() -> None:
@@ -134,62 +142,53 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
     ap.add_argument("--torch-threads", type=int, default=1, help="for the server and in-process alike")
+    ap.add_argument("--engines", default="v1,v2", help="v1: the previous commit's sidecar (--v1-tree)")
+    ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
+    ap.add_argument("--quick", action="store_true", help="100 steps per transport")
     args = ap.parse_args()
+    if args.quick:
+        args.steps = 100
     torch.set_num_threads(args.torch_threads)
     load_before = os.getloadavg()[0]  # other work on the machine skews everything below
     rng = np.random.default_rng(0)
     steps = [payload(rng) for _ in range(32)]
+    engines = {}
     with tempfile.TemporaryDirectory() as tmp:
         torch.manual_seed(0)
         config = ModelConfig()
         ckpt = save_checkpoint(Path(tmp) / "ckpt", build_model(config), CheckpointMeta(config))
         scorer = Scorer.from_checkpoint(ckpt)
-        grpc_port, zenoh_port = free_port(), free_port()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(ckpt),
-             "--grpc-address", f"127.0.0.1:{grpc_port}", "--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}",
-             "--metrics-address", "none", "--log-level", "WARNING", "--drain-s", "0",
-             "--torch-threads", str(args.torch_threads)])
-        results: dict = {}
-        try:
-            with HelpClient(f"127.0.0.1:{grpc_port}", deadline_s=2.0) as gc:
-                wait_serving(gc, proc)
-
-                def req(i: int, episode: str):
-                    lg, lse, ent = steps[i % len(steps)]
-                    return top_k_request(lg, lse, ent, "bench", episode, i)
-
-                results["grpc_unary"] = open_loop(lambda i: gc.score(req(i, "unary")), args.steps,
-                                                  args.rate_hz)
-                q: queue.Queue = queue.Queue()
-                replies = gc.stream(iter(q.get, None))
-                results["grpc_stream"] = open_loop(lambda i: (q.put(req(i, "stream")), next(replies))[1],
-                                                   args.steps, args.rate_hz)
-                q.put(None)
-                with ZenohHelpClient(f"tcp/127.0.0.1:{zenoh_port}", deadline_s=2.0) as zc:
-                    zc.wait_ready(10)
-                    results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), args.steps,
-                                                       args.rate_hz)
-            local = in_process(scorer, steps, args.steps, args.rate_hz)
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=30)
+        for engine in args.engines.split(","):
+            zenoh_port = free_port()
+            flags = ["--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}", "--drain-s", "0",
+                     "--torch-threads", str(args.torch_threads)]
+            with spawn_sidecar(ckpt, *flags, v1_tree=args.v1_tree if engine == "v1" else None) as sc:
+                engines[engine] = {"startup_s": sc.started_s,
+                                   **transports(sc, zenoh_port, steps, args.steps, args.rate_hz)}
+        local = in_process(scorer, steps, args.steps, args.rate_hz)
+    forward = local["model_forward"]["p50_ms"]
+    for e in engines.values():
+        e["stream_p50_x_eager_forward"] = e["round_trip"]["grpc_stream"]["p50_ms"] / forward
+        stream = e["round_trip"]["grpc_stream"]["p50_ms"]
+        e["p50_x_stream"] = {k: v["p50_ms"] / stream for k, v in e["round_trip"].items()}
     doc = {
         "what": f"round trip at {args.rate_hz:g} Hz open loop, exact top-K payload, "
                 f"{ACTION_TOKENS} action tokens ({T_RAW} generated), K={K}, strong model "
-                "(285,697 parameters, random init), server in its own process on loopback",
+                "(285,697 parameters, random init), server in its own process on loopback; v1 = the "
+                "previous commit's engine, v2 = this one (default workers), measured in this run",
         "command": " ".join(["python", "bench/latency.py", *sys.argv[1:]]),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
                     "load_average_1m_before": load_before},
-        "round_trip": {k: summarize(v[0]) for k, v in results.items()},
-        "server_side": {k: summarize(v[1]) for k, v in results.items()},
+        "engines": engines,
         "in_process": local,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
-    for name, s in doc["round_trip"].items():
-        print(f"{name:12s} round trip p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms")
+    for engine, e in engines.items():
+        for name, s in e["round_trip"].items():
+            print(f"{engine} {name:12s} round trip p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms  "
+                  f"p99.9 {s['p99_9_ms']:.3f} ms")
     for name, s in local.items():
         print(f"{name:18s} in-process p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms")
 

@@ -2,6 +2,8 @@
 
 The chosen ports are read from the sidecar's own JSON log line `sidecar serving`, so nothing
 races for a port. The process is optionally pinned to one CPU and always stopped on exit.
+`v1_tree` runs another checkout's sidecar instead (benchmarks compare engines in one run): its
+folder must hold insight_core/, server/ and client/ (e.g. `git worktree add /tmp/v1 d1b54d3`).
 """
 
 from __future__ import annotations
@@ -11,7 +13,9 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,21 +31,29 @@ class SidecarProcess:
     grpc_port: int
     metrics_port: int
     log: list[dict] = field(default_factory=list)
+    started_s: float = 0.0  # from the start of the process to its "sidecar serving" line
+    worker_pids: list[int] = field(default_factory=list)  # the worker processes (several workers)
 
     @property
     def grpc_address(self) -> str:
         return f"127.0.0.1:{self.grpc_port}"
 
-    def rss_bytes(self) -> int:
-        """Resident memory of the process (Linux /proc)."""
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+    def rss_bytes(self, pid: int | None = None) -> int:
+        """Resident memory of the process, or of `pid` (Linux /proc)."""
+        pid = self.proc.pid if pid is None else pid
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024
-        raise RuntimeError(f"no VmRSS for pid {self.proc.pid}")
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+
+    def total_rss_bytes(self) -> int:
+        """The parent's and every worker's resident memory."""
+        return sum(self.rss_bytes(p) for p in (self.proc.pid, *self.worker_pids))
 
 
 @contextlib.contextmanager
-def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None) -> Iterator[SidecarProcess]:
+def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
+                  v1_tree: str | Path | None = None) -> Iterator[SidecarProcess]:
     """`insight serve` on 127.0.0.1 port 0 (gRPC, metrics); Zenoh off unless flagged.
 
     `model` None serves the shipped default model (what `insight serve` alone does).
@@ -52,8 +64,12 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None)
     if "--zenoh-endpoint" not in flags:
         cmd += ["--zenoh-endpoint", "none"]
     pin = (lambda: os.sched_setaffinity(0, {cpu})) if cpu is not None else None
+    env, cwd = None, None
+    if v1_tree is not None:
+        cwd, env = str(v1_tree), {**os.environ, "PYTHONPATH": _v1_path(Path(v1_tree))}
+    t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            preexec_fn=pin)
+                            preexec_fn=pin, env=env, cwd=cwd)
     log: list[dict] = []
     ready = threading.Event()
 
@@ -70,7 +86,8 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None)
         if not ready.wait(START_TIMEOUT_S) or proc.poll() is not None:
             raise RuntimeError(f"sidecar did not start (exit {proc.poll()}): {log[-5:]}")
         serving = next(e for e in log if e.get("msg") == "sidecar serving")
-        yield SidecarProcess(proc, serving["grpc_port"], serving["metrics_port"], log)
+        yield SidecarProcess(proc, serving["grpc_port"], serving["metrics_port"], log,
+                             time.monotonic() - t0, serving.get("worker_pids", []))
     finally:
         proc.terminate()
         try:
@@ -78,3 +95,12 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def _v1_path(tree: Path) -> str:
+    """A PYTHONPATH under which `tree`'s server/ and client/ import as insight_server and
+    insight_client (insight_core comes from the working directory, `tree`)."""
+    links = Path(tempfile.mkdtemp(prefix="insight-v1-path-"))
+    for name, folder in (("insight_server", "server"), ("insight_client", "client")):
+        (links / name).symlink_to(tree / folder)
+    return str(links)
