@@ -31,6 +31,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadline", type=float, default=0.05, help="per-step sidecar deadline, seconds")
     p.add_argument("--fail-safe", choices=["ask_for_help", "proceed"], default="ask_for_help",
                    help="the decision when the sidecar cannot answer in time")
+    p.add_argument("--max-frame-bytes", type=int, default=32 * 1024 * 1024,
+                   help="largest observation frame; bigger ones close the connection (1009)")
+    p.add_argument("--auth-token-file", help="file with the token clients send (openpi-client api_key)")
+    p.add_argument("--tls-cert", help="PEM certificate chain: serve wss://")
+    p.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    p.add_argument("--tls-client-ca", help="PEM CA client certificates must chain to (mutual TLS)")
+    p.add_argument("--allow-insecure", action="store_true",
+                   help="serve a non-loopback --host without TLS and a token")
+    p.add_argument("--sidecar-token-file", help="file with the sidecar's scoring token")
+    p.add_argument("--sidecar-ca", help="PEM CA of the sidecar's TLS certificate (gRPC: implies TLS)")
+    p.add_argument("--sidecar-cert", help="PEM client certificate for the sidecar (mutual TLS)")
+    p.add_argument("--sidecar-key", help="PEM private key of --sidecar-cert")
     p.set_defaults(func=_serve)
 
 
@@ -52,28 +64,39 @@ def _kwargs(pairs: list[str]) -> dict[str, str]:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from insight_client.net import read_token
     from insight_client.openpi_policy import HelpGatedPolicy
-    from insight_client.openpi_server import PolicyServer
+    from insight_client.openpi_server import PolicyServer, server_ssl_context
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     policy = load_factory(args.policy)(**_kwargs(args.policy_arg))
     client = None
     if args.sidecar != "none":
         if args.transport == "zenoh":
-            from insight_client.zenoh_client import ZenohHelpClient
+            from insight_client.zenoh_client import ZenohHelpClient, ZenohTls
 
-            client = ZenohHelpClient(args.sidecar, deadline_s=args.deadline, fail_safe=args.fail_safe)
+            tls = (ZenohTls(args.sidecar_ca, args.sidecar_cert, args.sidecar_key,
+                            mtls=args.sidecar_cert is not None)
+                   if args.sidecar_ca or args.sidecar_cert else None)
+            client = ZenohHelpClient(args.sidecar, deadline_s=args.deadline, fail_safe=args.fail_safe,
+                                     tls=tls)
         else:
             from insight_client.grpc_client import HelpClient
 
-            client = HelpClient(args.sidecar, deadline_s=args.deadline, fail_safe=args.fail_safe)
+            client = HelpClient(args.sidecar, deadline_s=args.deadline, fail_safe=args.fail_safe,
+                                root_cert=args.sidecar_ca, client_cert=args.sidecar_cert,
+                                client_key=args.sidecar_key,
+                                token=read_token(args.sidecar_token_file, "--sidecar-token-file"))
         policy = HelpGatedPolicy(policy, client, robot_id=args.robot_id)
 
     def listening(port: int) -> None:
         print(json.dumps({"listening": True, "host": args.host, "port": port}), flush=True)
 
     try:
-        PolicyServer(policy, args.host, args.port).run(listening)
+        ssl = server_ssl_context(args.tls_cert, args.tls_key, args.tls_client_ca) if args.tls_cert else None
+        PolicyServer(policy, args.host, args.port, max_frame_bytes=args.max_frame_bytes,
+                     token=read_token(args.auth_token_file, "--auth-token-file"), ssl=ssl,
+                     allow_insecure=args.allow_insecure).run(listening)
     finally:
         if client is not None:
             client.close()

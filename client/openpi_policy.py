@@ -83,25 +83,32 @@ class HelpGatedPolicy:
     def metadata(self) -> dict[str, Any]:
         return {**self._metadata, "insight_help_fields": list(HELP_FIELDS)}
 
+    def for_connection(self) -> HelpGatedPolicy:
+        """A wrapper with its own episode state over the same policy and client (the openpi server
+        gives each websocket connection one: a bad frame on one never affects another)."""
+        return HelpGatedPolicy(self._policy, self._client, self.robot_id, self._tokens, self._metadata)
+
     def infer(self, obs: dict) -> dict:
         obs = dict(obs)
         robot = str(obs.pop("insight_robot_id", self.robot_id))
         episode = obs.pop("insight_episode_id", None)
         task = str(obs.pop("insight_task", ""))
+        # The episode changes only once a step of it was answered: a refused id changes nothing.
+        episode_id, step = self._episode, self._step
         if episode is not None and str(episode) != self._episode:
-            self._episode, self._step = str(episode), 0
+            episode_id, step = str(episode), 0
         start = time.monotonic()
         out = dict(self._policy.infer(obs))
         if "policy_timing" not in out:
             out["policy_timing"] = {"infer_ms": (time.monotonic() - start) * 1e3}
         tokens = self._tokens() if self._tokens is not None else out
-        request = step_request(tokens, robot, self._episode, self._step, task)
+        request = step_request(tokens, robot, episode_id, step, task)
         for key in TOKEN_KEYS:
             out.pop(key, None)
         scored_at = time.monotonic()
         decision = self._client.decide(request)
         out.update(help_fields(decision, (time.monotonic() - scored_at) * 1e3))
-        self._step += 1
+        self._episode, self._step = episode_id, step + 1
         return out
 
     def reset(self) -> None:

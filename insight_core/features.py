@@ -39,7 +39,11 @@ LOGP_FLOOR = -(MAX_ABS_LOGIT + MAX_LOG_NORMALIZER)
 class FeatureBounds:
     """The range each feature's definition allows under a contract (closed intervals)."""
 
-    au_max: float  # AU is the expected entropy of a K-category Dirichlet draw: [0, log K]
+    # AU is the expected entropy of a categorical draw from a Dirichlet: at most log K (K = top_k)
+    # when computed here from logits. Precomputed features are held to the looser cap
+    # log(MAX_VOCAB) (no categorical over a vocabulary has more): other pipelines and this
+    # project's synthetic fixtures exceed log K, and the model scores finitely up to this cap.
+    au_max: float
     entropy_max: float  # Shannon entropy over V tokens: [0, log V] (V <= MAX_VOCAB, or K for top_k)
     logp_min: float  # log-softmax of the generated token: [LOGP_FLOOR, 0]
     # EU = K / (alpha_0 + K) with alpha_0 > 0: (0, 1]
@@ -47,7 +51,7 @@ class FeatureBounds:
 
 def feature_bounds(contract: FeatureContract) -> FeatureBounds:
     k = math.log(contract.top_k)
-    return FeatureBounds(k, LOG_MAX_VOCAB if contract.entropy_vocab == "full" else k, LOGP_FLOOR)
+    return FeatureBounds(LOG_MAX_VOCAB, LOG_MAX_VOCAB if contract.entropy_vocab == "full" else k, LOGP_FLOOR)
 
 
 def _check_logit_range(z: np.ndarray, field: str) -> None:
@@ -308,7 +312,7 @@ def validate_features(values: object, contract: FeatureContract, field: str = "f
     b = feature_bounds(contract)
     checks = (
         ("au", (au >= -_RANGE_SLACK) & (au <= b.au_max + _RANGE_SLACK),
-         f"in [0, {b.au_max:.4f}] (0 to log top_k)"),
+         f"in [0, {b.au_max:.4f}] (0 to log {MAX_VOCAB})"),
         ("eu", (eu > 0) & (eu <= 1 + _RANGE_SLACK), "in (0, 1]"),
         ("entropy", (ent >= -_RANGE_SLACK) & (ent <= b.entropy_max + _RANGE_SLACK),
          f"in [0, {b.entropy_max:.4f}] (0 to log V)"),

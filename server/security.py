@@ -16,8 +16,6 @@ What a token grants, rotation and logging: deploy/SECURITY.md.
 
 from __future__ import annotations
 
-import hmac
-import ipaddress
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -25,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from insight_client.net import MIN_TOKEN_CHARS, bearer, is_loopback, read_token, token_ok
 from insight_core.errors import InsightError
 
 log = logging.getLogger(__name__)
@@ -32,23 +31,9 @@ log = logging.getLogger(__name__)
 ADMIN_SERVICE = "insight.v1.AdminService"
 # Services any caller may use: the health check (kubelet probes, load balancers) carries nothing.
 OPEN_SERVICES = frozenset({"grpc.health.v1.Health"})
-# A token shorter than this is a configuration mistake (a guessable secret).
-MIN_TOKEN_CHARS = 16
 LISTENERS = ("grpc", "zenoh", "metrics", "openpi")
-
-
-def read_token(path: str | None, field: str = "auth_token_file") -> str | None:
-    """The token in `path` (surrounding whitespace stripped); None without a path."""
-    if path is None:
-        return None
-    try:
-        token = Path(path).read_text().strip()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InsightError(field, "a readable file holding the token", f"{path}: {e}") from None
-    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() for c in token):
-        raise InsightError(field, f"a token of at least {MIN_TOKEN_CHARS} non-space characters",
-                           f"{len(token)} characters in {path}")
-    return token
+__all__ = ["MIN_TOKEN_CHARS", "AuthInterceptor", "Listener", "TlsFiles", "check_exposure",
+           "check_serve_exposure", "is_loopback", "read_token", "server_credentials", "zenoh_tls"]
 
 
 def _read(path: str, field: str) -> bytes:
@@ -97,22 +82,12 @@ def server_credentials(config: Any) -> Any:
                                        root_certificates=ca, require_client_auth=ca is not None)
 
 
-def bearer(metadata: Sequence[tuple[str, Any]] | None) -> str | None:
-    """The token of an `authorization: Bearer <token>` (or openpi's `Api-Key <token>`) entry."""
+def bearer_of(metadata: Sequence[tuple[str, Any]] | None) -> str | None:
+    """The bearer token of a call's `authorization` metadata entry."""
     for key, value in metadata or ():
         if key.lower() == "authorization":
-            text = value.decode() if isinstance(value, bytes) else str(value)
-            scheme, _, token = text.strip().partition(" ")
-            if scheme.lower() in ("bearer", "api-key") and token:
-                return token.strip()
+            return bearer(value)
     return None
-
-
-def token_ok(expected: str | None, given: str | None) -> bool:
-    """Constant-time comparison; no expected token: anything passes."""
-    if expected is None:
-        return True
-    return given is not None and hmac.compare_digest(expected.encode(), given.encode())
 
 
 class _RateLimitedLog:
@@ -142,8 +117,8 @@ def decide(method: str, metadata: Sequence[tuple[str, Any]] | None, scoring_toke
     if service == ADMIN_SERVICE:
         if admin_token is None:
             return None if admin_allowed else ("PERMISSION_DENIED", "admin_disabled")
-        return None if token_ok(admin_token, bearer(metadata)) else ("UNAUTHENTICATED", "unauthenticated")
-    return None if token_ok(scoring_token, bearer(metadata)) else ("UNAUTHENTICATED", "unauthenticated")
+        return None if token_ok(admin_token, bearer_of(metadata)) else ("UNAUTHENTICATED", "unauthenticated")
+    return None if token_ok(scoring_token, bearer_of(metadata)) else ("UNAUTHENTICATED", "unauthenticated")
 
 
 _MESSAGES = {
@@ -214,27 +189,6 @@ def _refusing(handler: Any, code: str, message: str) -> Any:
 
 
 # --- exposure -----------------------------------------------------------------------------------
-
-def host_of(address: str) -> str:
-    """The host of `host:port`, `[v6]:port` or a Zenoh endpoint `proto/host:port[#...]`."""
-    address = address.split("#", 1)[0]
-    if "/" in address:
-        address = address.split("/", 1)[1]
-    host = address.rpartition(":")[0] if ":" in address else address
-    return host.strip("[]")
-
-
-def is_loopback(address: str) -> bool:
-    """True when `address` binds only the loopback interface (0.0.0.0 and names other than
-    localhost are not)."""
-    host = host_of(address)
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
 
 @dataclass(frozen=True)
 class Listener:

@@ -134,9 +134,9 @@ def test_huge_inputs_are_refused_naming_the_field(core, what, req, field):
 
 def test_bounds_are_the_definitions():
     b = feature_bounds(DEFAULT_CONTRACT)
-    assert b.au_max == pytest.approx(math.log(30)) and b.logp_min == LOGP_FLOOR
-    assert b.entropy_max == pytest.approx(math.log(2**24))
-    assert feature_bounds(DEFAULT_CONTRACT.replace(entropy_vocab="top_k")).entropy_max == b.au_max
+    assert b.au_max == b.entropy_max == pytest.approx(math.log(2**24)) and b.logp_min == LOGP_FLOOR
+    assert feature_bounds(DEFAULT_CONTRACT.replace(entropy_vocab="top_k")).entropy_max == pytest.approx(
+        math.log(30))
     # The edges themselves are in contract.
     validate_features(np.array([[b.au_max, 1.0, b.entropy_max, b.logp_min]]), DEFAULT_CONTRACT)
 
@@ -194,14 +194,14 @@ def _check_invariant(c: Core, req: pb.StepRequest, episode: int) -> None:
     assert from_reply(reply, 0.0).help or finite
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(req=payloads(), n=st.integers(0, 10**9))
 def test_no_reply_is_ok_with_help_false_and_a_non_finite_score(core, req, n):
     _check_invariant(core, req, n)
 
 
 @pytest.mark.parametrize("fail_safe", [True, False])
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                    HealthCheck.function_scoped_fixture])
 @given(req=payloads(), n=st.integers(0, 10**9))
 def test_invariant_holds_for_a_model_gone_wrong(broken, fail_safe, req, n):

@@ -160,7 +160,7 @@ def test_tls_file_errors_name_the_field(tmp_path, pki):
         server_credentials(TlsFiles(str(tmp_path / "missing.pem"), str(pki.server_key)))
     short = tmp_path / "t"
     short.write_text("abc\n")
-    with pytest.raises(InsightError, match="at least 16"):
+    with pytest.raises(ValueError, match="auth_token_file: expected a token of at least 16"):
         read_token(str(short))
     short.write_text(f"  {TOKEN}\n")
     assert read_token(str(short)) == TOKEN

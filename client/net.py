@@ -1,0 +1,64 @@
+"""Listener addresses: is one reachable beyond this machine? (shared by the sidecar's exposure
+check and the openpi policy server; torch- and grpc-free)."""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+from pathlib import Path
+
+# A token shorter than this is a configuration mistake (a guessable secret).
+MIN_TOKEN_CHARS = 16
+
+
+def read_token(path: str | None, field: str = "auth_token_file") -> str | None:
+    """The token in `path` (surrounding whitespace stripped); None without a path. Raises
+    ValueError (an InsightError on the server) naming `field`."""
+    if path is None:
+        return None
+    try:
+        token = Path(path).read_text().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{field}: expected a readable file holding the token, got {path}: {e}") from None
+    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() for c in token):
+        raise ValueError(f"{field}: expected a token of at least {MIN_TOKEN_CHARS} non-space characters, "
+                         f"got {len(token)} characters in {path}")
+    return token
+
+
+def host_of(address: str) -> str:
+    """The host of `host:port`, `[v6]:port`, a bare host, or a Zenoh endpoint `proto/host:port[#...]`."""
+    address = address.split("#", 1)[0]
+    if "/" in address:
+        address = address.split("/", 1)[1]
+    if address.startswith("["):
+        return address[1:].partition("]")[0]
+    return address.rpartition(":")[0] if address.count(":") == 1 else address
+
+
+def is_loopback(address: str) -> bool:
+    """True when `address` binds only the loopback interface (0.0.0.0, :: and names other than
+    localhost are not)."""
+    host = host_of(address)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def bearer(value: str | bytes | None) -> str | None:
+    """The token of an `Authorization` value `Bearer <token>` (or openpi-client's `Api-Key <token>`)."""
+    if value is None:
+        return None
+    text = value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+    scheme, _, token = text.strip().partition(" ")
+    return token.strip() or None if scheme.lower() in ("bearer", "api-key") else None
+
+
+def token_ok(expected: str | None, given: str | None) -> bool:
+    """Constant-time comparison; no expected token: anything passes."""
+    if expected is None:
+        return True
+    return given is not None and hmac.compare_digest(expected.encode(), given.encode())

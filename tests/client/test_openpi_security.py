@@ -1,0 +1,151 @@
+"""The openpi policy server hardened: a frame size limit, a token on the websocket upgrade, wss://
+with (mutual) TLS, the exposure check, and per-connection state (a bad frame on one connection
+never affects another). The sidecar behind HelpGatedPolicy is a real in-process scoring core on
+a Zenoh bridge (explicit 127.0.0.1 endpoint, scouting off)."""
+
+from __future__ import annotations
+
+import ssl
+
+import numpy as np
+import pytest
+from prometheus_client import CollectorRegistry
+
+from insight_client.openpi_msgpack import packb, unpackb
+from insight_client.openpi_policy import HelpGatedPolicy
+from insight_client.openpi_server import PolicyServer, server_ssl_context
+from insight_client.zenoh_client import ZenohHelpClient
+from insight_core.scoring import Scorer
+from insight_server.metrics import Metrics
+from insight_server.models import ModelHolder
+from insight_server.service import ScoringCore
+from insight_server.zenoh_bridge import ZenohBridge
+from tests.client.conftest import free_port
+from tests.client.scripted_policy import make
+from tests.server.certs import make_pki
+from tests.server.conftest import write_checkpoint
+
+pytest.importorskip("msgpack")
+websockets_sync = pytest.importorskip("websockets.sync.client")
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus  # noqa: E402
+
+OBS = {"state": np.array([0.1, 0.2, 0.3, 0.4], np.float32), "prompt": "reach"}
+TOKEN = "openpi-token-0123456789abcdef"
+
+
+@pytest.fixture(scope="module")
+def decider(tmp_path_factory):
+    """A ZenohHelpClient of a real in-process sidecar core."""
+    scorer = Scorer.from_checkpoint(write_checkpoint(tmp_path_factory.mktemp("op") / "m", 0))
+    metrics = Metrics(CollectorRegistry())
+    core = ScoringCore(ModelHolder(scorer, None, metrics), metrics)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bridge = ZenohBridge(core, [endpoint])
+    client = ZenohHelpClient(endpoint, deadline_s=5.0)
+    client.wait_ready(10.0)
+    yield client
+    client.close()
+    bridge.stop()
+    core.close()
+
+
+def _connect(port: int, **kw):
+    return websockets_sync.connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, **kw)
+
+
+def _served(connect) -> bool:
+    """True when a connection opens and a step is answered (a refusal at any stage: False)."""
+    try:
+        with connect() as ws:
+            ws.recv()
+            ws.send(packb(OBS))
+            return "insight_scored" in unpackb(ws.recv())
+    except (OSError, ssl.SSLError, ConnectionClosed, InvalidHandshake, TimeoutError):
+        return False
+
+
+def test_frames_over_the_limit_close_only_that_connection(decider):
+    server = PolicyServer(HelpGatedPolicy(make(), decider), "127.0.0.1", 0, max_frame_bytes=64 * 1024)
+    with server.running() as port:
+        with _connect(port) as ws:
+            ws.recv()
+            ws.send(packb({**OBS, "pad": np.zeros(100_000, np.uint8)}))  # 100 kB > 64 KiB
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv()
+            assert closed.value.rcvd.code == 1009
+        with _connect(port) as ws:  # the server is fine
+            ws.recv()
+            ws.send(packb(OBS))
+            assert unpackb(ws.recv())["insight_scored"]
+    assert server.rejected["too_large"] == 1
+
+
+def test_token_on_the_upgrade(decider):
+    server = PolicyServer(HelpGatedPolicy(make(), decider), "127.0.0.1", 0, token=TOKEN)
+    with server.running() as port:
+        for headers in (None, {"Authorization": "Api-Key wrong-token-0123456789"},
+                        {"Authorization": f"Basic {TOKEN}"}):
+            with pytest.raises(InvalidStatus) as refused:
+                _connect(port, additional_headers=headers).close()
+            assert refused.value.response.status_code == 401
+        for scheme in ("Api-Key", "Bearer"):  # openpi-client's api_key sends Api-Key
+            with _connect(port, additional_headers={"Authorization": f"{scheme} {TOKEN}"}) as ws:
+                ws.recv()
+                ws.send(packb(OBS))
+                assert unpackb(ws.recv())["insight_scored"]
+    assert server.rejected["unauthenticated"] == 3
+
+
+def test_wss_with_mutual_tls(decider, tmp_path):
+    pki = make_pki(tmp_path / "pki")
+    ctx = server_ssl_context(str(pki.server_cert), str(pki.server_key), str(pki.ca))
+    server = PolicyServer(HelpGatedPolicy(make(), decider), "127.0.0.1", 0, ssl=ctx, token=TOKEN)
+
+    def client_ctx(cert=None, key=None) -> ssl.SSLContext:
+        c = ssl.create_default_context(cafile=str(pki.ca))
+        if cert:
+            c.load_cert_chain(str(cert), str(key))
+        return c
+
+    auth = {"Authorization": f"Api-Key {TOKEN}"}
+    with server.running() as port:
+        url = f"wss://127.0.0.1:{port}"
+        with websockets_sync.connect(url, ssl=client_ctx(pki.client_cert, pki.client_key),
+                                     additional_headers=auth, max_size=None) as ws:
+            ws.recv()
+            ws.send(packb(OBS))
+            assert unpackb(ws.recv())["insight_scored"]
+        for bad in (client_ctx(), client_ctx(pki.rogue_cert, pki.rogue_key)):
+            assert not _served(lambda bad=bad: websockets_sync.connect(url, ssl=bad, additional_headers=auth))
+        assert not _served(lambda: _connect(port, additional_headers=auth, open_timeout=2))  # ws:// to wss
+
+def test_exposure_check():
+    with pytest.raises(ValueError, match="without TLS and without a token"):
+        PolicyServer(object(), "0.0.0.0", 0).check_exposure()
+    with pytest.raises(ValueError, match="without TLS"):
+        PolicyServer(object(), "0.0.0.0", 0, token=TOKEN).check_exposure()
+    PolicyServer(object(), "0.0.0.0", 0, allow_insecure=True).check_exposure()
+    PolicyServer(object(), "127.0.0.1", 0).check_exposure()
+    with pytest.raises(RuntimeError, match="openpi listener"), PolicyServer(object(), "0.0.0.0", 0).running():
+        pass
+
+
+def test_a_bad_frame_on_one_connection_never_affects_another(decider):
+    gated = HelpGatedPolicy(make(), decider, robot_id="shared")
+    with PolicyServer(gated, "127.0.0.1", 0).running() as port:
+        with _connect(port) as a, _connect(port) as b:
+            a.recv(), b.recv()
+            b.send(packb({**OBS, "insight_episode_id": "ep-b"}))
+            assert unpackb(b.recv())["insight_step_index"] == 0
+            a.send(packb({**OBS, "insight_episode_id": "bad/id"}))  # refused by the sidecar
+            err = a.recv()
+            assert isinstance(err, str) and "episode_id" in err
+            b.send(packb(OBS))  # same connection, no id: continues its own episode
+            reply = unpackb(b.recv())
+            assert reply["insight_scored"] and reply["insight_episode_id"] == "ep-b"
+            assert reply["insight_step_index"] == 1
+        with _connect(port) as c:  # a new connection starts clean
+            c.recv()
+            c.send(packb(OBS))
+            reply = unpackb(c.recv())
+            assert reply["insight_scored"] and reply["insight_step_index"] == 0
