@@ -1,5 +1,9 @@
 """From per-fold predictions to the results document: metric rows, Wilcoxon tests, real-time.
 
+The row and timeline functions take the decode-failure rule (`decode_failed_asks`: a step whose action failed
+to decode counts as flagged for every method, as deployed; False: the methods' own flags, as in
+the paper, whose policy has no such steps).
+
 Rows: one per method x test labels, with `per_fold` (metric -> list over folds), `mean` and
 `std` (population std over folds, NaN folds skipped) and `pooled` (metrics of the summed
 confusion matrix over folds). Wilcoxon: paired two-sided signed-rank test across folds between
@@ -22,10 +26,13 @@ from insight_core.metrics import CLASSIFICATION, RANKING, REALTIME, classificati
 COUNTS = ("tp", "fp", "fn", "tn")
 
 
-def test_set(fold: FoldPredictions, method: str, labels: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def test_set(
+    fold: FoldPredictions, method: str, labels: str, decode_failed_asks: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(y_true, flags, scores) of one method on one fold's test set under strong or weak labels."""
     ys, preds, scores = [], [], []
-    for ep, (score, flags) in zip(fold.test, fold.outputs[method]):
+    all_flags = fold.flags(method, decode_failed_asks)
+    for ep, (score, _), flags in zip(fold.test, fold.outputs[method], all_flags):
         if labels == "strong":
             keep = ep.labels >= 0
             ys.append(ep.labels[keep])
@@ -52,13 +59,15 @@ def _summary(per_fold: dict[str, list[float]]) -> tuple[dict[str, float], dict[s
     return mean, std
 
 
-def metric_rows(folds: Sequence[FoldPredictions], methods: Sequence[str]) -> list[dict]:
+def metric_rows(
+    folds: Sequence[FoldPredictions], methods: Sequence[str], decode_failed_asks: bool = True
+) -> list[dict]:
     rows = []
     for method in methods:
         for labels in TEST_LABELS:
             per_fold: dict[str, list[float]] = {k: [] for k in (*CLASSIFICATION, *RANKING, *COUNTS, "n")}
             for fold in folds:
-                y, pred, score = test_set(fold, method, labels)
+                y, pred, score = test_set(fold, method, labels, decode_failed_asks)
                 m = classification(y, pred, score) if y.size else {}
                 for k in per_fold:
                     per_fold[k].append(float(y.size) if k == "n" else m.get(k, math.nan))
@@ -123,12 +132,15 @@ def wilcoxon_tests(rows: Sequence[dict]) -> list[dict]:
     return tests
 
 
-def realtime_rows(folds: Sequence[FoldPredictions], methods: Sequence[str]) -> list[dict]:
+def realtime_rows(
+    folds: Sequence[FoldPredictions], methods: Sequence[str], decode_failed_asks: bool = True
+) -> list[dict]:
     rows = []
     for method in methods:
         per_fold: dict[str, list[float]] = {k: [] for k in REALTIME}
         for fold in folds:
-            eps = [(flags, ep.outcome) for ep, (_, flags) in zip(fold.test, fold.outputs[method])]
+            flags = fold.flags(method, decode_failed_asks)
+            eps = [(f, ep.outcome) for ep, f in zip(fold.test, flags)]
             m = realtime([f for f, _ in eps], [o for _, o in eps])
             for k in REALTIME:
                 per_fold[k].append(m[k])
@@ -145,7 +157,9 @@ def realtime_rows(folds: Sequence[FoldPredictions], methods: Sequence[str]) -> l
     return rows
 
 
-def timeline(folds: Sequence[FoldPredictions], episode_id: str | None) -> dict | None:
+def timeline(
+    folds: Sequence[FoldPredictions], episode_id: str | None, decode_failed_asks: bool = True
+) -> dict | None:
     """One test episode's per-step view (default: the first failed test episode of fold 0)."""
     for fold in folds:
         for i, ep in enumerate(fold.test):
@@ -161,14 +175,14 @@ def timeline(folds: Sequence[FoldPredictions], episode_id: str | None) -> dict |
                     "methods": {
                         m: {
                             "score": out[i][0].tolist(),
-                            "flags": out[i][1].tolist(),
+                            "flags": fold.flags(m, decode_failed_asks)[i].tolist(),
                             "threshold": fold.thresholds[m],
                         }
                         for m, out in fold.outputs.items()
                     },
                 }
         if episode_id is None:  # fold 0 has no failed episode: its first episode
-            return timeline(folds, fold.test[0].episode_id) if fold.test else None
+            return timeline(folds, fold.test[0].episode_id, decode_failed_asks) if fold.test else None
     return None
 
 

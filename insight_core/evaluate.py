@@ -7,14 +7,28 @@ episodes (cross-validation); with `test` (a second dataset) every fold's models 
 of it (the paper's distribution-shift and transfer settings). A strong test scores labelled steps;
 a weak test scores episodes with a known outcome, flagged when any step is.
 `insight_core.evalstats` turns the per-fold predictions into the results document.
+
+Folds are the project's (`episode_folds`, seeded shuffle; validation by `stratified_split`) or,
+with `splits="release"`, exactly the official release's (scikit-learn `KFold(10, shuffle=True,
+random_state=42)`, validation `StratifiedShuffleSplit(0.12, random_state=42 + fold)`).
+With an output folder each fold's predictions are written as the fold finishes
+(`OUT/folds/fold_<k>.npz` arrays + `fold_<k>.json`, no pickle) and a rerun with the same config
+and data loads finished folds instead of training them again; `jobs` > 1 runs folds in parallel
+worker processes (forked; each writes its fold files, the parent reads them back).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
+import multiprocessing
+import os
+import tempfile
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,10 +37,11 @@ from scipy.special import expit
 from tqdm import tqdm
 
 from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
+from insight_core.config_io import to_dict
 from insight_core.conformal import ConformalConfig, calibrate, step_scores
 from insight_core.errors import InsightError
 from insight_core.records import EpisodeRecord, RolloutDataset
-from insight_core.splits import episode_folds
+from insight_core.splits import episode_folds, release_folds, release_validation
 from insight_core.train import step_logits, train_model
 from insight_core.train_config import TrainConfig
 
@@ -40,6 +55,7 @@ METHODS = (
     "cp-w-perplexity",
 )
 TEST_LABELS = ("strong", "weak")
+SPLITS = ("project", "release")
 
 
 def train_labels(method: str) -> str:
@@ -53,8 +69,11 @@ class EvalConfig:
 
     # Folds over episodes.
     folds: int = 10
-    # Seed of the fold shuffle (training seeds come from `train`).
+    # Seed of the fold shuffle (training seeds come from `train`); "project" splits only.
     seed: int = 1337
+    # "project" (seeded shuffle, `stratified_split` validation) or "release" (the official
+    # release's scikit-learn splits, seeds 42 and 42 + fold).
+    splits: str = "project"
     # Methods to compare (see METHODS).
     methods: tuple[str, ...] = METHODS
     # Training recipe of both INSIGHT models (`supervision` is set per model).
@@ -66,11 +85,14 @@ class EvalConfig:
     # CP false-ask level (with cp_control "false_ask").
     alpha: float = 0.1
     # A step whose action failed to decode asks for help whatever the method says (as deployed).
+    # The headline rows follow this; the results also hold every row under the other rule.
     decode_failed_asks: bool = True
     # Write each fold's INSIGHT checkpoints under OUT/models/fold_<k>/<method>.
     save_models: bool = False
 
     def __post_init__(self) -> None:
+        if self.splits not in SPLITS:
+            raise InsightError("splits", f"one of {list(SPLITS)}", self.splits)
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise InsightError("methods", f"a non-empty subset of {list(METHODS)}", list(self.methods))
@@ -94,13 +116,21 @@ class FoldPredictions:
 
     fold: int
     test: tuple[EpisodeRecord, ...]
-    # method -> per test episode: (scores (S,) float64, flags (S,) bool).
+    # method -> per test episode: (scores (S,) float64, the method's own flags (S,) bool, before
+    # the decode-failure rule; `flags` applies it).
     outputs: dict[str, list[tuple[np.ndarray, np.ndarray]]]
     # method -> its decision threshold (probability for INSIGHT, tau on the score for CP).
     thresholds: dict[str, float]
     seconds: float
     # INSIGHT method -> {"epochs", "best_epoch", "seconds"} of its training.
     training: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def flags(self, method: str, decode_failed_asks: bool) -> list[np.ndarray]:
+        """Per test episode, the method's flags, OR its decode failures when they ask for help."""
+        out = [f for _, f in self.outputs[method]]
+        if not decode_failed_asks:
+            return out
+        return [f | np.array([s.decode_failed for s in ep.steps], bool) for f, ep in zip(out, self.test)]
 
 
 def _episode_inputs(episodes: Sequence[EpisodeRecord]) -> list[tuple[list[np.ndarray], np.ndarray, int]]:
@@ -120,11 +150,15 @@ def predict_fold(
     contract,
     models_dir: Path | None = None,
     progress: bool = True,
+    val: Sequence[EpisodeRecord] | None = None,
 ) -> FoldPredictions:
+    """Train/calibrate every method on `train` (INSIGHT validation: `val` when given, else split
+    from `train`) and score every step of `test`."""
     start = time.perf_counter()
     test_feats = [s.features for ep in test for s in ep.steps]
-    failed = np.array([s.decode_failed for ep in test for s in ep.steps]) & config.decode_failed_asks
     outputs, thresholds, training = {}, {}, {}
+    val_ids = {id(ep) for ep in val or ()}
+    fit = [ep for ep in train if id(ep) not in val_ids]
     for method in config.methods:
         if method.startswith("insight-"):
             kind = method.split("-")[1]
@@ -132,7 +166,7 @@ def predict_fold(
                 config.train, supervision=kind, model=dataclasses.replace(config.train.model, kind=kind)
             )
             t0 = time.perf_counter()
-            result = train_model(list(train), tc, progress=progress, desc=f"fold {fold} {kind}")
+            result = train_model(fit, tc, val_episodes=val, progress=progress, desc=f"fold {fold} {kind}")
             training[method] = {
                 "epochs": len(result.history),
                 "best_epoch": result.best_epoch,
@@ -153,9 +187,127 @@ def predict_fold(
             trigger = calibrate(config.conformal(method), _episode_inputs(train))
             score = step_scores(test_feats, trigger.config.score)
             flags, thresholds[method] = trigger.decide(score), trigger.tau
-        flags = flags | failed
         outputs[method] = list(zip(_split_by_episode(score, test), _split_by_episode(flags, test)))
     return FoldPredictions(fold, tuple(test), outputs, thresholds, time.perf_counter() - start, training)
+
+
+FOLDS_DIR = "folds"
+
+
+def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None) -> str:
+    """Hash of the config (less `save_models`) and both datasets' episode ids and step counts:
+    fold files are reused only by a rerun of the same run."""
+    doc = {
+        "config": {k: v for k, v in to_dict(config).items() if k != "save_models"},
+        "data": [(ep.episode_id, len(ep.steps)) for ep in data.episodes],
+        "test": [(ep.episode_id, len(ep.steps)) for ep in test.episodes] if test is not None else None,
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None = None) -> list[dict]:
+    """Per fold: indices (into `data.episodes`) of its training episodes, of its INSIGHT
+    validation episodes (None: split inside training) and of its held-out test episodes (None
+    with a `test` dataset, whose episodes are all tested)."""
+    n = len(data.episodes)
+    if config.splits == "release":
+        folds = release_folds(n, config.folds)
+    else:
+        folds = episode_folds(n, config.folds, config.seed)
+    plan = []
+    for k, held_out in enumerate(folds):
+        keep = np.setdiff1d(np.arange(n), held_out)
+        val = None
+        if config.splits == "release":
+            _, va = release_validation(
+                np.array([data.episodes[i].outcome for i in keep]), k, config.train.val_fraction
+            )
+            val = keep[va]
+        plan.append({"train": keep, "val": val, "test": held_out if test is None else None})
+    return plan
+
+
+def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str) -> None:
+    """OUT/folds/fold_<k>.npz (per method: scores, flags over the test steps) then fold_<k>.json
+    (written last: a fold without it is unfinished)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays = {}
+    for method, per_ep in pred.outputs.items():
+        arrays[f"{method}/scores"] = np.concatenate([s for s, _ in per_ep]).astype(np.float64)
+        arrays[f"{method}/flags"] = np.concatenate([f for _, f in per_ep]).astype(bool)
+    stem = folder / f"fold_{pred.fold}"
+    with open(f"{stem}.npz.tmp", "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(f"{stem}.npz.tmp", f"{stem}.npz")
+    meta = {
+        "fingerprint": fingerprint,
+        "fold": pred.fold,
+        "test_episode_ids": [ep.episode_id for ep in pred.test],
+        "thresholds": pred.thresholds,
+        "seconds": pred.seconds,
+        "training": pred.training,
+    }
+    Path(f"{stem}.json.tmp").write_text(json.dumps(meta, indent=1) + "\n")
+    os.replace(f"{stem}.json.tmp", f"{stem}.json")
+
+
+def _read_fold(
+    folder: Path, k: int, test: Sequence[EpisodeRecord], fingerprint: str
+) -> FoldPredictions | None:
+    """A finished fold of this run, or None when there is none (another run's fold is an error)."""
+    stem = folder / f"fold_{k}"
+    if not Path(f"{stem}.json").is_file():
+        return None
+    meta = json.loads(Path(f"{stem}.json").read_text())
+    if meta.get("fingerprint") != fingerprint:
+        raise InsightError(
+            f"{stem}.json",
+            "fold files of this same run (config and data) to resume, or a new --out folder",
+            "the files of a different run",
+        )
+    if meta["test_episode_ids"] != [ep.episode_id for ep in test]:
+        raise InsightError(f"{stem}.json.test_episode_ids", "this fold's test episodes", "others")
+    bounds = np.cumsum([0] + [len(ep.steps) for ep in test])
+    outputs = {}
+    with np.load(f"{stem}.npz", allow_pickle=False) as z:
+        for method in sorted({name.split("/")[0] for name in z.files}):
+            scores, flags = z[f"{method}/scores"], z[f"{method}/flags"]
+            if scores.size != bounds[-1] or flags.size != bounds[-1]:
+                raise InsightError(f"{stem}.npz.{method}", f"{bounds[-1]} test steps", scores.size)
+            outputs[method] = [
+                (scores[bounds[i] : bounds[i + 1]], flags[bounds[i] : bounds[i + 1]])
+                for i in range(len(test))
+            ]
+    return FoldPredictions(k, tuple(test), outputs, meta["thresholds"], meta["seconds"], meta["training"])
+
+
+# What forked fold workers read (set by run_folds just before the pool starts).
+_JOB: dict = {}
+
+
+def _fold_job(k: int) -> float:
+    j = _JOB
+    torch_threads(j["threads"])
+    data, test, plan = j["data"], j["test"], j["plan"][k]
+    train_eps = [data.episodes[i] for i in plan["train"]]
+    val_eps = [data.episodes[i] for i in plan["val"]] if plan["val"] is not None else None
+    test_eps = list(test.episodes) if test is not None else [data.episodes[i] for i in plan["test"]]
+    pred = predict_fold(
+        k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps
+    )
+    _write_fold(j["folder"], pred, j["fingerprint"])
+    return pred.seconds
+
+
+def torch_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def default_jobs() -> int:
+    """The machine's cores available to this process."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def run_folds(
@@ -164,8 +316,18 @@ def run_folds(
     test: RolloutDataset | None = None,
     out: Path | None = None,
     progress: bool = True,
+    *,
+    jobs: int = 1,
+    only_folds: Sequence[int] | None = None,
 ) -> list[FoldPredictions]:
-    """Predictions of every fold (cross-validation, or train on folds of `data` and test on `test`)."""
+    """Predictions of every fold (cross-validation, or train on folds of `data` and test on `test`).
+
+    With `out`, finished folds found in OUT/folds are loaded, the others run and are written as
+    they finish. `jobs` > 1 runs folds in that many forked processes (one torch thread count as
+    this process's each); results do not depend on `jobs`. `only_folds`: a subset (benchmarks).
+    """
+    import torch
+
     if test is not None:
         data.contract.check_matches(test.contract, "--data", "--test")
     strong = [m for m in config.methods if train_labels(m) == "strong"]
@@ -173,13 +335,50 @@ def run_folds(
         raise InsightError(
             "methods", "only weak-label methods (insight-weak, cp-w-*) for data without step labels", strong
         )
-    folds = episode_folds(len(data.episodes), config.folds, config.seed)
+    if not isinstance(jobs, int) or jobs < 1:
+        raise InsightError("jobs", "an integer >= 1", jobs)
+    plan = fold_plan(data, config, test)
+    wanted = list(range(len(plan))) if only_folds is None else list(only_folds)
+    fingerprint = run_fingerprint(data, config, test)
+    scratch = tempfile.TemporaryDirectory(prefix="insight-folds-") if out is None else None
+    folder = Path(scratch.name) if scratch is not None else Path(out) / FOLDS_DIR
     models_dir = out / "models" if (out is not None and config.save_models) else None
-    preds = []
-    for k, held_out in enumerate(tqdm(folds, desc="folds", disable=not progress or None)):
-        keep = np.setdiff1d(np.arange(len(data.episodes)), held_out)
-        train_eps = [data.episodes[i] for i in keep]
-        test_eps = list(test.episodes) if test is not None else [data.episodes[i] for i in held_out]
-        preds.append(predict_fold(k, train_eps, test_eps, config, data.contract, models_dir, progress))
-        log.info("fold %d done in %.1f s", k, preds[-1].seconds)
-    return preds
+
+    def test_eps(k: int) -> list[EpisodeRecord]:
+        return list(test.episodes) if test is not None else [data.episodes[i] for i in plan[k]["test"]]
+
+    try:
+        done = {k: p for k in wanted if (p := _read_fold(folder, k, test_eps(k), fingerprint)) is not None}
+        if done:
+            log.info("resuming: folds %s already done in %s", sorted(done), folder)
+        todo = [k for k in wanted if k not in done]
+        _JOB.update(
+            data=data,
+            test=test,
+            plan=plan,
+            config=config,
+            models_dir=models_dir,
+            folder=folder,
+            fingerprint=fingerprint,
+            threads=torch.get_num_threads(),
+            progress=progress and jobs == 1,
+        )
+        bar = tqdm(total=len(todo), desc="folds", disable=not progress or None)
+        if jobs == 1 or len(todo) <= 1:
+            for k in todo:
+                log.info("fold %d done in %.1f s", k, _fold_job(k))
+                bar.update()
+        else:
+            ctx = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx) as pool:
+                for k, seconds in zip(todo, pool.map(_fold_job, todo)):
+                    log.info("fold %d done in %.1f s", k, seconds)
+                    bar.update()
+        bar.close()
+        for k in todo:
+            done[k] = _read_fold(folder, k, test_eps(k), fingerprint)
+        return [done[k] for k in wanted]
+    finally:
+        _JOB.clear()
+        if scratch is not None:
+            scratch.cleanup()

@@ -1,7 +1,8 @@
-"""Offline and real-time help-trigger metrics (numpy + scipy), positive class = help / failure.
+"""Offline and real-time help-trigger metrics, positive class = help / failure.
 
-Classification: accuracy, precision, recall, F1 from a confusion matrix (0 when undefined),
-ROC-AUC via the Mann-Whitney U statistic (ties count half), PR-AUC as average precision.
+Classification: accuracy, precision, recall, F1 from a confusion matrix (0 when undefined; the
+pooled rows need them from summed counts), ROC-AUC (ties count half) and PR-AUC as average
+precision from scikit-learn (`roc_auc_score`, `average_precision_score`; NaN where undefined).
 Real-time (whole episodes, `flags` per step): success purity, failure detection, flags per
 episode by outcome, flag rates, time to first help (1-based) in failed episodes, also divided by
 the episode's length.
@@ -12,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.stats import mannwhitneyu
 
 CLASSIFICATION = ("accuracy", "precision", "recall", "f1")
 RANKING = ("roc_auc", "pr_auc")
@@ -49,27 +49,22 @@ def from_confusion(c: dict[str, int]) -> dict[str, float]:
 
 def roc_auc(y_true: np.ndarray, score: np.ndarray) -> float:
     """Area under the ROC curve; NaN when only one class is present."""
+    from sklearn.metrics import roc_auc_score
+
     t = np.asarray(y_true).astype(bool)
-    s = np.asarray(score, dtype=np.float64)
     if t.all() or not t.any():
         return float("nan")
-    u = mannwhitneyu(s[t], s[~t], alternative="two-sided").statistic
-    return float(u / (t.sum() * (~t).sum()))
+    return float(roc_auc_score(t, np.asarray(score, dtype=np.float64)))
 
 
 def pr_auc(y_true: np.ndarray, score: np.ndarray) -> float:
     """Average precision (sum over recall steps of precision); NaN without positives."""
+    from sklearn.metrics import average_precision_score
+
     t = np.asarray(y_true).astype(bool)
     if not t.any():
         return float("nan")
-    s = np.asarray(score, dtype=np.float64)
-    order = np.argsort(-s, kind="stable")
-    s, t = s[order], t[order]
-    last = np.r_[np.flatnonzero(np.diff(s)), s.size - 1]  # last index of each distinct score
-    tp = np.cumsum(t)[last]
-    precision = tp / (last + 1)
-    recall_gain = np.diff(np.r_[0, tp]) / t.sum()
-    return float((precision * recall_gain).sum())
+    return float(average_precision_score(t, np.asarray(score, dtype=np.float64)))
 
 
 def classification(y_true: np.ndarray, y_pred: np.ndarray, score: np.ndarray | None) -> dict[str, float]:

@@ -1,7 +1,10 @@
 """`evaluate`: run the protocol and write every artifact into one folder.
 
 OUT/results.json  config, datasets, `rows` (method x test labels: per_fold, mean, std, pooled),
-                  `wilcoxon`, `realtime`, per-fold thresholds and seconds, the timeline episode
+                  `wilcoxon`, `realtime` under the config's decode-failure rule, the same three
+                  under the other rule in `other_decode_rule`, per-fold thresholds and
+                  seconds, the timeline episode, wall time and jobs
+OUT/folds/        each fold's predictions as it finishes (a rerun resumes from them)
 OUT/tables.md     Markdown tables (help detection per test labels, real-time, Wilcoxon)
 OUT/tables.tex    the same as LaTeX (booktabs)
 OUT/boxplot_test_strong.png, OUT/boxplot_test_weak.png, OUT/timeline.png
@@ -30,12 +33,24 @@ def evaluate(
     timeline_episode: str | None = None,
     sources: dict[str, list[str]] | None = None,
     progress: bool = True,
+    jobs: int = 1,
 ) -> dict:
-    """Run all folds, then write results.json, the tables and the figures to `out`."""
+    """Run all folds (resuming finished ones), then write results.json, the tables and the
+    figures to `out`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    folds = run_folds(data, config, test, out, progress)
+    folds = run_folds(data, config, test, out, progress, jobs=jobs)
+    rule = config.decode_failed_asks
+
+    def view(asks: bool) -> dict:
+        rows = evalstats.metric_rows(folds, config.methods, asks)
+        return {
+            "rows": rows,
+            "realtime": evalstats.realtime_rows(folds, config.methods, asks),
+            "wilcoxon": evalstats.wilcoxon_tests(rows),
+        }
+
     results = {
         "config": to_dict(config),
         "data": {
@@ -44,8 +59,8 @@ def evaluate(
             "test": summarize(test) if test is not None else None,
             "mode": "transfer" if test is not None else "cross-validation",
         },
-        "rows": evalstats.metric_rows(folds, config.methods),
-        "realtime": evalstats.realtime_rows(folds, config.methods),
+        **view(rule),
+        "other_decode_rule": {"decode_failed_asks": not rule, **view(not rule)},
         "folds": [
             {
                 "fold": f.fold,
@@ -56,10 +71,11 @@ def evaluate(
             }
             for f in folds
         ],
-        "timeline": evalstats.timeline(folds, timeline_episode),
+        "timeline": evalstats.timeline(folds, timeline_episode, rule),
+        # this invocation's wall time (folds loaded from OUT/folds cost nothing here)
         "seconds": time.perf_counter() - start,
+        "jobs": jobs,
     }
-    results["wilcoxon"] = evalstats.wilcoxon_tests(results["rows"])
     results = evalstats.jsonable(results)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     write_reports(results, out)

@@ -92,10 +92,38 @@ def _table(rows: list[dict], columns, caption: str, latex: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
+def decode_rule_table(results: dict) -> str:
+    """Markdown: F1 and accuracy of every method and test labels under both decode-failure rules
+    (as deployed: decode failures ask for help; as in the paper: the method's own flags)."""
+    other = results.get("other_decode_rule")
+    if not other:
+        return ""
+    asks = results["config"].get("decode_failed_asks", True)
+    views = {asks: results["rows"], other["decode_failed_asks"]: other["rows"]}
+    lines = [
+        "**Headline under both decode-failure rules (mean ± std over folds)**",
+        "",
+        "| Method | Test | F1, decode failures ask | F1, model only "
+        "| Acc., decode failures ask | Acc., model only |",
+        "|---|---|---|---|---|---|",
+    ]
+    for with_rule, without in zip(views[True], views[False]):
+        cells = [
+            _cell(view["mean"].get(k), view["std"].get(k), False)
+            for k in ("f1", "accuracy")
+            for view in (with_rule, without)
+        ]
+        name = NAMES.get(with_rule["method"], with_rule["method"])
+        lines.append(f"| {name} | {with_rule['test_labels']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def tables(results: dict, latex: bool) -> str:
     """All tables of a results document, in Markdown or LaTeX."""
     beta = results["config"]["beta"]
     parts = []
+    if not latex and results.get("other_decode_rule"):
+        parts.append(decode_rule_table(results))
     for labels in ("strong", "weak"):
         rows = [r for r in results["rows"] if r["test_labels"] == labels]
         what = r"\textbf{Test=" + labels.upper() + "}" if latex else f"Test={labels.upper()}"

@@ -1,4 +1,7 @@
-"""`insight evaluate --data DS [--test DS2] [--folds N] --out DIR` and `insight report DIR`."""
+"""`insight evaluate --data DS [--test DS2] [--folds N] --out DIR` and `insight report DIR`.
+
+`insight evaluate` resumes: rerun the same command and finished folds (OUT/folds) are reused.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ from insight_core.cli.train import add_train_args, train_config_from_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from insight_core.evaluate import METHODS, EvalConfig
+    from insight_core.evaluate import METHODS, SPLITS, EvalConfig, default_jobs
 
     c = EvalConfig()
     p = sub.add_parser("evaluate", help="the paper's protocol: k folds, INSIGHT vs CP, tables and figures")
@@ -25,7 +28,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="folder for results.json, tables and figures")
     p.add_argument("--folds", type=int, default=c.folds, help="folds over episodes")
-    p.add_argument("--fold-seed", type=int, default=c.seed, help="seed of the fold shuffle")
+    p.add_argument("--fold-seed", type=int, default=c.seed, help="seed of the fold shuffle (project splits)")
+    p.add_argument(
+        "--splits",
+        choices=list(SPLITS),
+        default=c.splits,
+        help="project folds, or the official release's exactly (scikit-learn KFold seed 42, "
+        "StratifiedShuffleSplit seed 42 + fold)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=default_jobs(),
+        help="folds trained in parallel worker processes (default: this machine's cores)",
+    )
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run")
     p.add_argument("--beta", type=float, default=c.beta, help="CP missed-help level")
     p.add_argument(
@@ -68,6 +84,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     config = EvalConfig(
         folds=args.folds,
         seed=args.fold_seed,
+        splits=args.splits,
         methods=tuple(args.methods),
         train=train_config_from_args(args, "strong"),
         beta=args.beta,
@@ -86,6 +103,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         test=test,
         timeline_episode=args.timeline_episode,
         sources={"data": args.data, "test": args.test or []},
+        jobs=args.jobs,
     )
     print((Path(args.out) / "tables.md").read_text())
     print(f"wrote {args.out}/results.json, tables.md, tables.tex and figures in {results['seconds']:.1f} s")

@@ -1,0 +1,144 @@
+"""The protocol's machinery: release splits, resumable fold files, parallel folds, both
+decode-failure rules, scikit-learn metrics against the hand-written ones they replaced."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from sklearn.model_selection import KFold, StratifiedShuffleSplit
+
+from insight_core.errors import InsightError
+from insight_core.evaluate import EvalConfig, fold_plan, run_folds
+from insight_core.metrics import confusion, from_confusion, pr_auc
+from insight_core.model_config import ModelConfig
+from insight_core.pipeline import evaluate
+from insight_core.records import RolloutDataset
+from insight_core.splits import release_folds, release_validation
+from insight_core.synthetic import synthetic_dataset
+from insight_core.train_config import TrainConfig
+
+TINY = TrainConfig(max_epochs=2, patience=2, model=ModelConfig(d_ff=64))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data() -> RolloutDataset:
+    ds = synthetic_dataset(18, seed=1, steps=(4, 7), tokens=(5, 12), prefix="p")
+    # every fourth step of every third episode failed to decode
+    eps = [
+        dataclasses.replace(
+            ep,
+            steps=tuple(
+                dataclasses.replace(s, decode_failed=(e % 3 == 0 and i % 4 == 0))
+                for i, s in enumerate(ep.steps)
+            ),
+        )
+        for e, ep in enumerate(ds.episodes)
+    ]
+    return dataclasses.replace(ds, episodes=tuple(eps))
+
+
+def _rows(results: dict) -> str:
+    return json.dumps([results["rows"], results["other_decode_rule"], results["realtime"]], sort_keys=True)
+
+
+def test_release_splits_are_scikit_learns():
+    folds = release_folds(37, 10)
+    ref = [np.sort(t) for _, t in KFold(10, shuffle=True, random_state=42).split(np.zeros(37))]
+    assert all(np.array_equal(a, b) for a, b in zip(folds, ref, strict=True))
+    outcomes = np.array([0, 1] * 15 + [0] * 7)
+    tr, va = release_validation(outcomes, 3)
+    sss = StratifiedShuffleSplit(n_splits=1, test_size=0.12, random_state=45)
+    ref_tr, ref_va = next(sss.split(np.zeros(outcomes.size), outcomes))
+    assert np.array_equal(va, np.sort(ref_va)) and np.array_equal(tr, np.sort(ref_tr))
+    with pytest.raises(InsightError, match="outcomes"):
+        release_validation(np.array([0, 0, 0, 1]), 0)
+
+
+def test_release_plan_validation_lies_inside_training(data):
+    plan = fold_plan(data, EvalConfig(folds=3, splits="release", train=TINY))
+    for k, fold in enumerate(plan):
+        assert set(fold["val"]) < set(fold["train"])
+        assert not set(fold["train"]) & set(fold["test"])
+        assert np.array_equal(fold["test"], release_folds(len(data.episodes), 3)[k])
+
+
+def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_path):
+    config = EvalConfig(folds=3, train=TINY, splits="release")
+    first = evaluate(data, config, tmp_path / "run", progress=False)
+    folds = tmp_path / "run" / "folds"
+    assert sorted(p.name for p in folds.iterdir()) == [
+        f"fold_{k}.{x}" for k in range(3) for x in ("json", "npz")
+    ]
+    (folds / "fold_1.json").unlink()  # as if interrupted during fold 1
+    second = evaluate(data, config, tmp_path / "run", progress=False)
+    assert _rows(second) == _rows(first)
+    kept = [f["seconds"] for f in second["folds"]]
+    assert kept[0] == first["folds"][0]["seconds"] and kept[2] == first["folds"][2]["seconds"]  # loaded
+    assert kept[1] != first["folds"][1]["seconds"]  # trained again, same predictions
+    with pytest.raises(InsightError, match="different run"):
+        evaluate(data, dataclasses.replace(config, beta=0.1), tmp_path / "run", progress=False)
+
+
+def test_parallel_folds_give_the_same_predictions(data):
+    config = EvalConfig(folds=3, train=TINY)
+    one = run_folds(data, config, progress=False)
+    two = run_folds(data, config, progress=False, jobs=2)
+    assert [p.fold for p in two] == [0, 1, 2]
+    for a, b in zip(one, two, strict=True):
+        assert a.thresholds == b.thresholds
+        for m in config.methods:
+            for (sa, fa), (sb, fb) in zip(a.outputs[m], b.outputs[m], strict=True):
+                assert np.array_equal(sa, sb) and np.array_equal(fa, fb)
+
+
+def test_both_decode_rules_are_reported(data, tmp_path):
+    results = evaluate(data, EvalConfig(folds=3, train=TINY), tmp_path / "r", progress=False)
+    other = results["other_decode_rule"]
+    assert results["config"]["decode_failed_asks"] is True and other["decode_failed_asks"] is False
+    for asks, without in zip(results["rows"], other["rows"], strict=True):
+        assert (asks["method"], asks["test_labels"]) == (without["method"], without["test_labels"])
+        # decode failures only add flags: never fewer true positives, never more misses
+        assert asks["pooled"]["tp"] >= without["pooled"]["tp"]
+        assert asks["pooled"]["fn"] <= without["pooled"]["fn"]
+    assert any(
+        a["pooled"]["tp"] + a["pooled"]["fp"] > b["pooled"]["tp"] + b["pooled"]["fp"]
+        for a, b in zip(results["rows"], other["rows"])
+    )
+    assert "model only" in (tmp_path / "r" / "tables.md").read_text()
+
+
+def _old_pr_auc(y, s):
+    """The hand-written average precision that scikit-learn's replaced (ties as one block)."""
+    t, s = np.asarray(y, bool), np.asarray(s, float)
+    order = np.argsort(-s, kind="stable")
+    s, t = s[order], t[order]
+    last = np.r_[np.flatnonzero(np.diff(s)), s.size - 1]
+    tp = np.cumsum(t)[last]
+    return float((tp / (last + 1) * np.diff(np.r_[0, tp]) / t.sum()).sum())
+
+
+def test_scikit_learn_metrics_equal_the_hand_written_ones():
+    from sklearn.metrics import f1_score, precision_score, recall_score
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        y = rng.random(50) < 0.4
+        s = np.round(rng.normal(size=50) + y, 1)  # ties
+        assert pr_auc(y, s) == pytest.approx(_old_pr_auc(y, s))
+        pred = s > 0.3
+        m = from_confusion(confusion(y, pred))
+        assert m["f1"] == pytest.approx(f1_score(y, pred, zero_division=0))
+        assert m["precision"] == pytest.approx(precision_score(y, pred, zero_division=0))
+        assert m["recall"] == pytest.approx(recall_score(y, pred, zero_division=0))
