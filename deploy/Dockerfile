@@ -23,15 +23,17 @@ RUN useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nolog
 COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir --no-index --find-links /wheels "insight-sidecar[server]" && rm -rf /wheels
 USER 10001
-# gRPC, Zenoh, metrics. Inside a container the sidecar must bind beyond loopback to be reached.
+# gRPC, Zenoh, metrics. Inside a container the sidecar must bind beyond loopback to be reached,
+# so it needs TLS and a token (INSIGHT_TLS_CERT/_KEY, INSIGHT_AUTH_TOKEN_FILE, a tls/ Zenoh
+# endpoint) or it refuses to start; INSIGHT_ALLOW_INSECURE names listeners exempted (SECURITY.md).
 EXPOSE 50051 7447 9464
 ENV INSIGHT_GRPC_ADDRESS=0.0.0.0:50051 \
     INSIGHT_ZENOH_ENDPOINT=tcp/0.0.0.0:7447 \
     INSIGHT_METRICS_ADDRESS=0.0.0.0:9464 \
     PYTHONUNBUFFERED=1
+# grpc.health.v1 must answer SERVING; over TLS when INSIGHT_PROBE_CA (and, under mutual TLS,
+# INSIGHT_PROBE_CERT/_KEY) are set (server/probe.py).
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 CMD \
-  python -c "import grpc, sys; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; \
-s = g.HealthStub(grpc.insecure_channel('127.0.0.1:50051')).Check(h.HealthCheckRequest(), timeout=2); \
-sys.exit(0 if s.status == h.HealthCheckResponse.SERVING else 1)"
+  python -m insight_server.probe
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["insight", "serve"]

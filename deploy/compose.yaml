@@ -1,7 +1,21 @@
 # Local fleet: sidecar, Prometheus (with the rules), Grafana (provisioned) and the fleet simulator.
+#   deploy/make-dev-certs.sh deploy/secrets     # throwaway CA, sidecar + robot certs, tokens
 #   docker compose -f deploy/compose.yaml up --build
 # Grafana: http://localhost:3000 (anonymous viewer), Prometheus: http://localhost:9090.
+# The sidecar serves gRPC and Zenoh over mutual TLS with a scoring token (deploy/SECURITY.md);
+# its ports are published on the host's loopback only. Metrics are plaintext on the compose
+# network for Prometheus (allowed with INSIGHT_ALLOW_INSECURE=metrics).
 name: insight
+
+secrets:
+  tls_crt:
+    file: ${INSIGHT_SECRETS:-./secrets}/sidecar.crt
+  tls_key:
+    file: ${INSIGHT_SECRETS:-./secrets}/sidecar.key
+  ca_crt:
+    file: ${INSIGHT_SECRETS:-./secrets}/ca.crt
+  auth_token:
+    file: ${INSIGHT_SECRETS:-./secrets}/auth-token
 
 services:
   sidecar:
@@ -9,8 +23,21 @@ services:
       context: ..
       dockerfile: deploy/Dockerfile
     image: insight-sidecar:latest
+    secrets: [tls_crt, tls_key, ca_crt, auth_token]
+    environment:
+      INSIGHT_TLS_CERT: /run/secrets/tls_crt
+      INSIGHT_TLS_KEY: /run/secrets/tls_key
+      INSIGHT_TLS_CLIENT_CA: /run/secrets/ca_crt
+      INSIGHT_AUTH_TOKEN_FILE: /run/secrets/auth_token
+      INSIGHT_ZENOH_ENDPOINT: tls/0.0.0.0:7447
+      INSIGHT_ALLOW_INSECURE: metrics
+      INSIGHT_PROBE_CA: /run/secrets/ca_crt
+      INSIGHT_PROBE_CERT: /run/secrets/tls_crt
+      INSIGHT_PROBE_KEY: /run/secrets/tls_key
+      INSIGHT_PROBE_SERVER_NAME: sidecar
     ports:
       - "127.0.0.1:50051:50051"
+      - "127.0.0.1:7447:7447"
       - "127.0.0.1:9464:9464"
     stop_grace_period: 15s
 
@@ -43,6 +70,9 @@ services:
 
   fleet:
     image: insight-sidecar:latest
+    # `insight fleet` has no TLS or token options yet, so it cannot reach this sidecar; it runs
+    # only on request (`--profile fleet`) against a sidecar started with --allow-insecure grpc.
+    profiles: ["fleet"]
     # Replays a rollout dataset as 10 robots at 10 Hz against the sidecar for 10 minutes.
     entrypoint: ["insight", "fleet"]
     command: ["--address", "sidecar:50051", "--robots", "10", "--rate", "10", "--duration", "600",

@@ -39,23 +39,39 @@ spec:
               containerPort: 7447
             - name: metrics
               containerPort: 9464
-          # Native gRPC probes query grpc.health.v1: SERVING only once the model is loaded,
-          # NOT_SERVING while draining on SIGTERM (so the Service stops routing first).
           readinessProbe:
-            grpc:
-              port: 50051
+            exec:
+              # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
+              # with the pod's own certificate (issued for server and client auth), SERVING once
+              # the model is loaded, NOT_SERVING while draining on SIGTERM.
+              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
+                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
+                        "--server-name", "insight-sidecar"]
             periodSeconds: 5
+            timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
-            grpc:
-              port: 50051
+            exec:
+              # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
+              # with the pod's own certificate (issued for server and client auth), SERVING once
+              # the model is loaded, NOT_SERVING while draining on SIGTERM.
+              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
+                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
+                        "--server-name", "insight-sidecar"]
             initialDelaySeconds: 20
             periodSeconds: 10
+            timeoutSeconds: 3
             failureThreshold: 6
           startupProbe:
-            grpc:
-              port: 50051
+            exec:
+              # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
+              # with the pod's own certificate (issued for server and client auth), SERVING once
+              # the model is loaded, NOT_SERVING while draining on SIGTERM.
+              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
+                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
+                        "--server-name", "insight-sidecar"]
             periodSeconds: 2
+            timeoutSeconds: 3
             failureThreshold: 60
           resources:
             # Scoring is CPU bound (torch); two cores hold about a hundred robots at 10 Hz.
@@ -73,6 +89,22 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: tls
+              mountPath: /etc/insight/tls
+              readOnly: true
+            - name: tokens
+              mountPath: /etc/insight/tokens
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir: {}
+        # kubernetes.io/tls Secret with ca.crt (cert-manager writes all three keys).
+        - name: tls
+          secret:
+            secretName: insight-sidecar-tls
+            defaultMode: 0400
+        # Opaque Secret with the key auth-token (the scoring token robots present).
+        - name: tokens
+          secret:
+            secretName: insight-sidecar-tokens
+            defaultMode: 0400

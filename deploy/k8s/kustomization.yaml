@@ -4,6 +4,7 @@ resources:
   - configmap.yaml
   - deployment.yaml
   - service.yaml
+  - networkpolicy.yaml
   - hpa.yaml
   - pdb.yaml
   - servicemonitor.yaml

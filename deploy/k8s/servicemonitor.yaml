@@ -7,11 +7,11 @@ metadata:
   labels:
     app.kubernetes.io/name: insight-sidecar
 spec:
-  # Only the ClusterIP Service, not its headless twin (the same pods would be scraped twice).
+  # Only the metrics Service (the robots' Service does not carry the metrics port).
   selector:
     matchLabels:
       app.kubernetes.io/name: insight-sidecar
-      app.kubernetes.io/component: api
+      app.kubernetes.io/component: metrics
   endpoints:
     - port: metrics
       path: /metrics

@@ -97,7 +97,8 @@ def test_dashboard_uses_a_fixed_datasource_uid() -> None:
     assert len({p["id"] for p in dash["panels"]}) == len(dash["panels"])
 
 
-MANIFESTS = ["configmap.yaml", "deployment.yaml", "service.yaml", "hpa.yaml", "pdb.yaml"]
+MANIFESTS = ["configmap.yaml", "deployment.yaml", "service.yaml", "networkpolicy.yaml", "hpa.yaml",
+             "pdb.yaml"]
 
 
 @pytest.mark.parametrize("manifest", MANIFESTS)
@@ -106,11 +107,17 @@ def test_kubernetes_manifests_match_the_schema(manifest: str) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
 
 
-def test_deployment_probes_use_grpc_health() -> None:
+def test_deployment_probes_use_grpc_health_over_tls() -> None:
     (deploy,) = yaml.safe_load_all((DEPLOY / "k8s" / "deployment.yaml").read_text())
     container = deploy["spec"]["template"]["spec"]["containers"][0]
     for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
-        assert container[probe]["grpc"]["port"] == 50051
+        cmd = container[probe]["exec"]["command"]  # kubelet's grpc probe cannot speak TLS
+        assert cmd[:3] == ["python", "-m", "insight_server.probe"] and "--ca" in cmd and "--cert" in cmd
+    mounts = {m["name"]: m for m in container["volumeMounts"]}
+    assert mounts["tls"]["readOnly"] and mounts["tokens"]["readOnly"]
+    secrets = {v["name"]: v["secret"]["secretName"] for v in deploy["spec"]["template"]["spec"]["volumes"]
+               if "secret" in v}
+    assert secrets == {"tls": "insight-sidecar-tls", "tokens": "insight-sidecar-tokens"}
     assert deploy["spec"]["template"]["spec"]["securityContext"]["runAsNonRoot"] is True
     kustomize = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
     assert sorted(kustomize["resources"]) == sorted([*MANIFESTS, "servicemonitor.yaml"])
@@ -150,8 +157,87 @@ def test_dockerfile_is_multistage_cpu_nonroot_with_grpc_healthcheck() -> None:
     users = [i["value"] for i in parser.structure if i["instruction"] == "USER"]
     assert users and users[-1] not in {"root", "0"}
     health = next(i["value"] for i in parser.structure if i["instruction"] == "HEALTHCHECK")
-    assert "grpc_health.v1" in health and "SERVING" in health
+    assert "insight_server.probe" in health  # grpc.health.v1 SERVING, over TLS when configured
     assert re.search(r"TORCH_INDEX_URL=\S+/cpu\b", parser.content)
     for copied in re.findall(r"^COPY (\S+) ", parser.content, re.M):
         if not copied.startswith("--from"):
             assert (ROOT / copied).exists(), copied
+
+
+def _k8s(name: str) -> list[dict]:
+    return list(yaml.safe_load_all((DEPLOY / "k8s" / name).read_text()))
+
+
+def test_exposed_listeners_are_protected() -> None:
+    """The ConfigMap passes the sidecar's own exposure check: TLS, mutual TLS and a token on gRPC
+    and Zenoh, no admin token (AdminService off), metrics the only listener allowed insecure."""
+    from insight_server.config import load_config
+    from insight_server.security import check_serve_exposure, serve_listeners
+
+    (cm,) = _k8s("configmap.yaml")
+    env = cm["data"]
+    assert "INSIGHT_ADMIN_TOKEN_FILE" not in env and env["INSIGHT_ALLOW_INSECURE"] == "metrics"
+    config = load_config(env=env)
+    listeners = {li.name: li for li in serve_listeners(config)}
+    assert listeners["grpc"].tls and listeners["grpc"].authenticated
+    assert listeners["zenoh"].tls and listeners["zenoh"].authenticated
+    check_serve_exposure(config)
+
+
+def test_public_service_carries_no_metrics_and_the_network_policy_limits_who_reaches_what() -> None:
+    services = {s["metadata"]["name"]: s for s in _k8s("service.yaml")}
+    assert {p["name"] for p in services["insight-sidecar"]["spec"]["ports"]} == {"grpc", "zenoh"}
+    assert {p["name"] for p in services["insight-sidecar-metrics"]["spec"]["ports"]} == {"metrics"}
+    (policy,) = _k8s("networkpolicy.yaml")
+    assert set(policy["spec"]["policyTypes"]) == {"Ingress", "Egress"}
+    rules = {tuple(sorted(p["port"] for p in r["ports"])): r["from"] for r in policy["spec"]["ingress"]}
+    assert set(rules) == {(7447, 50051), (9464,)}
+    assert rules[(9464,)] == [{"namespaceSelector": {"matchLabels": {
+        "kubernetes.io/metadata.name": "monitoring"}}}]
+
+
+def test_compose_sidecar_uses_tls_secrets_and_a_token() -> None:
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    env = compose["services"]["sidecar"]["environment"]
+    needed = {"INSIGHT_TLS_CERT", "INSIGHT_TLS_KEY", "INSIGHT_TLS_CLIENT_CA", "INSIGHT_AUTH_TOKEN_FILE"}
+    assert needed <= set(env)
+    assert env["INSIGHT_ZENOH_ENDPOINT"].startswith("tls/")
+    assert set(compose["services"]["sidecar"]["secrets"]) <= set(compose["secrets"])
+    assert all(p.startswith("127.0.0.1:") for p in compose["services"]["sidecar"]["ports"])
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not installed")
+def test_dev_certs_script_gives_a_pki_the_probe_and_clients_accept(tmp_path) -> None:
+    """deploy/make-dev-certs.sh's PKI on a real grpc.aio server with mutual TLS: the probe (with
+    the sidecar's own certificate) gets SERVING; a robot certificate is accepted; none is refused."""
+    import asyncio
+
+    import grpc.aio
+    from grpc_health.v1 import health, health_pb2_grpc
+
+    from insight_server.probe import check
+    from insight_server.security import TlsFiles, server_credentials
+
+    done = run("sh", str(DEPLOY / "make-dev-certs.sh"), str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    s = tmp_path
+
+    async def main() -> tuple[bool, bool, bool]:
+        server = grpc.aio.server()
+        health_pb2_grpc.add_HealthServicer_to_server(health.aio.HealthServicer(), server)
+        tls = TlsFiles(str(s / "sidecar.crt"), str(s / "sidecar.key"), str(s / "ca.crt"))
+        creds = server_credentials(tls)
+        port = server.add_secure_port("127.0.0.1:0", creds)
+        await server.start()
+        try:
+            addr, ca = f"127.0.0.1:{port}", str(s / "ca.crt")
+            own = await asyncio.to_thread(check, addr, ca, "sidecar", str(s / "sidecar.crt"),
+                                          str(s / "sidecar.key"))
+            robot = await asyncio.to_thread(check, addr, ca, None, str(s / "robot.crt"), str(s / "robot.key"))
+            none = await asyncio.to_thread(check, addr, ca, None, None, None, 1.0)
+            return own, robot, none
+        finally:
+            await server.stop(0)
+
+    assert asyncio.run(main()) == (True, True, False)
+    assert len((s / "auth-token").read_text().strip()) == 64
