@@ -25,7 +25,6 @@ import hashlib
 import json
 import logging
 import os
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -45,6 +44,7 @@ PACKAGE_FORMAT = 1
 # Largest |logit - eager logit| accepted at load on the parity steps, per dtype.
 PARITY_TOLERANCE = {"compiled": 1e-4, "bf16": 0.25}
 MAX_BATCH = 4096  # the largest batch a compiled package accepts (larger batches run eager)
+RUNNERS = 4  # concurrent calls one loaded package serves without waiting
 
 Forward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # x (N, T, F), mask (N, T) -> (N,)
 
@@ -149,14 +149,14 @@ def _compiled_forward(path: Path, eager: Forward, max_tokens: int) -> Forward:
     # The package's C++ loader, called directly: torch._inductor.aoti_load_package would import
     # Inductor (seconds) and probe the CPU's vector ISA by compiling test programs (seconds more),
     # which the cache key (CPU flags) already covers, and parse the call spec on every call.
-    loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", True, 1, -1)  # single-threaded runner
-    lock = threading.Lock()  # so calls from several threads take turns
+    # RUNNERS model instances share the weights; the package's container hands each call a free
+    # one (thread-safe, the GIL released), so threads score in parallel as they do with eager.
+    loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, RUNNERS, -1)
 
     def forward(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if x.shape[0] > MAX_BATCH or x.shape[1] > max_tokens:
             return eager(x, mask)  # outside the exported shape range
-        with lock:
-            return loader.boxed_run([x, mask])[0]
+        return loader.boxed_run([x, mask])[0]
     return forward
 
 

@@ -6,6 +6,7 @@ The float32 package is compiled once for the module (tens of seconds) into a tem
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,25 @@ def test_compiled_matches_eager_alone_and_in_padded_batches(eager: Scorer, compi
         assert np.abs(compiled.step_logits(batch) - eager.step_logits(batch)).max() <= 1e-4
     long = [np.tile(steps[0], (20, 1))[:256]]  # (256, 4): the contract's longest step
     assert np.abs(compiled.step_logits(long) - eager.step_logits(long)).max() <= 1e-4
+
+
+def test_threads_scoring_at_once_get_their_own_logits(eager: Scorer, compiled: Scorer) -> None:
+    steps = _dataset_steps()
+    batches = [steps[i:i + 1 + i % 7] for i in range(48)]  # 1 to 7 steps, mixed lengths
+    reference = [eager.step_logits(b) for b in batches]
+    worst: list[float] = []
+
+    def score(offset: int) -> None:
+        for _ in range(10):
+            for i in range(offset, len(batches), 6):
+                worst.append(float(np.abs(compiled.step_logits(batches[i]) - reference[i]).max()))
+
+    threads = [threading.Thread(target=score, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(worst) == 480 and max(worst) <= 1e-4
 
 
 def test_compiled_keeps_the_version_and_reports_what_it_runs(eager: Scorer, compiled: Scorer) -> None:
