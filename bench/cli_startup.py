@@ -64,11 +64,16 @@ def main() -> None:
         for argv in invocations:
             times: dict[str, list[float]] = {"before": [], "after": []}
             torch_loaded, helped = {}, {}
-            for _ in range(args.repeats):  # interleaved, so load changes hit both alike
-                for label, path in (("before", before), ("after", after)):
-                    seconds, torch_loaded[label], helped[label] = run_once(path, argv)
-                    times[label].append(seconds)
             row = {"argv": " ".join(["insight", *argv])}
+            try:
+                for _ in range(args.repeats):  # interleaved, so load changes hit both alike
+                    for label, path in (("before", before), ("after", after)):
+                        seconds, torch_loaded[label], helped[label] = run_once(path, argv)
+                        times[label].append(seconds)
+            except RuntimeError as e:  # the shared tree may hold a half-edited module: say so
+                rows.append({**row, "error": str(e)[-300:]})
+                print(f"{row['argv']:32s} error: {str(e)[-120:]}")
+                continue
             for label in ("before", "after"):
                 row[f"{label}_median_s"] = round(statistics.median(times[label]), 3)
                 row[f"{label}_imports_torch"] = torch_loaded[label]
