@@ -73,8 +73,8 @@ def _promote(args: argparse.Namespace) -> int:
 def _print_table(r: dict) -> None:
     print(f"{r['episodes']} held-out episodes, {r['steps']} steps; gate on {r['level']} level, "
           f"tolerance {r['tolerance']}")
+    print(f"candidate {r['candidate']['version']}, baseline {r['baseline']['version']}")
     print(f"{'':28}{'candidate':>14}{'baseline':>14}")
-    print(f"{'version':28}{r['candidate']['version']:>14.14}{r['baseline']['version']:>14.14}")
     for level in ("step", "episode"):
         keys = ["n", "f1", "precision", "recall", "false_ask_rate"] + (["ttfh"] if level == "episode" else [])
         for k in keys:
