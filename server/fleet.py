@@ -1,15 +1,15 @@
 """The fleet simulator: dataset episodes replayed as N robots at a fixed step rate.
 
-Each robot is a control loop: step k is due at t0 + k / rate, and goes out at its due time or,
-when step k-1's reply (or its deadline, `timeout_s`) came later than that, right after it; a
-robot never has two steps in flight, as a real one waits for its answer before it acts. A step
-sent more than one period after its due time counts in `late_steps`, so a slow sidecar shows
-up in the report instead of as refusals of overtaking steps. Latency is measured from the
-actual send. Every episode is opened with StartEpisode and closed with EndEpisode carrying the
-episode's real outcome. The replayed payload is the recorded top-K logits with log-normaliser
-and entropy (form 2, exact) where the dataset has them, else the features (form 1). Bounded:
-robots, rate and duration are capped and only loopback addresses are accepted unless
-`allow_remote` is set (e.g. inside compose).
+Each robot is a control loop: a step is due one period after the previous one went out, and
+goes out then or, when the previous reply (or its deadline, `timeout_s`) came later than that,
+right after it (no burst to catch up); a robot never has two steps in flight, as a real one
+waits for its answer before it acts. A step sent more than one period after its due time
+counts in `late_steps`, so a slow sidecar shows up in the report instead of as refusals of
+overtaking steps. Latency is measured from the actual send. Every episode is opened with
+StartEpisode and closed with EndEpisode carrying the episode's real outcome. The replayed
+payload is the recorded top-K logits with log-normaliser and entropy (form 2, exact) where the
+dataset has them, else the features (form 1). Bounded: robots, rate and duration are capped
+and only loopback addresses are accepted unless `allow_remote` is set (e.g. inside compose).
 """
 
 from __future__ import annotations
@@ -161,19 +161,19 @@ class _Stream:
         self.pending: collections.deque[asyncio.Future] = collections.deque()
         self.reader: asyncio.Task | None = None
 
-    async def _read(self, call) -> None:
+    async def _read(self, call, pending: collections.deque[asyncio.Future]) -> None:
         code = "UNAVAILABLE"  # the stream ended without a status (closed under us)
         try:
             async for reply in call:
-                fut = self.pending.popleft()
+                fut = pending.popleft()
                 if not fut.done():
                     fut.set_result(reply)
         except grpc.aio.AioRpcError as e:
             code = e.code().name
         if self.call is call:
             self.call = None
-        while self.pending:
-            fut = self.pending.popleft()
+        while pending:
+            fut = pending.popleft()
             if not fut.done():
                 fut.set_exception(_StreamEnded(code))
 
@@ -181,7 +181,8 @@ class _Stream:
         if self.call is None:
             # The stream's own deadline only bounds a hung sidecar; steps are timed one by one.
             self.call = self.stub.StreamSteps(timeout=self.stream_deadline_s)
-            self.reader = asyncio.ensure_future(self._read(self.call))
+            self.pending = collections.deque()  # this call's steps awaiting their replies
+            self.reader = asyncio.ensure_future(self._read(self.call, self.pending))
         fut = asyncio.get_running_loop().create_future()
         self.pending.append(fut)
         try:
@@ -253,15 +254,16 @@ async def _robot(
     end: float,
     rec: Recorder,
 ) -> None:
-    """Step k of this robot is due at t0 + k / rate and goes out once step k-1 is answered (or
-    timed out); StartEpisode and EndEpisode take no slot."""
+    """A control loop: each step is due one period after the previous one went out (the first at
+    t0) and is sent once the previous reply came back (or timed out), so a late reply delays
+    the next step instead of two steps racing; StartEpisode and EndEpisode take no slot."""
     period = 1.0 / cfg.rate_hz
     robot_id = f"sim-robot-{r:04d}"
-    slot, cycle = 0, 0
+    due, cycle = t0, 0
     while True:
         episode, templates = episodes[(r + cycle * cfg.robots) % len(episodes)]
         episode_id = f"{episode.episode_id}-r{r}-c{cycle}"
-        if t0 + (slot + len(templates)) * period > end:
+        if max(due, time.perf_counter()) + len(templates) * period > end:
             return  # the next episode would not finish inside the run
         if control is not None:
             await _control(
@@ -273,7 +275,6 @@ async def _robot(
             )
         rec.episodes["started"] += 1
         for template in templates:
-            due = t0 + slot * period
             now = time.perf_counter()
             if now < due:
                 await asyncio.sleep(due - now)
@@ -283,8 +284,9 @@ async def _robot(
             req.CopyFrom(template)
             req.robot_id, req.episode_id, req.task = robot_id, episode_id, episode.task
             rec.offered += 1
-            await sender.send(req, time.perf_counter(), rec)
-            slot += 1
+            sent = time.perf_counter()
+            due = max(due, sent) + period
+            await sender.send(req, sent, rec)
         if control is not None:
             summary = await _control(
                 control,
