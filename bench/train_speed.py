@@ -37,10 +37,11 @@ from torch.utils.data import DataLoader
 from insight_core.batches import augmented_bags, pad_bags
 from insight_core.datasets import read_datasets
 from insight_core.evaluate import EvalConfig, run_folds
+from insight_core.metrics import confusion, from_confusion
 from insight_core.models import build_model
 from insight_core.splits import episode_folds, stratified_split
 from insight_core.synthetic import synthetic_dataset
-from insight_core.train import train_model
+from insight_core.train import step_logits, train_model
 from insight_core.train_config import TrainConfig
 
 
@@ -117,6 +118,7 @@ def release_loop(train_eps, val_eps, cfg: TrainConfig, epochs: int) -> dict:
         "seconds": time.perf_counter() - start,
         "cpu_seconds": time.process_time() - cpu,
         "history": history,
+        "model": model.eval(),
     }
 
 
@@ -128,6 +130,7 @@ def project_loop(train_eps, val_eps, cfg: TrainConfig, epochs: int) -> dict:
         "seconds": time.perf_counter() - start,
         "cpu_seconds": time.process_time() - cpu,
         "history": [dict(h) for h in result.history],
+        "model": result.model,
     }
 
 
@@ -151,28 +154,37 @@ def main() -> None:
         source = "synthetic fixture: 160 episodes, 6-14 steps, 3-12 tokens"
     lengths = np.array([s.n_tokens for ep in ds.episodes for s in ep.steps])
     folds = episode_folds(len(ds.episodes), args.folds, 1337)
-    variants = [("release", release_loop, "fp32"), ("project", project_loop, "fp32")]
+    # (name, loop, precision, seed); the second seed measures seed noise for the bf16 comparison
+    variants = [("release", release_loop, "fp32", 1337), ("project", project_loop, "fp32", 1337)]
     if args.bf16:
-        variants.append(("project-bf16", project_loop, "bf16"))
+        variants += [
+            ("project-bf16", project_loop, "bf16", 1337),
+            ("project-seed1338", project_loop, "fp32", 1338),
+        ]
     runs = []
     for k in range(args.folds_to_run):
         keep = np.setdiff1d(np.arange(len(ds.episodes)), folds[k])
         eps = [ds.episodes[i] for i in keep]
         tr, va = stratified_split(np.array([ep.outcome for ep in eps]), 0.12, 1337)
         train_eps, val_eps = [eps[i] for i in tr], [eps[i] for i in va]
+        test_eps = [ds.episodes[i] for i in folds[k]]
+        test_feats = [s.features for ep in test_eps for s in ep.steps if s.label in (0, 1)]
+        test_y = np.array([s.label for ep in test_eps for s in ep.steps if s.label in (0, 1)])
         for supervision in ("strong", "weak"):
             order = variants if k % 2 == 0 else variants[::-1]
             row = {"fold": k, "supervision": supervision}
-            for name, loop, precision in order:
-                cfg = TrainConfig(supervision=supervision, precision=precision)
+            for name, loop, precision, seed in order:
+                cfg = TrainConfig(supervision=supervision, precision=precision, seed=seed)
                 r = loop(train_eps, val_eps, cfg, args.epochs)
+                pred = step_logits(r["model"], test_feats) >= 0.0
                 row[name] = {
                     "seconds": r["seconds"],
                     "seconds_per_epoch": r["seconds"] / args.epochs,
                     "cpu_seconds_per_epoch": r["cpu_seconds"] / args.epochs,
                     "final_val_loss": r["history"][-1]["val_loss"],
+                    "test_f1_strong_labels": from_confusion(confusion(test_y, pred))["f1"],
                 }
-            for name, _, _ in variants[1:]:
+            for name, *_ in variants[1:]:
                 for unit in ("seconds_per_epoch", "cpu_seconds_per_epoch"):
                     row[f"speedup_{name}_{unit}"] = row["release"][unit] / row[name][unit]
             print(json.dumps(row))
@@ -183,22 +195,24 @@ def main() -> None:
         units = ("seconds_per_epoch", "cpu_seconds_per_epoch")
         summary[supervision] = {
             f"{name}_{unit}_median": float(np.median([r[name][unit] for r in rows]))
-            for name, _, _ in variants
+            for name, *_ in variants
             for unit in units
         } | {
             f"speedup_{name}_{unit}_median": float(np.median([r[f"speedup_{name}_{unit}"] for r in rows]))
-            for name, _, _ in variants[1:]
+            for name, *_ in variants[1:]
             for unit in units
         }
+        for a, b in (("project", "release"), ("project-bf16", "project"), ("project-seed1338", "project")):
+            if b in rows[0] and a in rows[0]:
+                diffs = [abs(r[a]["test_f1_strong_labels"] - r[b]["test_f1_strong_labels"]) for r in rows]
+                summary[supervision][f"mean_abs_delta_test_f1_{a}_vs_{b}"] = float(np.mean(diffs))
     jobs = None
     if args.jobs_folds:
         cfg = EvalConfig(folds=args.folds, train=TrainConfig(max_epochs=args.epochs, patience=args.epochs))
         jobs = {"folds": args.jobs_folds, "epochs": args.epochs}
         for n_jobs in (1, args.jobs):
             start = time.perf_counter()
-            run_folds(
-                ds, dataclasses.replace(cfg, jobs=n_jobs), progress=False, only_folds=range(args.jobs_folds)
-            )
+            run_folds(ds, cfg, progress=False, jobs=n_jobs, only_folds=range(args.jobs_folds))
             jobs[f"seconds_jobs_{n_jobs}"] = time.perf_counter() - start
         jobs["speedup"] = jobs["seconds_jobs_1"] / jobs[f"seconds_jobs_{args.jobs}"]
         print(json.dumps(jobs))

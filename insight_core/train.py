@@ -10,7 +10,8 @@ Speed without touching the recipe (bench/train_speed.py measures it against the 
 a fold's steps are padded into tensors once (`insight_core.batches`), the feed-forward blocks of
 the encoder run on real tokens only (`packed_step_logits`: padding costs attention, not the
 64 x 2048 feed-forward that dominates), Adam is the fused kernel, validation scores all steps
-in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) autocasts the forward.
+in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) runs the feed-forward
+blocks under bfloat16 autocast.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 import copy
 import logging
 from collections.abc import Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +81,7 @@ def packed_step_logits(
     x: torch.Tensor,
     mask: torch.Tensor,
     dropout: MaskDropout | None = None,
+    bf16_ff: bool = False,
 ) -> torch.Tensor:
     """`model.step_logits(x, mask)` (N,), with each encoder layer's feed-forward block applied to
     the real tokens only.
@@ -88,8 +89,10 @@ def packed_step_logits(
     Same function of the real tokens as the model's own forward (padded positions are never
     attended to nor pooled; tests check equal logits and gradients), using the layer's own
     attention block, linears, norms and dropouts; with `dropout` (training) the feed-forward's
-    inner dropout, on the largest activation, draws its mask from `dropout` instead. Falls back
-    to `model.step_logits` for a pre-norm or final-norm encoder.
+    inner dropout, on the largest activation, draws its mask from `dropout` instead. `bf16_ff`
+    runs the feed-forward blocks (most of the arithmetic) under bfloat16 CPU autocast; weights,
+    gradients and everything else stay float32. Falls back to `model.step_logits` for a pre-norm
+    or final-norm encoder.
     """
     enc = model.token_enc if isinstance(model, EpisodeScorer) else model
     layers = enc.enc.layers
@@ -100,12 +103,16 @@ def packed_step_logits(
     for layer in layers:
         h = layer.norm1(h + layer._sa_block(h, None, pad))
         real = h[mask]  # (n_real, D)
-        if dropout is not None and model.training:
-            inner = dropout(layer.activation(layer.linear1(real)), layer.dropout.p)  # (n_real, d_ff)
-            ff = layer.dropout2(layer.linear2(inner))
-        else:
-            ff = layer._ff_block(real)
-        real = layer.norm2(real + ff)
+        rows = real
+        if bf16_ff:  # whole blocks of 32 rows: few distinct shapes, so oneDNN reuses its kernels
+            rows = torch.nn.functional.pad(real, (0, 0, 0, -real.shape[0] % 32))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_ff):
+            if dropout is not None and model.training:
+                inner = dropout(layer.activation(layer.linear1(rows)), layer.dropout.p)  # (rows, d_ff)
+                ff = layer.dropout2(layer.linear2(inner))
+            else:
+                ff = layer._ff_block(rows)
+        real = layer.norm2(real + ff[: real.shape[0]].float())
         h = torch.zeros_like(h).masked_scatter(cells, real)
     score = enc.w(torch.tanh(enc.v(h)))[..., 0]  # (N, T)
     attn = torch.softmax(score.masked_fill(pad, float("-inf")), dim=1)
@@ -189,9 +196,7 @@ def train_model(
         if kind == "strong"
         else any(ep.outcome in (0, 1) for ep in val_episodes)
     )
-    autocast = (
-        (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if config.precision == "bf16" else nullcontext
-    )
+    bf16 = config.precision == "bf16"
     dropout = MaskDropout(config.seed)
     best = (float("inf"), 0, copy.deepcopy(model.state_dict()))
     history: list[dict[str, float]] = []
@@ -204,15 +209,14 @@ def train_model(
             batches = bag_batches(bag_table, bags, config.batch_episodes, rng)
         total, n = torch.zeros((), dtype=torch.float64), 0
         for batch in batches:
-            with autocast():
-                if kind == "strong":
-                    x, mask, y = batch
-                    out = packed_step_logits(model, x, mask, dropout).float()
-                else:
-                    x, mask, step_mask, y = batch
-                    steps = packed_step_logits(model, x, mask, dropout).float()
-                    padded = torch.zeros(step_mask.shape).masked_scatter(step_mask, steps)  # (B, S)
-                    out = pool_episode(padded, step_mask, model.config)
+            if kind == "strong":
+                x, mask, y = batch
+                out = packed_step_logits(model, x, mask, dropout, bf16)
+            else:
+                x, mask, step_mask, y = batch
+                steps = packed_step_logits(model, x, mask, dropout, bf16)
+                padded = torch.zeros(step_mask.shape).masked_scatter(step_mask, steps)  # (B, S)
+                out = pool_episode(padded, step_mask, model.config)
             loss = loss_fn(out, y)
             opt.zero_grad()
             loss.backward()
