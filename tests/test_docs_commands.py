@@ -1,35 +1,26 @@
 """The front door cannot rot: the README's tour runs as written, and every documented command parses.
 
-The tour is read from README.md itself (the bash blocks between `<!-- tour:begin` and
-`<!-- tour:end -->`): its `insight serve` line becomes a real sidecar child on port 0, and the
-other lines run in a shell, in a temp folder holding a copy of `examples/data/`, with the
-README's default addresses replaced by the child's.
+The tour itself is run by tests/readme_tour.py (from the README text, against a real sidecar on
+port 0): here in this environment, and once in a fresh venv set up with the README's own
+set-up command.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
-import shutil
 import subprocess
-import sys
+import venv
 from pathlib import Path
 
 import pytest
 
 from insight_core.cli.main import COMMANDS, build_parser, missing_module
+from tests.readme_tour import FENCE, README, ROOT, run_tour
 
-ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
 DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]
-FENCE = re.compile(r"```(bash|text)\n(.*?)```", re.S)
-
-
-def tour_blocks() -> list[list[str]]:
-    text = README.read_text()
-    tour = text[text.index("<!-- tour:begin"):text.index("<!-- tour:end -->")]
-    return [[line for line in body.splitlines() if line.strip()] for _, body in FENCE.findall(tour)]
 
 
 def test_readme_is_a_short_front_door() -> None:
@@ -43,25 +34,7 @@ def test_readme_test_command_is_what_ci_runs() -> None:
     assert command in ci.splitlines()
 
 
-@pytest.mark.slow
-def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
-    from insight_server.process import spawn_sidecar
-
-    (serve,), commands = tour_blocks()
-    argv = shlex.split(serve)
-    assert argv[:2] == ["insight", "serve"], serve
-    shutil.copytree(ROOT / "examples" / "data", tmp_path / "examples" / "data")
-    insight = shutil.which("insight") or f"{sys.executable} -m insight_core.cli.main"
-    with spawn_sidecar(None, *argv[2:]) as sidecar:
-        outputs = []
-        for line in commands:
-            line = line.replace("127.0.0.1:50051", sidecar.grpc_address)
-            line = line.replace("127.0.0.1:9464", f"127.0.0.1:{sidecar.metrics_port}")
-            line = re.sub(r"^insight ", f"{insight} ", line)
-            done = subprocess.run(["bash", "-o", "pipefail", "-c", line], cwd=tmp_path,
-                                  capture_output=True, text=True, timeout=120)
-            assert done.returncode == 0, f"{line}\n{done.stderr}"
-            outputs.append(done.stdout)
+def check_tour_outputs(outputs: list[str]) -> None:
     info, online, offline, metrics = outputs
     assert json.loads(info)["kind"] == "strong"
     online_rows = [json.loads(r) for r in online.splitlines()]
@@ -71,6 +44,44 @@ def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     assert [r["help"] for r in offline_rows] == [r["help"] for r in online_rows]
     assert [r["reason"] for r in online_rows] == ["model"] * 4
     assert sum(float(line.split()[-1]) for line in metrics.splitlines()) == 4
+
+
+@pytest.mark.slow
+def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
+    check_tour_outputs(run_tour(tmp_path))
+
+
+def setup_command() -> str:
+    """The README's serve set-up command, without its `&& insight serve`."""
+    text = README.read_text()
+    section = text[text.index("## Set-up"):]
+    first = FENCE.findall(section)[0][1].strip()
+    command, _, serve = first.partition(" && ")
+    assert serve == "insight serve" and command.startswith("pip install"), first
+    return command
+
+
+@pytest.mark.slow
+def test_readme_setup_then_tour_in_a_fresh_venv(tmp_path: Path) -> None:
+    """A venv with nothing in it, the README's set-up command, then the tour with its `insight`.
+
+    The prerequisite (PyTorch's CPU build from PyTorch's index) is met from this machine's pip
+    sources with the pin CI uses. The venv is made once and reused (editable install: it follows
+    the tree); $INSIGHT_README_VENV moves it.
+    """
+    cache = Path.home() / ".cache" / "insight-tests" / "readme-venv"
+    root = Path(os.environ.get("INSIGHT_README_VENV", cache))
+    py = root / "bin" / "python"
+    if not (root / "bin" / "insight").exists():
+        venv.create(root, with_pip=True, clear=True)
+        pip = f"{py} -m pip install -q --disable-pip-version-check"
+        subprocess.run(f"{pip} torch==2.13.0", shell=True, check=True, timeout=900)
+        command = setup_command().replace("pip install", pip, 1)
+        subprocess.run(command, shell=True, check=True, cwd=ROOT, timeout=900)
+    done = subprocess.run([str(py), str(ROOT / "tests" / "readme_tour.py"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    check_tour_outputs(json.loads(done.stdout))
 
 
 def documented_commands() -> list[tuple[str, str]]:
