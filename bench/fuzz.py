@@ -180,7 +180,9 @@ async def fuzz_grpc(address: str, counts: dict[str, int], rng: np.random.Generat
                     call = ch.stream_stream(service + method)(iter([data]), timeout=DEADLINE_S)
                     raw = [r async for r in call]
                 else:
-                    raw = [await ch.unary_unary(service + method)(data, timeout=DEADLINE_S)]
+                    # a reload loads and warms a model: HelpClient.reload_model allows it 30 s
+                    timeout = 30.0 if method == "ReloadModel" else DEADLINE_S
+                    raw = [await ch.unary_unary(service + method)(data, timeout=timeout)]
                 if method in ("ScoreStep", "StreamSteps"):
                     tally.fail_open += sum(fail_open(pb.StepReply.FromString(r)) for r in raw)
                 tally.add(where, "OK")

@@ -119,8 +119,14 @@ class PolicyServer:
             except ConnectionClosed:
                 return
             except Exception as e:
-                log.exception("policy inference failed")
-                await ws.send(f"{type(e).__name__}: {e}")
+                if isinstance(e, ValueError):  # bad input (InsightError, RequestRejected): no traceback
+                    self.rejected["bad_frame"] += 1
+                    n = self.rejected["bad_frame"]
+                    if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: bounded log volume under a flood
+                        log.warning("frame refused", extra={"error": str(e)[:300], "refused": n})
+                else:
+                    log.exception("policy inference failed")
+                await ws.send(f"{type(e).__name__}: {e}"[:1000])
                 await ws.close(code=1011, reason="internal server error (message in the previous frame)")
                 return
             prev_total_s = time.monotonic() - start
