@@ -142,3 +142,20 @@ def test_scikit_learn_metrics_equal_the_hand_written_ones():
         assert m["f1"] == pytest.approx(f1_score(y, pred, zero_division=0))
         assert m["precision"] == pytest.approx(precision_score(y, pred, zero_division=0))
         assert m["recall"] == pytest.approx(recall_score(y, pred, zero_division=0))
+
+
+def test_cli_evaluate_release_splits_in_parallel_then_resumes(data, tmp_path, capsys, caplog):
+    from insight_core.cli.main import main
+    from insight_core.datasets import write_dataset
+
+    write_dataset(tmp_path / "ds", data)
+    argv = ["evaluate", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "ev"), "--folds", "3"]
+    argv += ["--splits", "release", "--jobs", "2", "--epochs", "1", "--d-ff", "64"]
+    assert main(argv) == 0
+    first = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert first["config"]["splits"] == "release" and first["jobs"] == 2
+    caplog.set_level("INFO")
+    assert main(argv) == 0
+    assert "resuming: folds [0, 1, 2]" in caplog.text
+    second = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert _rows(second) == _rows(first)
