@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from insight_core.config_io import from_dict, to_dict
 from insight_core.contract import FeatureContract
@@ -190,7 +191,7 @@ class Recording:
 
     def episode_steps(self) -> dict[tuple[str, str], np.ndarray]:
         """(robot_id, episode_id) -> the recorded step indices (sorted, unique)."""
-        t = self.table.filter(pa.compute.equal(self.table["kind"], "step"))
+        t = self.table.filter(pc.equal(self.table["kind"], "step"))
         out: dict[tuple[str, str], set[int]] = {}
         for r, e, i in zip(t["robot_id"].to_pylist(), t["episode_id"].to_pylist(),
                            t["step_index"].to_pylist(), strict=True):
@@ -200,8 +201,6 @@ class Recording:
 
 def read_recording(directory: str | Path) -> Recording:
     """Read and merge every segment and label file of a recording folder (torn tails skipped)."""
-    import pyarrow.compute  # noqa: F401  (pa.compute)
-
     directory = Path(directory)
     if not (directory / SEGMENTS).is_dir():
         raise InsightError("recording", f"a folder with a {SEGMENTS}/ subfolder (insight serve --record)",
