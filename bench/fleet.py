@@ -137,6 +137,7 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
         out["startup_s"] = sc.started_s
         time.sleep(1.0)
         rss = lambda: {"total_mib": sc.total_rss_bytes() / 2**20,  # noqa: E731
+                       "total_pss_mib": sc.total_pss_bytes() / 2**20,
                        "per_worker_mib": [sc.rss_bytes(p) / 2**20 for p in sc.worker_pids] or
                        [sc.rss_bytes() / 2**20]}
         out["rss_after_warmup"] = rss()

@@ -47,8 +47,18 @@ class SidecarProcess:
         raise RuntimeError(f"no VmRSS for pid {pid}")
 
     def total_rss_bytes(self) -> int:
-        """The parent's and every worker's resident memory."""
+        """The parent's and every worker's resident memory (shared pages counted in each)."""
         return sum(self.rss_bytes(p) for p in (self.proc.pid, *self.worker_pids))
+
+    def total_pss_bytes(self) -> int:
+        """Proportional set size of the parent and its workers: shared pages (torch's libraries)
+        split between the processes that map them, so the sum is the memory they really take."""
+        total = 0
+        for pid in (self.proc.pid, *self.worker_pids):
+            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1]) * 1024
+        return total
 
 
 @contextlib.contextmanager
