@@ -37,7 +37,8 @@ def decode_array(msg: pb.FloatArray, field: str, rank: int) -> np.ndarray:
         raise InsightError(f"{field}.dtype", "DTYPE_FLOAT32", name)
     shape = tuple(int(d) for d in msg.shape)
     if len(shape) != rank:
-        raise InsightError(f"{field}.shape", f"{rank} dimensions", list(shape))
+        shown = f"{list(shape[:8])}"[:-1] + (", ...]" if len(shape) > 8 else "]")
+        raise InsightError(f"{field}.shape", f"{rank} dimensions", f"{len(shape)} dimensions {shown}")
     nbytes = math.prod(shape) * dtype.itemsize
     if len(msg.data) != nbytes:
         raise InsightError(f"{field}.data", f"{nbytes} bytes (shape {list(shape)} of {dtype.name})",

@@ -70,11 +70,16 @@ def test_a_huge_shape_gives_a_short_status_message():
     req.features.values.CopyFrom(pb.FloatArray(shape=[1] * 100_000, dtype=pb.DTYPE_FLOAT32, data=b""))
     with pytest.raises(InsightError) as info:
         wire.step_from_proto(req)
-    assert len(str(info.value)) > 100_000  # the domain error keeps everything for the log ...
     f = classify(info.value)
-    assert f.code == "INVALID_ARGUMENT" and len(f.message) <= MAX_MESSAGE_CHARS  # ... the client gets a line
-    assert f.message.startswith("features.values.shape: expected 2 dimensions")
-    assert "more characters" in f.message
+    assert f.code == "INVALID_ARGUMENT" and len(f.message) < 200
+    assert f.message == ("features.values.shape: expected 2 dimensions, got 100000 dimensions "
+                         "[1, 1, 1, 1, 1, 1, 1, 1, ...]")
+
+
+def test_any_long_message_is_cut_for_the_client():
+    f = classify(InsightError("task", "something short", "x" * 300_000))
+    assert len(f.message) <= MAX_MESSAGE_CHARS and f.message.startswith("task: expected something short")
+    assert "more characters]" in f.message
 
 
 def _edit_meta(folder, **model):
