@@ -84,15 +84,14 @@ def test_batcher_is_fair_per_robot_and_buckets_by_tokens(checkpoint):
 
     scorer = Scorer.from_checkpoint(checkpoint)
     b = MicroBatcher(Metrics(CollectorRegistry()), max_batch=4, max_queue=16, max_per_robot=3)
-    with b._model_lock:  # the model is busy: everything queues
+    with b._cv:  # the model thread cannot take a batch meanwhile (the condition's lock is reentrant)
         far = time.monotonic() + 30
         flood = [b.submit(scorer, _step(i), far, "flooder") for i in range(3)]
         with pytest.raises(Overloaded, match="flooder"):  # its own lane is full ...
             b.submit(scorer, _step(9), far, "flooder")
         others = [b.submit(scorer, _step(10 + i), far, f"r{i}") for i in range(3)]  # ... not the queue
         long_ = b.submit(scorer, _step(20, tokens=60), far, "long")  # another token bucket
-        with b._cv:
-            first = b._take()
+        first = b._take()
     assert [i.robot for i in first] == ["flooder", "r0", "r1", "r2"]  # one per robot in turn
     assert all(abs(len(i.features) - 24) <= 16 for i in first)  # the 60-token step waits
     for item in first:
