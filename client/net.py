@@ -5,25 +5,35 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+from collections.abc import Sequence
 from pathlib import Path
 
 # A token shorter than this is a configuration mistake (a guessable secret).
 MIN_TOKEN_CHARS = 16
 
 
-def read_token(path: str | None, field: str = "auth_token_file") -> str | None:
-    """The token in `path` (surrounding whitespace stripped); None without a path. Raises
-    ValueError (an InsightError on the server) naming `field`."""
+def read_tokens(path: str | None, field: str = "auth_token_file") -> tuple[str, ...] | None:
+    """The tokens in `path`, one per non-empty line (several while a token is being rotated);
+    None without a path. Raises ValueError (an InsightError on the server) naming `field`."""
     if path is None:
         return None
     try:
-        token = Path(path).read_text().strip()
+        lines = [line.strip() for line in Path(path).read_text().splitlines()]
     except (OSError, UnicodeDecodeError) as e:
         raise ValueError(f"{field}: expected a readable file holding the token, got {path}: {e}") from None
-    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() for c in token):
-        raise ValueError(f"{field}: expected a token of at least {MIN_TOKEN_CHARS} non-space characters, "
-                         f"got {len(token)} characters in {path}")
-    return token
+    tokens = tuple(t for t in lines if t)
+    bad = [t for t in tokens if len(t) < MIN_TOKEN_CHARS or any(c.isspace() for c in t)]
+    if not tokens or bad:
+        got = f"{len(bad[0])} characters" if bad else "an empty file"
+        raise ValueError(f"{field}: expected tokens of at least {MIN_TOKEN_CHARS} non-space characters, one "
+                         f"per line, got {got} in {path}")
+    return tokens
+
+
+def read_token(path: str | None, field: str = "auth_token_file") -> str | None:
+    """A client's token: the first in `path` (see read_tokens); None without a path."""
+    tokens = read_tokens(path, field)
+    return None if tokens is None else tokens[0]
 
 
 def host_of(address: str) -> str:
@@ -57,8 +67,14 @@ def bearer(value: str | bytes | None) -> str | None:
     return token.strip() or None if scheme.lower() in ("bearer", "api-key") else None
 
 
-def token_ok(expected: str | None, given: str | None) -> bool:
-    """Constant-time comparison; no expected token: anything passes."""
+def token_ok(expected: str | Sequence[str] | None, given: str | None) -> bool:
+    """Constant-time comparison against each accepted token; no expected token: anything passes."""
     if expected is None:
         return True
-    return given is not None and hmac.compare_digest(expected.encode(), given.encode())
+    if given is None:
+        return False
+    accepted = (expected,) if isinstance(expected, str) else tuple(expected)
+    ok = False
+    for token in accepted:  # every token compared, whichever matches
+        ok |= hmac.compare_digest(token.encode(), given.encode())
+    return ok

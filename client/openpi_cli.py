@@ -64,7 +64,7 @@ def _kwargs(pairs: list[str]) -> dict[str, str]:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from insight_client.net import read_token
+    from insight_client.net import read_token, read_tokens
     from insight_client.openpi_policy import HelpGatedPolicy
     from insight_client.openpi_server import PolicyServer, server_ssl_context
 
@@ -95,7 +95,7 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         ssl = server_ssl_context(args.tls_cert, args.tls_key, args.tls_client_ca) if args.tls_cert else None
         PolicyServer(policy, args.host, args.port, max_frame_bytes=args.max_frame_bytes,
-                     token=read_token(args.auth_token_file, "--auth-token-file"), ssl=ssl,
+                     token=read_tokens(args.auth_token_file, "--auth-token-file"), ssl=ssl,
                      allow_insecure=args.allow_insecure).run(listening)
     finally:
         if client is not None:

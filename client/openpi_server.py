@@ -30,7 +30,7 @@ import ssl as _ssl
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from insight_client.net import bearer, is_loopback, token_ok
@@ -66,7 +66,7 @@ class PolicyServer:
     """`PolicyServer(policy, "127.0.0.1", 8000).run()`; `with server.running() as port:` in a thread."""
 
     def __init__(self, policy: Any, host: str = "127.0.0.1", port: int = 8000, *,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, token: str | None = None,
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, token: str | Sequence[str] | None = None,
                  ssl: _ssl.SSLContext | None = None, allow_insecure: bool = False):
         if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
             raise ValueError(f"max_frame_bytes: expected an integer >= 1, got {max_frame_bytes!r}")

@@ -4,7 +4,8 @@ and the exposure check that refuses an unprotected non-loopback listener.
 Wiring (server/app.py):
 
     creds = server_credentials(config)                       # None: plaintext
-    auth = AuthInterceptor(read_token(config.auth_token_file), read_token(config.admin_token_file),
+    auth = AuthInterceptor(read_tokens(config.auth_token_file),
+                           read_tokens(config.admin_token_file, "admin_token_file"),
                            admin_allowed=is_loopback(config.grpc_address),
                            on_reject=lambda reason: metrics.rejected.labels(reason).inc())
     check_serve_exposure(config)                              # before anything listens
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from insight_client.net import MIN_TOKEN_CHARS, bearer, is_loopback, read_token, token_ok
+from insight_client.net import MIN_TOKEN_CHARS, bearer, is_loopback, read_token, read_tokens, token_ok
 from insight_core.errors import InsightError
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,8 @@ ADMIN_SERVICE = "insight.v1.AdminService"
 OPEN_SERVICES = frozenset({"grpc.health.v1.Health"})
 LISTENERS = ("grpc", "zenoh", "metrics", "openpi")
 __all__ = ["MIN_TOKEN_CHARS", "AuthInterceptor", "Listener", "TlsFiles", "check_exposure",
-           "check_serve_exposure", "is_loopback", "read_token", "server_credentials", "zenoh_tls"]
+           "check_serve_exposure", "is_loopback", "read_token", "read_tokens", "server_credentials",
+           "zenoh_tls"]
 
 
 def _read(path: str, field: str) -> bytes:
@@ -108,8 +110,11 @@ class _RateLimitedLog:
                                               "suppressed_since_last": self._suppressed.pop(reason, 0)})
 
 
-def decide(method: str, metadata: Sequence[tuple[str, Any]] | None, scoring_token: str | None,
-           admin_token: str | None, admin_allowed: bool) -> tuple[str, str] | None:
+Tokens = str | Sequence[str] | None  # one token, or several accepted at once (rotation)
+
+
+def decide(method: str, metadata: Sequence[tuple[str, Any]] | None, scoring_token: Tokens,
+           admin_token: Tokens, admin_allowed: bool) -> tuple[str, str] | None:
     """None when `method` may run; else (status code name, reject reason)."""
     service = method.strip("/").split("/")[0]
     if service in OPEN_SERVICES:
@@ -137,14 +142,15 @@ def _grpc_aio() -> Any:
 class AuthInterceptor(_grpc_aio().ServerInterceptor):
     """Bearer-token auth for a grpc.aio server.
 
-    `scoring_token` guards every service but health (None: no token needed); `admin_token` guards
+    `scoring_token` guards every service but health (None: no token needed; several tokens: any
+    of them, for rotation, see read_tokens); `admin_token` guards
     insight.v1.AdminService; without one, AdminService runs only when `admin_allowed` (the
     listener is loopback-only). A refused call gets UNAUTHENTICATED (or PERMISSION_DENIED), its
     bytes are never parsed, `on_reject(reason)` counts it, and a warning is logged at most every
     10 s per reason. Tokens are compared with hmac.compare_digest.
     """
 
-    def __init__(self, scoring_token: str | None, admin_token: str | None, admin_allowed: bool,
+    def __init__(self, scoring_token: Tokens, admin_token: Tokens, admin_allowed: bool,
                  on_reject: Callable[[str], None] | None = None):
         self.scoring_token = scoring_token
         self.admin_token = admin_token

@@ -28,6 +28,7 @@ from insight_server.security import (
     check_serve_exposure,
     is_loopback,
     read_token,
+    read_tokens,
     server_credentials,
 )
 
@@ -160,10 +161,21 @@ def test_tls_file_errors_name_the_field(tmp_path, pki):
         server_credentials(TlsFiles(str(tmp_path / "missing.pem"), str(pki.server_key)))
     short = tmp_path / "t"
     short.write_text("abc\n")
-    with pytest.raises(ValueError, match="auth_token_file: expected a token of at least 16"):
+    with pytest.raises(ValueError, match="auth_token_file: expected tokens of at least 16"):
         read_token(str(short))
     short.write_text(f"  {TOKEN}\n")
     assert read_token(str(short)) == TOKEN
+    short.write_text(f"{TOKEN}\n\n{ADMIN}\n")  # two accepted while rotating
+    assert read_tokens(str(short)) == (TOKEN, ADMIN)
+    short.write_text("")
+    with pytest.raises(ValueError, match="an empty file"):
+        read_tokens(str(short))
+
+
+def test_two_tokens_during_rotation():
+    auth = AuthInterceptor((TOKEN, ADMIN + "-new"), None, admin_allowed=False)
+    got = _run(None, auth, [(None, "score", TOKEN), (None, "score", ADMIN + "-new"), (None, "score", ADMIN)])
+    assert got == ["OK", "OK", "UNAUTHENTICATED"]
 
 
 @pytest.mark.parametrize(("address", "loopback"), [
