@@ -10,6 +10,8 @@ All in one run, so that the ratios hold on a shared machine (absolute figures do
   runtimes take turns in blocks, so the machine's load falls on all of them alike; eager with 2
   intra-op threads and int8 dynamic quantization (fbgemm, not offered) are measured as candidates;
 - throughput at batch 1, 8 and 16 (64 tokens), steps/s, one thread;
+- the cold cost: a step after a 100 ms sleep or 100 ms of busy-waiting, the same step again
+  right after it, and the input padding alone;
 - accuracy against eager on the benchmark's steps (`BENCH_DIR/datasets/<setting>` as written by
   `insight sim build`; without it, synthetic fixture steps): max |delta logit|, and F1 of the
   help decisions against the step labels per setting (decode-failed steps ask for help, as
@@ -155,11 +157,57 @@ def accuracy(fns: dict[str, Callable], data: Path | None, threshold: Callable) -
     return out
 
 
+def cold_cost(fns: dict[str, Callable], steps: list[np.ndarray], n: int) -> dict:
+    """Where the cost at a cadence goes: one step after a 100 ms sleep, after 100 ms of
+    busy-waiting, and the same step again right after the first (the warm floor); the input
+    padding alone after a sleep."""
+    def spin(seconds: float) -> None:
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+    cases = {f"{rt}_{wait.__name__}": (fn, wait) for rt, fn in fns.items() for wait in (time.sleep, spin)}
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    times |= {f"{rt}_second_call": [] for rt in fns} | {"pad_steps_after_sleep": []}
+    for i in range(n):
+        step = steps[i % len(steps)]
+        for name, (fn, wait) in cases.items():
+            wait(CADENCE_S)
+            t0 = time.perf_counter()
+            fn([step])
+            t1 = time.perf_counter()
+            fn([step])
+            times[name].append(t1 - t0)
+            if wait is time.sleep:
+                times[f"{name.rsplit('_', 1)[0]}_second_call"].append(time.perf_counter() - t1)
+        time.sleep(CADENCE_S)
+        t0 = time.perf_counter()
+        pad_steps([step])
+        times["pad_steps_after_sleep"].append(time.perf_counter() - t0)
+    return {name: stats_ms(t) for name, t in times.items()}
+
+
+def timings(result: dict, candidates: dict[str, Callable], threads: dict[str, int], steps: list[np.ndarray],
+            n_b2b: int, n_cad: int, tp_s: float) -> None:
+    lat = result["latency_64_tokens_batch_1"] = {}
+    lat["back_to_back"] = latency(candidates, threads, steps, n_b2b, 0.0)
+    print("back to back", json.dumps(lat["back_to_back"]), flush=True)
+    lat["cadence_10hz"] = latency(candidates, threads, steps, n_cad, CADENCE_S)
+    print("10 Hz", json.dumps(lat["cadence_10hz"]), flush=True)
+    result["throughput_steps_per_s_64_tokens"] = {
+        rt: {f"batch_{b}": throughput(fn, steps, b, tp_s) for b in (1, 8, 16)}
+        for rt, fn in candidates.items() if threads[rt] == 1}
+    print("throughput", json.dumps(result["throughput_steps_per_s_64_tokens"]), flush=True)
+    result["cold_cost_64_tokens"] = cold_cost({rt: candidates[rt] for rt in ("eager", "compiled")}, steps,
+                                              n_cad // 3)
+    print("cold cost", json.dumps(result["cold_cost_64_tokens"]), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run, about 2 minutes)")
     ap.add_argument("--data", type=Path, default=None, help="an `insight sim build` folder")
     ap.add_argument("--out", type=Path, default=Path("bench/results/runtime.json"))
+    ap.add_argument("--accuracy-only", action="store_true", help="only the accuracy section (with --data)")
     args = ap.parse_args()
     n_b2b, n_cad, tp_s = (300, 100, 0.5) if args.quick else (2000, 600, 2.0)
     runtimes = ["eager", "compiled"] + (["bf16"] if has_bf16() else [])
@@ -172,9 +220,10 @@ def main() -> None:
                     "note": "shared machine: compare runtimes within this run, not across runs"}
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp)
-        result["startup_s"] = {rt: {"empty_cache": startup(rt, cache), "cached": startup(rt, cache)}
-                               for rt in runtimes}
-        print("startup", json.dumps(result["startup_s"]), flush=True)
+        if not args.accuracy_only:
+            result["startup_s"] = {rt: {"empty_cache": startup(rt, cache), "cached": startup(rt, cache)}
+                                   for rt in runtimes}
+            print("startup", json.dumps(result["startup_s"]), flush=True)
         scorers = {rt: Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime=rt, cache_dir=cache)
                    for rt in runtimes}
     for rt, s in scorers.items():
@@ -186,16 +235,9 @@ def main() -> None:
 
     rng = np.random.default_rng(0)
     steps = [synthetic_features(rng, TOKENS, float(rng.uniform(0, 1.5))) for _ in range(100)]
-    lat = result["latency_64_tokens_batch_1"] = {}
-    lat["back_to_back"] = latency(candidates, cand_threads, steps, n_b2b, 0.0)
-    print("back to back", json.dumps(lat["back_to_back"]), flush=True)
-    lat["cadence_10hz"] = latency(candidates, cand_threads, steps, n_cad, CADENCE_S)
-    print("10 Hz", json.dumps(lat["cadence_10hz"]), flush=True)
+    if not args.accuracy_only:
+        timings(result, candidates, cand_threads, steps, n_b2b, n_cad, tp_s)
     one_thread = {rt: fn for rt, fn in candidates.items() if rt != "eager_2_threads"}
-    result["throughput_steps_per_s_64_tokens"] = {
-        rt: {f"batch_{b}": throughput(fn, steps, b, tp_s) for b in (1, 8, 16)}
-        for rt, fn in one_thread.items()}
-    print("throughput", json.dumps(result["throughput_steps_per_s_64_tokens"]), flush=True)
     decide = scorers["eager"].meta.threshold.decide
     result["accuracy"] = {"data": str(args.data) if args.data else "synthetic fixture steps (no --data)",
                           "settings": accuracy(one_thread, args.data, decide)}
