@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import zenoh
 from prometheus_client import CollectorRegistry
 
 from insight_client.payload import features_request
@@ -63,8 +64,10 @@ def test_bad_keys_are_invalid_argument(core, plain, key):
     with ZenohHelpClient(endpoint, deadline_s=2.0) as z:
         z.wait_ready()
         data = features_request(STEP, "r1", "e", 0).SerializeToString()
-        replies = [pb.ZenohReply.FromString(r.ok.payload.to_bytes())
-                   for r in z.session.get(key, payload=data, timeout=2.0) if r.ok is not None]
+        # no consolidation: on insight/** the health queryable answers under the same key
+        answers = z.session.get(key, payload=data, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)
+        replies = [pb.ZenohReply.FromString(r.ok.payload.to_bytes()) for r in answers
+                   if r.ok is not None and r.ok.payload.to_bytes() not in (b"SERVING", b"NOT_SERVING")]
     errors = [r.error for r in replies if r.WhichOneof("result") == "error"]
     assert errors and all(e.code == "INVALID_ARGUMENT" and e.message.startswith("key") for e in errors)
     assert _rejected(core, "invalid_argument") >= before + 1
