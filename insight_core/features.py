@@ -312,11 +312,11 @@ def validate_features(values: object, contract: FeatureContract, field: str = "f
     b = feature_bounds(contract)
     checks = (
         ("au", (au >= -_RANGE_SLACK) & (au <= b.au_max + _RANGE_SLACK),
-         f"in [0, {b.au_max:.4f}] (0 to log {MAX_VOCAB})"),
+         f">= 0 and <= {b.au_max:.4f} (log {MAX_VOCAB})"),
         ("eu", (eu > 0) & (eu <= 1 + _RANGE_SLACK), "in (0, 1]"),
         ("entropy", (ent >= -_RANGE_SLACK) & (ent <= b.entropy_max + _RANGE_SLACK),
-         f"in [0, {b.entropy_max:.4f}] (0 to log V)"),
-        ("logp", (logp <= _RANGE_SLACK) & (logp >= b.logp_min), f"in [{b.logp_min:.6g}, 0]"),
+         f">= 0 and <= {b.entropy_max:.4f} (log V)"),
+        ("logp", (logp <= _RANGE_SLACK) & (logp >= b.logp_min), f"<= 0 and >= {b.logp_min:.6g}"),
     )
     for name, ok, expected in checks:
         if not ok.all():
