@@ -265,3 +265,46 @@ def test_the_clients_carry_tls_and_the_token(pki):
     aio, sync = asyncio.run(main())
     assert aio == ["OK", "sidecar", "UNAUTHENTICATED", "rejected UNAUTHENTICATED"]
     assert sync == ["OK", "OK", "OK", "UNAUTHENTICATED", "UNAUTHENTICATED", "rejected UNAUTHENTICATED"]
+
+
+def test_wired_into_the_real_server(pki, tmp_path):
+    """server_credentials + AuthInterceptor on the sidecar's own build_grpc_server and a real core:
+    what `insight serve` will run. Refusals land in insight_requests_rejected_total."""
+    from prometheus_client import CollectorRegistry
+
+    from insight_client.payload import features_request
+    from insight_core.scoring import Scorer
+    from insight_server.grpc_server import GrpcOptions, build_grpc_server
+    from insight_server.metrics import Metrics
+    from insight_server.models import ModelHolder
+    from insight_server.service import ScoringCore
+
+    from .conftest import make_steps, write_checkpoint
+
+    path = write_checkpoint(tmp_path / "m", 0)
+    registry = CollectorRegistry()
+    metrics = Metrics(registry)
+    core = ScoringCore(ModelHolder(Scorer.from_checkpoint(path), path, metrics), metrics)
+    auth = AuthInterceptor(TOKEN, ADMIN, admin_allowed=False,
+                           on_reject=lambda reason: metrics.rejected.labels(reason).inc())
+    creds = server_credentials(TlsFiles(str(pki.server_cert), str(pki.server_key), str(pki.ca)))
+    server, port = build_grpc_server(core, GrpcOptions(address="127.0.0.1:0"), server_credentials=creds,
+                                     interceptors=[auth])
+    tls = {"root_cert": str(pki.ca), "client_cert": str(pki.client_cert), "client_key": str(pki.client_key)}
+    req = features_request(make_steps(1)[0], "robot-1", "e-wired", 0)
+    try:
+        with HelpClient(f"127.0.0.1:{port}", deadline_s=5, token=TOKEN, **tls) as c:
+            d = c.decide(req)
+            assert d.scored and d.source == "sidecar"
+            assert _status(lambda: c.reload_model()) == "UNAUTHENTICATED"
+        with HelpClient(f"127.0.0.1:{port}", deadline_s=5, token=ADMIN, **tls) as admin:
+            assert admin.reload_model().reloaded
+        with HelpClient(f"127.0.0.1:{port}", deadline_s=5, **tls) as anon:
+            assert _status(lambda: anon.decide(req)) == "rejected UNAUTHENTICATED"
+        with HelpClient(f"127.0.0.1:{port}", deadline_s=2, token=TOKEN, root_cert=str(pki.ca)) as no_cert:
+            assert no_cert.decide(req).error.startswith("UNAVAILABLE")  # mTLS: the fail-safe decides
+        counted = registry.get_sample_value("insight_requests_rejected_total", {"reason": "unauthenticated"})
+        assert counted == 2
+    finally:
+        server.stop(0.5)
+        core.close()
