@@ -56,10 +56,27 @@ class ZenohTls:
     cert: str | None = None  # PEM certificate chain of this side (a listener's, or mTLS)
     key: str | None = None  # PEM private key of `cert`
     mtls: bool = False  # mutual TLS: a listener requires, a connector presents, a certificate
+    # Access control (a listener under mTLS): only peers whose certificate's common name is listed
+    # may query, put, subscribe or reply on `<prefix>/**`; everything else is denied. () = no ACL.
+    allowed_common_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if (self.cert is None) != (self.key is None):
             raise ValueError("zenoh tls: expected cert and key together, got only one of them")
+        if self.allowed_common_names and not self.mtls:
+            raise ValueError("zenoh tls: allowed_common_names needs mtls=True (names come from client "
+                             "certificates), got mtls=False")
+
+    def access_control(self, prefix: str) -> dict[str, Any] | None:
+        """zenoh's `access_control` block for `allowed_common_names` (None without names)."""
+        if not self.allowed_common_names:
+            return None
+        messages = ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable"]
+        return {"enabled": True, "default_permission": "deny",
+                "rules": [{"id": "insight", "messages": messages, "flows": ["ingress", "egress"],
+                           "permission": "allow", "key_exprs": [f"{prefix}/**"]}],
+                "subjects": [{"id": "fleet", "cert_common_names": list(self.allowed_common_names)}],
+                "policies": [{"rules": ["insight"], "subjects": ["fleet"]}]}
 
     def settings(self) -> dict[str, Any]:
         out: dict[str, Any] = {"enable_mtls": self.mtls}
@@ -71,9 +88,10 @@ class ZenohTls:
         return out
 
 
-def zenoh_config(listen: Sequence[str], connect: Sequence[str] = (), tls: ZenohTls | None = None) -> Any:
+def zenoh_config(listen: Sequence[str], connect: Sequence[str] = (), tls: ZenohTls | None = None,
+                 prefix: str = "insight") -> Any:
     """A peer-mode zenoh.Config with explicit endpoints and multicast scouting off (and TLS
-    settings for tls/ endpoints)."""
+    settings for tls/ endpoints, and the access control of `tls.allowed_common_names`)."""
     config = _zenoh().Config()
     config.insert_json5("mode", '"peer"')
     config.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -81,6 +99,9 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str] = (), tls: ZenohT
     config.insert_json5("scouting/multicast/enabled", "false")
     for key, value in (tls.settings() if tls is not None else {}).items():
         config.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    acl = tls.access_control(prefix) if tls is not None else None
+    if acl is not None:
+        config.insert_json5("access_control", json.dumps(acl))
     return config
 
 

@@ -74,6 +74,9 @@ class ServeConfig:
                                       "AdminService runs only on a loopback-only listener)")
     allow_insecure: tuple[str, ...] = _f((), "listeners (grpc, zenoh, metrics, all) allowed on a "
                                          "non-loopback address without TLS and a token")
+    zenoh_allowed_names: tuple[str, ...] = _f((), "Zenoh access control: certificate common names "
+                                              "allowed on insight/** (needs --tls-client-ca; empty: any "
+                                              "certificate from the CA)")
     log_level: str = _f("INFO", "DEBUG, INFO, WARNING or ERROR")
     log_format: str = _f("json", "json (one object per line) or text")
 

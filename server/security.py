@@ -250,13 +250,19 @@ def serve_listeners(config: Any) -> list[Listener]:
 
 def zenoh_tls(config: Any) -> Any:
     """The bridge's ZenohTls for a ServeConfig: the --tls-* files on a tls/ (or quic/) endpoint,
-    mutual with --tls-client-ca; None for a plain endpoint."""
+    mutual with --tls-client-ca, access control with --zenoh-allowed-names; None for a plain
+    endpoint."""
     from insight_client.zenoh_client import ZenohTls
 
     tls = TlsFiles.of(config)
     if not (config.zenoh_endpoint.startswith(("tls/", "quic/")) and tls.enabled):
         return None
-    return ZenohTls(root_ca=tls.client_ca, cert=tls.cert, key=tls.key, mtls=tls.client_ca is not None)
+    mtls = tls.client_ca is not None
+    names = tuple(config.zenoh_allowed_names) if mtls else ()
+    if config.zenoh_allowed_names and not mtls:
+        raise InsightError("zenoh_allowed_names", "tls_client_ca as well (names come from client "
+                           "certificates)", list(config.zenoh_allowed_names))
+    return ZenohTls(root_ca=tls.client_ca, cert=tls.cert, key=tls.key, mtls=mtls, allowed_common_names=names)
 
 
 def check_serve_exposure(config: Any) -> None:

@@ -12,7 +12,9 @@ A key that is not `<prefix>/<robot_id>/score|steps` (e.g. a query on `insight/**
 INVALID_ARGUMENT. Size: zenoh itself reassembles a whole message before the callback runs (that
 copy, the message's size, is zenoh's and cannot be refused earlier); the bridge checks
 `len(payload)` against `max_message_bytes` before copying it into Python.
-With `tls` and a `tls/` endpoint, zenoh's own TLS (mutual with `ZenohTls(mtls=True)`) guards the link.
+With `tls` and a `tls/` endpoint, zenoh's own TLS (mutual with `ZenohTls(mtls=True)`) guards the link;
+`ZenohTls(allowed_common_names=...)` adds zenoh's access control: only those certificates' peers
+may use `<prefix>/**`.
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ class ZenohBridge:
         self.max_message_bytes = max_message_bytes
         self._queries = _Lane(workers, capacity, "insight-zenoh-query")
         self._samples = _Lane(1, capacity, "insight-zenoh-steps")
-        self.session = zenoh.open(zenoh_config(listen, connect, tls))
+        self.session = zenoh.open(zenoh_config(listen, connect, tls, prefix))
         self._queryable = self.session.declare_queryable(f"{prefix}/*/score", self._on_query)
         self._subscriber = self.session.declare_subscriber(f"{prefix}/*/steps", self._on_sample)
         self._health = self.session.declare_queryable(f"{prefix}/health", self._on_health)

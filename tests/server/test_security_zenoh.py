@@ -125,3 +125,40 @@ def test_zenoh_mutual_tls(mtls, pki):
     plain_tcp = mtls.replace("tls/", "tcp/")
     with ZenohHelpClient(plain_tcp, deadline_s=0.5) as z:
         assert z.decide(req).source == "client"
+
+
+def test_zenoh_access_control_by_certificate_name(core, pki):
+    """mTLS admits any certificate from the CA; the ACL admits only the listed common names."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    tls = ZenohTls(str(pki.ca), str(pki.server_cert), str(pki.server_key), mtls=True,
+                   allowed_common_names=("robot-1",))
+    bridge = ZenohBridge(core, [endpoint], tls=tls)
+    req = features_request(STEP, "robot-1", "e-acl", 0)
+    try:
+        robot = ZenohTls(str(pki.ca), str(pki.client_cert), str(pki.client_key), mtls=True)
+        with ZenohHelpClient(endpoint, deadline_s=2.0, tls=robot) as z:
+            z.wait_ready(10.0)
+            assert z.decide(req).source == "sidecar"
+        # a valid certificate from the same CA, another name (CN insight-sidecar): denied
+        other = ZenohTls(str(pki.ca), str(pki.server_cert), str(pki.server_key), mtls=True)
+        with ZenohHelpClient(endpoint, deadline_s=0.5, tls=other) as z:
+            d = z.decide(features_request(STEP, "robot-1", "e-acl", 1))
+            assert d.source == "client" and d.help
+    finally:
+        bridge.stop()
+    with pytest.raises(ValueError, match="needs mtls=True"):
+        ZenohTls(str(pki.ca), allowed_common_names=("robot-1",))
+
+
+def test_zenoh_tls_from_serve_config(pki):
+    from insight_core.errors import InsightError
+    from insight_server.config import ServeConfig
+    from insight_server.security import zenoh_tls
+
+    files = {"tls_cert": str(pki.server_cert), "tls_key": str(pki.server_key)}
+    assert zenoh_tls(ServeConfig(**files)) is None  # a tcp/ endpoint: no TLS settings
+    tls = zenoh_tls(ServeConfig(zenoh_endpoint="tls/127.0.0.1:7447", tls_client_ca=str(pki.ca),
+                                zenoh_allowed_names=("robot-1",), **files))
+    assert tls.mtls and tls.root_ca == str(pki.ca) and tls.allowed_common_names == ("robot-1",)
+    with pytest.raises(InsightError, match="zenoh_allowed_names"):
+        zenoh_tls(ServeConfig(zenoh_endpoint="tls/127.0.0.1:7447", zenoh_allowed_names=("r",), **files))
