@@ -38,7 +38,7 @@ import torch
 from insight_core.datasets import read_dataset
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.models import pad_steps
-from insight_core.runtime import cpu_flags, has_bf16
+from insight_core.runtime import cpu_flags, default_cache_dir, has_bf16
 from insight_core.scoring import Scorer
 from insight_core.synthetic import synthetic_features
 
@@ -219,7 +219,7 @@ def main() -> None:
                                 "amx_int8": "amx_int8" in cpu_flags().split()},
                     "note": "shared machine: compare runtimes within this run, not across runs"}
     with tempfile.TemporaryDirectory() as tmp:
-        cache = Path(tmp)
+        cache = default_cache_dir() if args.accuracy_only else Path(tmp)  # timings: from an empty cache
         if not args.accuracy_only:
             result["startup_s"] = {rt: {"empty_cache": startup(rt, cache), "cached": startup(rt, cache)}
                                    for rt in runtimes}

@@ -103,6 +103,21 @@ def test_a_broken_package_falls_back_to_eager_logged(
     assert scorer.version == eager.version
 
 
+def test_the_sidecar_loads_and_reloads_with_the_configured_runtime(cache: Path, compiled: Scorer) -> None:
+    from prometheus_client import CollectorRegistry
+
+    from insight_server.metrics import Metrics
+    from insight_server.models import ModelHolder, checkpoint_loader
+
+    loader = checkpoint_loader("compiled", cache)
+    holder = ModelHolder(loader(DEFAULT_CHECKPOINT), DEFAULT_CHECKPOINT, Metrics(CollectorRegistry()), loader)
+    first = holder.current
+    result = holder.reload()
+    assert result.reloaded and holder.current is not first
+    assert holder.current.runtime.name == "compiled" and holder.current.runtime.cached
+    assert result.version == compiled.version
+
+
 def test_an_unknown_runtime_is_refused_naming_the_field() -> None:
     with pytest.raises(InsightError, match=r"^runtime: expected one of .*'compiled'.*, got fast$"):
         Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="fast")
