@@ -8,25 +8,27 @@ import ipaddress
 from collections.abc import Sequence
 from pathlib import Path
 
+from insight_core.errors import InsightError
+
 # A token shorter than this is a configuration mistake (a guessable secret).
 MIN_TOKEN_CHARS = 16
 
 
 def read_tokens(path: str | None, field: str = "auth_token_file") -> tuple[str, ...] | None:
     """The tokens in `path`, one per non-empty line (several while a token is being rotated);
-    None without a path. Raises ValueError (an InsightError on the server) naming `field`."""
+    None without a path. Raises InsightError (a ValueError) naming `field`."""
     if path is None:
         return None
     try:
         lines = [line.strip() for line in Path(path).read_text().splitlines()]
     except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"{field}: expected a readable file holding the token, got {path}: {e}") from None
+        raise InsightError(field, "a readable file holding the token", f"{path}: {e}") from None
     tokens = tuple(t for t in lines if t)
     bad = [t for t in tokens if len(t) < MIN_TOKEN_CHARS or any(c.isspace() for c in t)]
     if not tokens or bad:
         got = f"{len(bad[0])} characters" if bad else "an empty file"
-        raise ValueError(f"{field}: expected tokens of at least {MIN_TOKEN_CHARS} non-space characters, one "
-                         f"per line, got {got} in {path}")
+        raise InsightError(field, f"tokens of at least {MIN_TOKEN_CHARS} non-space characters, one per line",
+                           f"{got} in {path}")
     return tokens
 
 
