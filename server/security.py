@@ -11,6 +11,8 @@ Wiring (server/app.py):
     check_serve_exposure(config)                              # before anything listens
     build_grpc_server(core, options, server_credentials=creds, interceptors=[auth])
     ZenohBridge(core, [config.zenoh_endpoint], ..., tls=zenoh_tls(config))
+    start_metrics_server(port, addr=host, registry=registry)  # insight_server.metrics_http,
+                                                              # instead of prometheus_client's
 
 What a token grants, rotation and logging: deploy/SECURITY.md.
 """
