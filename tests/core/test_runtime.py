@@ -76,6 +76,22 @@ def test_threads_scoring_at_once_get_their_own_logits(eager: Scorer, compiled: S
     assert len(worst) == 480 and max(worst) <= 1e-4
 
 
+def test_compiled_matches_eager_on_meta_world_steps(tmp_path: Path, eager: Scorer, compiled: Scorer) -> None:
+    """Real rollout steps of all three settings, from the benchmark builder's tiny preset."""
+    pytest.importorskip("metaworld", reason="the sim extra is not installed")
+    from insight_core.cli.main import main
+    from insight_core.datasets import read_dataset
+
+    assert main(["sim", "build", "--out", str(tmp_path / "small"), "--small", "--quiet"]) == 0
+    for setting in ("in_distribution", "shift", "ood"):
+        ds = read_dataset(tmp_path / "small" / "datasets" / setting)
+        steps = [s.features for ep in ds.episodes for s in ep.steps]
+        assert steps
+        alone = np.array([compiled.step_logits([s])[0] for s in steps])
+        assert np.abs(alone - eager.step_logits(steps)).max() <= 1e-4, setting
+        assert np.abs(compiled.step_logits(steps) - eager.step_logits(steps)).max() <= 1e-4, setting
+
+
 def test_compiled_keeps_the_version_and_reports_what_it_runs(eager: Scorer, compiled: Scorer) -> None:
     assert compiled.version == eager.version  # float32 matches eager: same decisions
     assert compiled.runtime.requested == "compiled" and compiled.runtime.note == ""
