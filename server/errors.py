@@ -92,7 +92,9 @@ def short(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
         return message
     return f"{message[:limit - 40]}... [{len(message) - limit + 40} more characters]"
 
-REJECT_REASONS = tuple(sorted({reason for _, _, reason in _TABLE} | {"internal"}))
+# Besides the table: INTERNAL, and the auth interceptor's refusals (server/security.py).
+REJECT_REASONS = tuple(sorted({reason for _, _, reason in _TABLE} | {"internal", "unauthenticated",
+                                                                      "admin_disabled"}))
 
 
 def classify(exc: BaseException) -> Failure:
