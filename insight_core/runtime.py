@@ -24,6 +24,7 @@ import fcntl
 import hashlib
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -128,7 +129,8 @@ def parity_delta(forward: Forward, eager: Forward, n_features: int) -> float:
     worst = 0.0
     for batch in [[s] for s in steps] + [steps]:
         x, mask = pad_steps(batch, n_features)
-        worst = max(worst, float((forward(x, mask) - eager(x, mask)).abs().max()))
+        delta = float((forward(x, mask) - eager(x, mask)).abs().max())
+        worst = max(worst, delta if math.isfinite(delta) else math.inf)  # NaN must fail the check
     return worst
 
 

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.errors import InsightError
-from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key
+from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key, parity_delta
 from insight_core.scoring import Scorer
 from insight_core.synthetic import synthetic_features
 
@@ -132,6 +133,14 @@ def test_the_sidecar_loads_and_reloads_with_the_configured_runtime(cache: Path, 
     assert result.reloaded and holder.current is not first
     assert holder.current.runtime.name == "compiled" and holder.current.runtime.cached
     assert result.version == compiled.version
+
+
+def test_the_parity_check_fails_a_forward_that_gives_nan(eager: Scorer) -> None:
+    def nan_forward(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return torch.full((x.shape[0],), float("nan"))
+
+    assert parity_delta(nan_forward, eager.runtime.forward, 4) == float("inf")
+    assert parity_delta(eager.runtime.forward, eager.runtime.forward, 4) == 0.0
 
 
 def test_an_unknown_runtime_is_refused_naming_the_field() -> None:
