@@ -9,7 +9,8 @@ or the best validation F1 (strong: steps; weak: episodes, flagged when any step 
 Speed without touching the recipe (bench/train_speed.py measures it against the release's loop):
 a fold's steps are padded into tensors once (`insight_core.batches`), the feed-forward blocks of
 the encoder run on real tokens only (`packed_step_logits`: padding costs attention, not the
-64 x 2048 feed-forward that dominates), Adam is the fused kernel, validation scores all steps
+64 x 2048 feed-forward that dominates) with its inner dropout mask drawn from a numpy stream
+seeded by the training seed (`MaskDropout`), Adam is the fused kernel, validation scores all steps
 in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) runs the feed-forward
 blocks under bfloat16 autocast.
 """
