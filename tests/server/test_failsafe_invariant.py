@@ -194,19 +194,21 @@ def _check_invariant(c: Core, req: pb.StepRequest, episode: int) -> None:
     assert from_reply(reply, 0.0).help or finite
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(req=payloads(), n=st.integers(0, 10**9))
 def test_no_reply_is_ok_with_help_false_and_a_non_finite_score(core, req, n):
     _check_invariant(core, req, n)
 
 
-@pytest.mark.parametrize("fail_safe", [True, False])
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                   HealthCheck.function_scoped_fixture])
-@given(req=payloads(), n=st.integers(0, 10**9))
-def test_invariant_holds_for_a_model_gone_wrong(broken, fail_safe, req, n):
-    c = Core(broken, fail_safe=fail_safe)
-    try:
-        _check_invariant(c, req, n)
-    finally:
+@pytest.fixture(scope="module")
+def broken_cores(broken):
+    cores = {fs: Core(broken, fail_safe=fs) for fs in (True, False)}
+    yield cores
+    for c in cores.values():
         c.close()
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(req=payloads(), n=st.integers(0, 10**9), fail_safe=st.booleans())
+def test_invariant_holds_for_a_model_gone_wrong(broken_cores, req, n, fail_safe):
+    _check_invariant(broken_cores[fail_safe], req, n)
