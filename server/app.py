@@ -6,8 +6,9 @@ insight_server.worker_main` style: this module run as `__main__`), each a full s
 same gRPC port through SO_REUSEPORT, so that the kernel spreads connections across them and a
 robot's channel stays on one worker. The parent serves one /metrics for all (prometheus_client
 multiprocess mode), runs no model, forwards SIGTERM, and broadcasts reloads: a ReloadModel RPC
-on any worker (or SIGHUP) reloads every worker before it returns. Zenoh runs in worker 0 only,
-so that each query and each published step is answered once.
+on any worker (or SIGHUP) reloads every worker before it returns. Each robot's gRPC calls are
+served by one owner worker whatever connection they come over (`insight_server.routing`).
+Zenoh runs in worker 0 only, so that each query and each published step is answered once.
 
 Before anything binds, the parent checks the gRPC port with a plain bind (no SO_REUSEPORT): a
 port another server holds refuses the start with a one-line error (exit 2).
@@ -69,7 +70,7 @@ class Sidecar:
     """One process's serving stack; `stop()` shuts it down gracefully (idempotent)."""
 
     def __init__(self, config: ServeConfig, model_path: str | Path, registry=None,
-                 reload: Callable | None = None):
+                 reload: Callable | None = None, router=None):
         import torch
         from prometheus_client import CollectorRegistry, start_http_server
 
@@ -105,7 +106,7 @@ class Sidecar:
                                          max_message_bytes=config.max_message_bytes)
             if config.grpc_address != DISABLED:
                 self.grpc, self.grpc_port = build_grpc_server(self.core, config.grpc_options(),
-                                                              reload=reload)
+                                                              reload=reload, router=router)
         except BaseException:
             self.stop()
             raise
@@ -309,6 +310,8 @@ class _Supervisor:
         from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
+        sockets = tempfile.mkdtemp(prefix="insight-workers-")  # 0700: the workers' private hops
+        self.worker_addresses = [f"unix:{sockets}/worker-{i}.sock" for i in range(self.n)]
         Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S,
                 on_force=self._kill_workers)
         http = None
@@ -356,6 +359,7 @@ class _Supervisor:
                 http.shutdown()
                 http.server_close()
             shutil.rmtree(metrics_dir, ignore_errors=True)
+            shutil.rmtree(sockets, ignore_errors=True)
             log.info("sidecar stopped")
 
     def _kill_workers(self) -> None:
@@ -378,7 +382,7 @@ class _Supervisor:
             overrides["zenoh_endpoint"] = DISABLED  # one Zenoh owner: each message answered once
         config = dataclasses.replace(self.config, **overrides)
         spec = {"config": dataclasses.asdict(config), "model": self.model_path, "index": i,
-                "fd": child_sock.fileno()}
+                "fd": child_sock.fileno(), "workers": self.worker_addresses}
         env = {**os.environ, WORKER_ENV: json.dumps(spec), "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
         proc = subprocess.Popen([sys.executable, "-m", "insight_server.app"], env=env,
                                 pass_fds=(child_sock.fileno(),))
@@ -416,7 +420,10 @@ def _worker_main() -> int:
         r = channel.request({"op": "reload_all"}, WORKER_START_TIMEOUT_S * 2)
         return ReloadResult(r["reloaded"], r["version"], r["error"])
 
-    sidecar = Sidecar(config, spec["model"], reload=reload_all)
+    from insight_server.routing import Router
+
+    sidecar = Sidecar(config, spec["model"], reload=reload_all,
+                      router=Router(spec["index"], spec["workers"]))
     holder.append(sidecar)
     channel.send({"op": "ready", "grpc_port": sidecar.grpc_port, "version": sidecar.scorer.version,
                   "kind": sidecar.scorer.kind, "pid": os.getpid()})

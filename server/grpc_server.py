@@ -34,6 +34,7 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.errors import DeadlineExceeded, Malformed
 from insight_server.models import ReloadResult
+from insight_server.routing import FORWARDED, Router
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
@@ -96,9 +97,11 @@ class _EveryNSeconds:
 class HelpServicer:
     """Both services' methods as coroutines over raw request bytes."""
 
-    def __init__(self, core: ScoringCore, reload: Callable[[], ReloadResult] | None = None):
+    def __init__(self, core: ScoringCore, reload: Callable[[], ReloadResult] | None = None,
+                 router: Router | None = None):
         self.core = core
         self.reload_fn = reload or core.reload
+        self.router = router
         self._malformed_log = _EveryNSeconds()
 
     def parse(self, cls: type, data: bytes) -> Any:
@@ -115,16 +118,50 @@ class HelpServicer:
         f = self.core.failure(exc)  # every failure becomes a status with a message, never a traceback
         await context.abort(getattr(grpc.StatusCode, f.code), f.message)
 
+    def _owner(self, robot_id: str) -> grpc.aio.Channel | None:
+        """The channel to the worker that owns this robot; None when it is this one."""
+        return None if self.router is None else self.router.channel(robot_id)
+
+    async def _relay(self, channel: grpc.aio.Channel, method: str, data: bytes, context,
+                     transport: str, reply_type: type) -> Any:
+        """The owner's answer to the same bytes, or its status (counted there, not here)."""
+        remaining = context.time_remaining()
+        budget = self.core.config.request_timeout_s + 1.0  # a stream's deadline covers the stream
+        try:
+            raw = await channel.unary_unary(method)(
+                data, timeout=budget if remaining is None else min(remaining, budget),
+                metadata=Router.metadata(context, transport))
+        except grpc.aio.AioRpcError as e:
+            await context.abort(e.code(), e.details() or "")
+        return reply_type.FromString(raw)
+
+    @staticmethod
+    def _transport(context, default: str) -> str:
+        """The transport a forwarded step first came in on (the metrics label), else `default`."""
+        for key, value in context.invocation_metadata() or ():
+            if key == FORWARDED:
+                return value
+        return default
+
     async def _score(self, data: bytes, context: grpc.aio.ServicerContext, transport: str) -> pb.StepReply:
         t0 = time.perf_counter()
+        owner = None
         try:
             request = self.parse(pb.StepRequest, data)
-            result = await self.core.score_step_async(wire.step_from_proto(request), transport, t0,
+            owner = self._owner(request.robot_id)
+            if owner is not None:
+                return await self._relay(owner, "/insight.v1.HelpService/ScoreStep", data, context,
+                                         transport, pb.StepReply)
+            result = await self.core.score_step_async(wire.step_from_proto(request),
+                                                      self._transport(context, transport), t0,
                                                       context.time_remaining())
             return wire.reply_to_proto(result)
         except asyncio.CancelledError:  # the client cancelled, or its deadline passed: counted
-            self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the reply, "
-                                               "got a cancelled call"))
+            if owner is None:  # (a relayed step is counted by its owner, which sees it too)
+                self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the "
+                                                   "reply, got a cancelled call"))
+            raise
+        except grpc.aio.AbortError:
             raise
         except Exception as e:
             await self._abort(context, e)
@@ -145,20 +182,33 @@ class HelpServicer:
         except Exception as e:
             await self._abort(context, e)
 
+    async def _parsed(self, context, cls: type, data: bytes) -> Any:
+        try:
+            return self.parse(cls, data)
+        except Exception as e:
+            await self._abort(context, e)
+
     async def StartEpisode(self, data: bytes, context):
+        request = await self._parsed(context, pb.StartEpisodeRequest, data)
+        owner = self._owner(request.robot_id)
+        if owner is not None:
+            return await self._relay(owner, "/insight.v1.HelpService/StartEpisode", data, context,
+                                     "grpc", pb.StartEpisodeReply)
+
         def start() -> pb.StartEpisodeReply:
-            request = self.parse(pb.StartEpisodeRequest, data)
             state = self.core.start_episode(request.robot_id, request.episode_id, request.task)
             return pb.StartEpisodeReply(episode=wire.episode_to_proto(state),
                                         model_version=self.core.models.current.version)
         return await self._call(context, start)
 
     async def EndEpisode(self, data: bytes, context):
-        def end() -> pb.EpisodeSummary:
-            request = self.parse(pb.EndEpisodeRequest, data)
-            return wire.summary_to_proto(self.core.end_episode(
-                request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome)))
-        return await self._call(context, end)
+        request = await self._parsed(context, pb.EndEpisodeRequest, data)
+        owner = self._owner(request.robot_id)
+        if owner is not None:
+            return await self._relay(owner, "/insight.v1.HelpService/EndEpisode", data, context,
+                                     "grpc", pb.EpisodeSummary)
+        return await self._call(context, lambda: wire.summary_to_proto(self.core.end_episode(
+            request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome))))
 
     async def GetModelInfo(self, data: bytes, context):
         def info() -> pb.ModelInfo:
@@ -232,11 +282,13 @@ class GrpcServer:
 def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
                       server_credentials: grpc.ServerCredentials | None = None,
                       interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
-                      reload: Callable[[], ReloadResult] | None = None) -> tuple[GrpcServer, int]:
+                      reload: Callable[[], ReloadResult] | None = None,
+                      router: Router | None = None) -> tuple[GrpcServer, int]:
     """Build, bind and start the server on a new event-loop thread; returns it and the bound port.
 
     `server_credentials` None listens in plaintext; `interceptors` run around every call;
-    `reload` replaces `core.reload` for ReloadModel (several workers reload together)."""
+    `reload` replaces `core.reload` for ReloadModel (several workers reload together); `router`
+    sends other workers' robots to their owner and listens on this worker's private socket."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, name="insight-grpc-loop", daemon=True)
     thread.start()
@@ -244,7 +296,7 @@ def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
     async def start() -> tuple[grpc.aio.Server, health.aio.HealthServicer, int]:
         server = grpc.aio.server(options=options.channel_options(), interceptors=tuple(interceptors),
                                  maximum_concurrent_rpcs=options.max_concurrent_rpcs)
-        server.add_generic_rpc_handlers(_handlers(HelpServicer(core, reload)))
+        server.add_generic_rpc_handlers(_handlers(HelpServicer(core, reload, router)))
         health_servicer = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
         if options.reflection:
@@ -259,6 +311,9 @@ def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
         if port == 0:
             raise InsightError("grpc_address", "an address this process can bind (is the port free?)",
                                options.address)
+        if router is not None and server.add_insecure_port(router.addresses[router.index]) == 0:
+            raise InsightError("worker socket", "a Unix socket this worker can bind",
+                               router.addresses[router.index])
         await server.start()
         for name in ("", *SERVICES):
             await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)

@@ -43,9 +43,13 @@ def sidecar(checkpoint: Path) -> Iterator[tuple[SidecarProcess, str]]:
 
 @contextlib.contextmanager
 def stopped(proc: SidecarProcess) -> Iterator[None]:
-    """SIGSTOP the sidecar (it accepts connections but answers nothing), SIGCONT afterwards."""
-    os.kill(proc.proc.pid, signal.SIGSTOP)
+    """SIGSTOP the sidecar and its workers (it accepts connections but answers nothing), SIGCONT
+    afterwards."""
+    pids = (proc.proc.pid, *proc.worker_pids)
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
     try:
         yield
     finally:
-        os.kill(proc.proc.pid, signal.SIGCONT)
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)

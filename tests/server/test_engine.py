@@ -159,6 +159,25 @@ def _model_info_fresh(address: str) -> str:
 
 
 @pytest.mark.slow
+def test_an_episode_over_many_connections_stays_whole_with_workers(checkpoint):
+    """A policy server scores the steps, the robot ends the episode: different connections, so
+    possibly different workers; the robot's owner keeps the whole episode."""
+    with spawn_sidecar(checkpoint, "--workers", "2") as sidecar:
+        for r in range(6):  # robots hash to both owners
+            robot = f"many-{r}"
+            with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:
+                c.start_episode(robot, "e")
+            for i in range(4):
+                with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:  # a new connection each
+                    assert c.score(features_request(_step(i), robot, "e", i)).episode.steps == i + 1
+            with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:
+                with pytest.raises(grpc.RpcError) as err:  # the owner remembers step 1's payload
+                    c.score(features_request(_step(9), robot, "e", 1))
+                assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS
+                assert c.end_episode(robot, "e", "success").episode.steps == 4
+
+
+@pytest.mark.slow
 def test_reload_reaches_every_worker_before_the_rpc_returns(tmp_path):
     model = write_checkpoint(tmp_path / "model", seed=21)
     with spawn_sidecar(model, "--workers", "2") as sidecar:
