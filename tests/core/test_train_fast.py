@@ -82,3 +82,20 @@ def test_mask_dropout_is_inverted_dropout_under_a_seed():
     assert abs(float((a == 0).float().mean()) - 0.1) < 0.005
     assert not torch.equal(a, MaskDropout(4)(x, 0.1))
     assert MaskDropout(0)(x, 0.0) is x
+
+
+def test_bf16_feed_forward_trains_and_unknown_precision_is_refused():
+    from insight_core.errors import InsightError
+    from insight_core.train import train_model
+    from insight_core.train_config import TrainConfig
+
+    eps = list(synthetic_dataset(10, seed=4, steps=(4, 8), tokens=(6, 12), separation=0.5).episodes)
+    r = train_model(eps, TrainConfig(max_epochs=2, model=SMALL, precision="bf16"), progress=False)
+    assert all(torch.isfinite(p).all() and p.dtype == torch.float32 for p in r.model.parameters())
+    x, mask = pad_steps(_steps())
+    # in eval mode the bf16 block stays within bf16 rounding of the float32 function
+    assert torch.allclose(
+        packed_step_logits(r.model, x, mask, bf16_ff=True), r.model.step_logits(x, mask), atol=0.05
+    )
+    with pytest.raises(InsightError, match="precision"):
+        TrainConfig(precision="fp16")
