@@ -102,13 +102,13 @@ class _RateLimitedLog:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def warn(self, reason: str, method: str, peer: str) -> None:
+    def warn(self, reason: str, method: str) -> None:
         now = time.monotonic()
         if now - self._last.get(reason, -1e9) < self.period_s:
             self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
             return
         self._last[reason] = now
-        log.warning("request refused", extra={"reason": reason, "method": method, "peer": peer,
+        log.warning("request refused", extra={"reason": reason, "method": method,
                                               "suppressed_since_last": self._suppressed.pop(reason, 0)})
 
 
@@ -170,7 +170,7 @@ class AuthInterceptor(_grpc_aio().ServerInterceptor):
         code, reason = refused
         if self.on_reject is not None:
             self.on_reject(reason)
-        self._log.warn(reason, method, "")
+        self._log.warn(reason, method)
         return _refusing(handler, code, _MESSAGES[reason])
 
 
