@@ -32,6 +32,8 @@ from insight_core.errors import InsightError
 log = logging.getLogger(__name__)
 
 ADMIN_SERVICE = "insight.v1.AdminService"
+# Operator services: the admin token (labels decide what the next model learns, like a reload).
+ADMIN_SERVICES = frozenset({ADMIN_SERVICE, "insight.v1.LabelService"})
 # Services any caller may use: the health check (kubelet probes, load balancers) carries nothing.
 OPEN_SERVICES = frozenset({"grpc.health.v1.Health"})
 LISTENERS = ("grpc", "zenoh", "metrics", "openpi")
@@ -121,7 +123,7 @@ def decide(method: str, metadata: Sequence[tuple[str, Any]] | None, scoring_toke
     service = method.strip("/").split("/")[0]
     if service in OPEN_SERVICES:
         return None
-    if service == ADMIN_SERVICE:
+    if service in ADMIN_SERVICES:
         if admin_token is None:
             return None if admin_allowed else ("PERMISSION_DENIED", "admin_disabled")
         return None if token_ok(admin_token, bearer_of(metadata)) else ("UNAUTHENTICATED", "unauthenticated")
@@ -130,8 +132,8 @@ def decide(method: str, metadata: Sequence[tuple[str, Any]] | None, scoring_toke
 
 _MESSAGES = {
     "unauthenticated": "authorization: expected 'Bearer <token>' with a valid token, got none or a wrong one",
-    "admin_disabled": "AdminService: expected an admin token configured (--admin-token-file) or a "
-                      "loopback-only listener, got neither (AdminService is off)",
+    "admin_disabled": "AdminService / LabelService: expected an admin token configured "
+                      "(--admin-token-file) or a loopback-only listener, got neither (they are off)",
 }
 
 
@@ -145,11 +147,11 @@ class AuthInterceptor(_grpc_aio().ServerInterceptor):
     """Bearer-token auth for a grpc.aio server.
 
     `scoring_token` guards every service but health (None: no token needed; several tokens: any
-    of them, for rotation, see read_tokens); `admin_token` guards
-    insight.v1.AdminService; without one, AdminService runs only when `admin_allowed` (the
-    listener is loopback-only). A refused call gets UNAUTHENTICATED (or PERMISSION_DENIED), its
-    bytes are never parsed, `on_reject(reason)` counts it, and a warning is logged at most every
-    10 s per reason. Tokens are compared with hmac.compare_digest.
+    of them, for rotation, see read_tokens); `admin_token` guards the operator services
+    (insight.v1.AdminService, insight.v1.LabelService); without one, they run only when
+    `admin_allowed` (the listener is loopback-only). A refused call gets UNAUTHENTICATED (or
+    PERMISSION_DENIED), its bytes are never parsed, `on_reject(reason)` counts it, and a warning
+    is logged at most every 10 s per reason. Tokens are compared with hmac.compare_digest.
     """
 
     def __init__(self, scoring_token: Tokens, admin_token: Tokens, admin_allowed: bool,

@@ -125,6 +125,17 @@ def test_auth_matrix_scoring_and_admin_tokens():
     assert rejects == {"unauthenticated": 6}
 
 
+def test_label_service_takes_the_admin_token():
+    from insight_server.security import decide
+
+    md = lambda tok: (("authorization", f"Bearer {tok}"),)  # noqa: E731
+    label = "/insight.v1.LabelService/LabelSteps"
+    assert decide(label, md(TOKEN), TOKEN, ADMIN, False) == ("UNAUTHENTICATED", "unauthenticated")
+    assert decide(label, md(ADMIN), TOKEN, ADMIN, False) is None
+    assert decide(label, (), TOKEN, None, False) == ("PERMISSION_DENIED", "admin_disabled")
+    assert decide("/insight.v1.HelpService/ScoreStep", md(TOKEN), TOKEN, ADMIN, False) is None
+
+
 @pytest.mark.parametrize(("admin_allowed", "want"), [(False, "PERMISSION_DENIED"), (True, "OK")])
 def test_admin_without_admin_token_runs_only_on_loopback(admin_allowed, want):
     rejects: Counter = Counter()
