@@ -10,6 +10,7 @@ import tomllib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from insight_core.config_io import from_dict
@@ -123,8 +124,21 @@ class ServeConfig:
             reflection=self.reflection, so_reuseport=self.worker_count() > 1)
 
     def worker_count(self) -> int:
-        """Worker processes to run (`workers`, with 0 meaning one per usable CPU core)."""
-        return self.workers or len(os.sched_getaffinity(0))
+        """Worker processes to run (`workers`, with 0 meaning one per usable CPU core: the CPUs
+        this process may run on, fewer under a cgroup CPU quota such as a Kubernetes limit)."""
+        return self.workers or usable_cpus()
+
+
+def usable_cpus() -> int:
+    """CPUs this process may use: its affinity, capped by a cgroup v2 quota (`cpu.max`)."""
+    cpus = len(os.sched_getaffinity(0))
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+    except (OSError, ValueError):
+        return cpus
+    if quota == "max":
+        return cpus
+    return max(1, min(cpus, -(-int(quota) // int(period))))  # ceil: 1.5 CPUs -> 2 workers
 
 
 def _check_type(name: str, value: Any, hint: Any) -> None:
