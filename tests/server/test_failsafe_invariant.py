@@ -212,3 +212,23 @@ def broken_cores(broken):
 @given(req=payloads(), n=st.integers(0, 10**9), fail_safe=st.booleans())
 def test_invariant_holds_for_a_model_gone_wrong(broken_cores, req, n, fail_safe):
     _check_invariant(broken_cores[fail_safe], req, n)
+
+
+def test_offline_score_cli_never_says_no_help_for_a_non_finite_score(tmp_path, capsys):
+    """`insight score` with a real checkpoint whose finite weights drive every logit to -inf."""
+    import json
+
+    from insight_core.checkpoint import CheckpointMeta, save_checkpoint
+    from insight_core.cli.main import main
+    from insight_core.models import ModelConfig, build_model
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig()).eval()
+    with torch.no_grad():
+        model.head[2].weight.fill_(-3e38)
+        model.head[2].bias.zero_()
+    path = save_checkpoint(tmp_path / "gone-wrong", model, CheckpointMeta(ModelConfig()))
+    np.savez(tmp_path / "steps.npz", **{f"s{i}": s for i, s in enumerate(make_steps(4, seed=5))})
+    assert main(["score", "--model", str(path), "--features", str(tmp_path / "steps.npz")]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(rows) == 4 and all(r["help"] and not math.isfinite(r["logit"]) for r in rows)
