@@ -23,6 +23,8 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
+        # Secret files are group-readable by this group only (defaultMode 0440 below).
+        fsGroup: 10001
         seccompProfile:
           type: RuntimeDefault
       containers:
@@ -102,9 +104,9 @@ spec:
         - name: tls
           secret:
             secretName: insight-sidecar-tls
-            defaultMode: 0400
+            defaultMode: 0440
         # Opaque Secret with the key auth-token (the scoring token robots present).
         - name: tokens
           secret:
             secretName: insight-sidecar-tokens
-            defaultMode: 0400
+            defaultMode: 0440

@@ -118,6 +118,10 @@ def test_deployment_probes_use_grpc_health_over_tls() -> None:
     secrets = {v["name"]: v["secret"]["secretName"] for v in deploy["spec"]["template"]["spec"]["volumes"]
                if "secret" in v}
     assert secrets == {"tls": "insight-sidecar-tls", "tokens": "insight-sidecar-tokens"}
+    # readable by the non-root user: group-readable, the pod's fsGroup owns the files
+    assert deploy["spec"]["template"]["spec"]["securityContext"]["fsGroup"] == 10001
+    assert all(v["secret"]["defaultMode"] == 0o440 for v in deploy["spec"]["template"]["spec"]["volumes"]
+               if "secret" in v)
     assert deploy["spec"]["template"]["spec"]["securityContext"]["runAsNonRoot"] is True
     kustomize = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
     assert sorted(kustomize["resources"]) == sorted([*MANIFESTS, "servicemonitor.yaml"])
