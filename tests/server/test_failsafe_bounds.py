@@ -130,3 +130,16 @@ def test_model_version_covers_weights_config_contract_and_threshold(tmp_path):
 def test_float_array_helper_still_roundtrips():
     a = np.arange(8, dtype=np.float32).reshape(2, 4)
     np.testing.assert_array_equal(wire.decode_array(float_array(a), "x", 2), a)
+
+
+def test_huge_shape_over_grpc_is_a_refusal_not_resource_exhausted(served):
+    """The issue's case: a 300 KB status message overflowed gRPC's metadata limit, so the client
+    saw RESOURCE_EXHAUSTED and took its fail-safe instead of raising the refusal."""
+    from insight_client.decision import RequestRejected
+    from insight_client.grpc_client import HelpClient
+
+    req = pb.StepRequest(robot_id="r", episode_id="e-huge")
+    req.features.values.CopyFrom(pb.FloatArray(shape=[1] * 100_000, dtype=pb.DTYPE_FLOAT32, data=b""))
+    with HelpClient(served.address, deadline_s=5.0) as c, pytest.raises(RequestRejected) as info:
+        c.decide(req)
+    assert info.value.code == "INVALID_ARGUMENT" and "100000 dimensions" in info.value.message
