@@ -143,3 +143,19 @@ def test_huge_shape_over_grpc_is_a_refusal_not_resource_exhausted(served):
     with HelpClient(served.address, deadline_s=5.0) as c, pytest.raises(RequestRejected) as info:
         c.decide(req)
     assert info.value.code == "INVALID_ARGUMENT" and "100000 dimensions" in info.value.message
+
+
+def test_oversized_reload_fails_counted_and_the_old_model_keeps_serving(tmp_path):
+    from prometheus_client import CollectorRegistry
+
+    from insight_server.metrics import Metrics
+    from insight_server.models import ModelHolder
+
+    folder = write_checkpoint(tmp_path / "live", 0)
+    registry = CollectorRegistry()
+    holder = ModelHolder(Scorer.from_checkpoint(folder), folder, Metrics(registry))
+    before = holder.current.version
+    _edit_meta(folder, max_positions=50_000_000)
+    result = holder.reload()
+    assert not result.reloaded and result.version == before and "max_positions" in result.error
+    assert registry.get_sample_value("insight_model_reloads_total", {"result": "failure"}) == 1
