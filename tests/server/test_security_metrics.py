@@ -40,7 +40,8 @@ def test_idle_connections_hold_no_thread(registry):
         threads = threading.active_count()
         idle = [socket.create_connection(("127.0.0.1", server.server_port)) for _ in range(300)]
         _until(lambda: server.open == 300, "the server never saw the 300 connections")
-        assert threading.active_count() == threads  # prometheus_client: one thread each
+        # prometheus_client's server: one thread each (+300); other tests' threads may come and go
+        assert threading.active_count() - threads < 20
         assert "insight_probe_total 3.0" in _scrape(server.server_port)
         for s in idle:
             s.close()
