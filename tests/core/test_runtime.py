@@ -6,6 +6,8 @@ The float32 package is compiled once for the module (tens of seconds) into a tem
 from __future__ import annotations
 
 import logging
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -104,6 +106,18 @@ def test_second_load_comes_from_the_cache(cache: Path, compiled: Scorer) -> None
     assert again.runtime.name == "compiled" and again.runtime.cached
     steps = _dataset_steps()[:16]
     np.testing.assert_array_equal(again.step_logits(steps), compiled.step_logits(steps))
+
+
+def test_worker_processes_starting_together_compile_once(tmp_path: Path) -> None:
+    code = ("import sys; from insight_core.scoring import Scorer\n"
+            f"s = Scorer.from_checkpoint({str(DEFAULT_CHECKPOINT)!r}, runtime='compiled',"
+            " cache_dir=sys.argv[1])\n"
+            "print(s.runtime.name, s.runtime.cached)")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = sorted(p.communicate(timeout=600)[0].split()[-2:] for p in procs)
+    assert outs == [["compiled", "False"], ["compiled", "True"]]  # one built it, the other loaded it
+    assert len(list(tmp_path.glob("*.pt2"))) == 1
 
 
 def test_a_broken_package_falls_back_to_eager_logged(
