@@ -72,11 +72,13 @@ class Sidecar:
     def __init__(self, config: ServeConfig, model_path: str | Path, registry=None,
                  reload: Callable | None = None, router=None):
         import torch
-        from prometheus_client import CollectorRegistry, start_http_server
+        from prometheus_client import CollectorRegistry
 
         from insight_core.scoring import Scorer
+        from insight_server import security
         from insight_server.grpc_server import build_grpc_server
         from insight_server.metrics import Metrics
+        from insight_server.metrics_http import start_metrics_server
         from insight_server.models import ModelHolder
         from insight_server.service import ScoringCore
 
@@ -95,18 +97,30 @@ class Sidecar:
         self._http = None
         self._stopped = threading.Event()
         try:
+            if config.record:
+                from insight_server.recorder import Recorder
+
+                self.core.recorder = Recorder(config.record, config.record_max_bytes, self.registry,
+                                              str(router.index if router is not None else 0))
             if config.metrics_address != DISABLED:
                 host, port = _host_port(config.metrics_address)
-                self._http, _ = start_http_server(port, addr=host, registry=self.registry)
+                self._http, _ = start_metrics_server(port, addr=host, registry=self.registry)
                 self.metrics_port = self._http.server_port
             if config.zenoh_endpoint != DISABLED:
                 from insight_server.zenoh_bridge import ZenohBridge
 
                 self.zenoh = ZenohBridge(self.core, [config.zenoh_endpoint], config.zenoh_connect,
-                                         max_message_bytes=config.max_message_bytes)
+                                         max_message_bytes=config.max_message_bytes,
+                                         tls=security.zenoh_tls(config))
             if config.grpc_address != DISABLED:
-                self.grpc, self.grpc_port = build_grpc_server(self.core, config.grpc_options(),
-                                                              reload=reload, router=router)
+                auth = security.AuthInterceptor(
+                    security.read_tokens(config.auth_token_file),
+                    security.read_tokens(config.admin_token_file, "admin_token_file"),
+                    admin_allowed=security.is_loopback(config.grpc_address),
+                    on_reject=lambda reason: self.metrics.rejected.labels(reason).inc())
+                self.grpc, self.grpc_port = build_grpc_server(
+                    self.core, config.grpc_options(), server_credentials=security.server_credentials(config),
+                    interceptors=[auth], reload=reload, router=router)
         except BaseException:
             self.stop()
             raise
@@ -126,6 +140,8 @@ class Sidecar:
         if self.zenoh is not None:
             self.zenoh.stop()
         self.core.close()
+        if self.core.recorder is not None:  # after the transports: every answered step is queued
+            self.core.recorder.close()
         if self._http is not None:
             self._http.shutdown()
             self._http.server_close()
@@ -187,6 +203,9 @@ def _deadline_s(config: ServeConfig) -> float:
 
 def run(config: ServeConfig, model_path: str | Path) -> int:
     """Serve until SIGTERM or SIGINT; SIGHUP reloads the model. Returns the exit code."""
+    from insight_server.security import check_serve_exposure
+
+    check_serve_exposure(config)  # before anything listens: exposed means TLS and a token
     if config.grpc_address != DISABLED:
         host, _ = _host_port(config.grpc_address)
         port = check_port_free(config.grpc_address)
@@ -306,8 +325,10 @@ class _Supervisor:
         return {"error": f"unknown op {msg['op']!r}"}
 
     def run(self) -> int:
-        from prometheus_client import CollectorRegistry, start_http_server
+        from prometheus_client import CollectorRegistry
         from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
+
+        from insight_server.metrics_http import start_metrics_server
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
         sockets = tempfile.mkdtemp(prefix="insight-workers-")  # 0700: the workers' private hops
@@ -325,7 +346,7 @@ class _Supervisor:
                 registry = CollectorRegistry()
                 MultiProcessCollector(registry, path=metrics_dir)
                 host, port = _host_port(self.config.metrics_address)
-                http, _ = start_http_server(port, addr=host, registry=registry)
+                http, _ = start_metrics_server(port, addr=host, registry=registry)
                 metrics_port = http.server_port
             first = self.ready[0]
             log.info("sidecar serving", extra={

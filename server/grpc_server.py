@@ -38,8 +38,8 @@ from insight_server.routing import FORWARDED, Router
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
-SERVICES = (pb.DESCRIPTOR.services_by_name["HelpService"].full_name,
-            pb.DESCRIPTOR.services_by_name["AdminService"].full_name)
+SERVICES = tuple(pb.DESCRIPTOR.services_by_name[name].full_name
+                 for name in ("HelpService", "AdminService", "LabelService"))
 START_TIMEOUT_S = 30.0
 
 
@@ -215,6 +215,20 @@ class HelpServicer:
             self.parse(pb.GetModelInfoRequest, data)
             return wire.model_info_to_proto(self.core.models.current)
         return await self._call(context, info)
+
+    async def LabelSteps(self, data: bytes, context):
+        request = await self._parsed(context, pb.LabelStepsRequest, data)
+        owner = self._owner(request.robot_id)  # the worker that recorded the episode
+        if owner is not None:
+            return await self._relay(owner, "/insight.v1.LabelService/LabelSteps", data, context,
+                                     "grpc", pb.LabelStepsReply)
+
+        def label() -> pb.LabelStepsReply:
+            r = request
+            lab = self.core.label_steps(r.robot_id, r.episode_id, r.first_step, r.last_step, r.help,
+                                        r.labeller)
+            return pb.LabelStepsReply(steps_labelled=lab.last_step - lab.first_step + 1)
+        return await self._call(context, label)
 
     async def ReloadModel(self, data: bytes, context):
         try:
