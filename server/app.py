@@ -74,21 +74,21 @@ class Sidecar:
         import torch
         from prometheus_client import CollectorRegistry
 
-        from insight_core.scoring import Scorer
         from insight_server import security
         from insight_server.grpc_server import build_grpc_server
         from insight_server.metrics import Metrics
         from insight_server.metrics_http import start_metrics_server
-        from insight_server.models import ModelHolder
+        from insight_server.models import ModelHolder, checkpoint_loader
         from insight_server.service import ScoringCore
 
         self.config = config
         torch.set_num_threads(config.torch_threads)
         self.registry = registry or CollectorRegistry()
         self.metrics = Metrics(self.registry, config.robot_label_cap)
-        scorer = Scorer.from_checkpoint(model_path)
+        load = checkpoint_loader(config.runtime, config.runtime_cache)  # first load and reloads
+        scorer = load(model_path)
         self.scorer = scorer
-        self.core = ScoringCore(ModelHolder(scorer, model_path, self.metrics), self.metrics,
+        self.core = ScoringCore(ModelHolder(scorer, model_path, self.metrics, loader=load), self.metrics,
                                 config.core_config())
         self.grpc = None
         self.grpc_port: int | None = None

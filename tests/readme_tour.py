@@ -42,7 +42,8 @@ def run_tour(workdir: Path) -> list[str]:
     shutil.copytree(ROOT / "examples" / "data", workdir / "examples" / "data", dirs_exist_ok=True)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     outputs = []
-    with spawn_sidecar(None, *argv[2:]) as sidecar:
+    # `--runtime auto` is the default a user gets; it undoes the suite's INSIGHT_RUNTIME=eager.
+    with spawn_sidecar(None, "--runtime", "auto", *argv[2:]) as sidecar:
         for line in commands:
             line = line.replace("127.0.0.1:50051", sidecar.grpc_address)
             line = line.replace("127.0.0.1:9464", f"127.0.0.1:{sidecar.metrics_port}")
