@@ -51,9 +51,9 @@ def _host_port(address: str) -> tuple[str, int]:
     return host.strip("[]") or "127.0.0.1", int(port)
 
 
-def check_port_free(address: str) -> int:
-    """Bind `address` without SO_REUSEPORT and release it: the concrete port, or InsightError when
-    another process holds it (gRPC would otherwise share it silently)."""
+def check_port_free(address: str, field: str = "grpc_address") -> int:
+    """Bind `address` without SO_REUSEPORT and release it: the concrete port, or InsightError
+    naming `field` when another process holds it (gRPC would otherwise share it silently)."""
     host, port = _host_port(address)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
@@ -61,7 +61,7 @@ def check_port_free(address: str) -> int:
         try:
             s.bind((host, port))
         except OSError as e:
-            raise InsightError("grpc_address", "a port no other process listens on",
+            raise InsightError(field, "a port no other process listens on",
                                f"{address} ({e.strerror})") from None
         return s.getsockname()[1]
 
@@ -206,6 +206,7 @@ def run(config: ServeConfig, model_path: str | Path) -> int:
     from insight_server.security import check_serve_exposure
 
     check_serve_exposure(config)  # before anything listens: exposed means TLS and a token
+    _preflight(config, model_path)
     if config.grpc_address != DISABLED:
         host, _ = _host_port(config.grpc_address)
         port = check_port_free(config.grpc_address)
@@ -215,6 +216,25 @@ def run(config: ServeConfig, model_path: str | Path) -> int:
     if workers == 1:
         return _run_single(config, model_path)
     return _Supervisor(config, model_path, workers).run()
+
+
+def _preflight(config: ServeConfig, model_path: str | Path) -> None:
+    """What would otherwise fail inside a worker, as one-line errors before anything starts: the
+    checkpoint folder, and the metrics and Zenoh ports (gRPC's is checked by `run`)."""
+    from insight_core.checkpoint import read_meta
+    from insight_core.errors import CheckpointError
+
+    try:
+        read_meta(model_path)
+    except CheckpointError as e:
+        raise InsightError("model", "a checkpoint folder holding insight.json and model.safetensors",
+                           f"{model_path} ({e})") from None
+    if config.metrics_address != DISABLED and _host_port(config.metrics_address)[1] != 0:
+        check_port_free(config.metrics_address, "metrics_address")
+    if config.zenoh_endpoint.startswith(("tcp/", "tls/")):
+        address = config.zenoh_endpoint.split("/", 1)[1].split("#", 1)[0]
+        if _host_port(address)[1] != 0:
+            check_port_free(address, "zenoh_endpoint")
 
 
 def _run_single(config: ServeConfig, model_path: str | Path) -> int:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -21,6 +22,9 @@ if typing.TYPE_CHECKING:
     from insight_server.service import CoreConfig
 
 DISABLED = "none"
+ZENOH_LINKS = ("tcp", "udp", "tls", "quic")  # link protocols a listen endpoint may name
+ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:\[\]#]+):"
+                            r"(6553[0-5]|655[0-2]\d|65[0-4]\d\d|6[0-4]\d{3}|[1-5]?\d{1,4})(#.*)?")
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
 
@@ -104,6 +108,10 @@ class ServeConfig:
             _, sep, port = value.rpartition(":")
             if value != DISABLED and not (sep and port.isdigit() and int(port) <= 65535):
                 raise InsightError(name, f"host:port with a port in 0..65535, or {DISABLED!r}", value)
+        if self.zenoh_endpoint != DISABLED and not ZENOH_ENDPOINT.fullmatch(self.zenoh_endpoint):
+            raise InsightError("zenoh_endpoint", f"PROTOCOL/host:port with PROTOCOL one of "
+                               f"{list(ZENOH_LINKS)} and a port in 0..65535, or {DISABLED!r}",
+                               self.zenoh_endpoint)
         self.core_config()
         self.grpc_options()
 

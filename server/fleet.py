@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import ipaddress
 import time
 from dataclasses import dataclass
 
@@ -25,6 +24,7 @@ import grpc.aio
 import numpy as np
 
 from insight_client import payload
+from insight_client.net import is_loopback
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.datasets import read_dataset
@@ -74,18 +74,8 @@ class FleetConfig:
         if not self.allow_remote:
             for name in ("address", "control_address"):
                 value = getattr(self, name)
-                if value is not None and not _is_loopback(value):
+                if value is not None and not is_loopback(value):
                     raise InsightError(name, "a loopback address (or allow_remote)", value)
-
-
-def _is_loopback(address: str) -> bool:
-    host = address.split("/")[-1].rpartition(":")[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def step_template(step) -> pb.StepRequest:

@@ -112,17 +112,9 @@ def assert_one_line_error(done: subprocess.CompletedProcess[str], names: str) ->
     assert done.returncode == 2, (done.returncode, done.stderr)
 
 
-# Rows whose fix lives in server/app.py (the serving-engine work): expected to fail until then.
-_OWNED_BY_ENGINE = {"serve-missing-model", "serve-metrics-port-in-use", "serve-zenoh-port-in-use",
-                    "serve-zenoh-bad-endpoint"}
-
-
 @pytest.mark.parametrize(
     ("argv", "names"),
-    [pytest.param(argv, names, id=case,
-                  marks=[pytest.mark.xfail(strict=True, reason="owned by engine work (server/app.py)")]
-                  if case in _OWNED_BY_ENGINE else [])
-     for case, argv, names in CASES],
+    [pytest.param(argv, names, id=case) for case, argv, names in CASES],
 )
 def test_bad_invocation_is_one_line_exit_2(argv: list[str], names: str, inputs: Path, busy_port: int) -> None:
     done = insight([a.replace("{busy}", str(busy_port)) for a in argv], inputs)
