@@ -55,7 +55,7 @@ def _promote(args: argparse.Namespace) -> int:
               "episodes": len(ds.episodes), "steps": ds.n_steps, "level": verdict.level,
               "tolerance": args.tolerance, "promote": verdict.promote, "reasons": list(verdict.reasons)}
     if args.json:
-        print(json.dumps(report))
+        print(json.dumps(_nulls(report)))  # strict JSON: an undefined figure is null, not NaN
     else:
         _print_table(report)
     if not verdict.promote:
@@ -109,3 +109,12 @@ def apply(candidate: Path, target: Path, address: str, token: str | None, deadli
     if not reply.reloaded:
         raise InsightError("ReloadModel", "the candidate to load", f"refused: {reply.error}")
     return reply.model_version
+
+
+def _nulls(value):
+    """`value` with every NaN float replaced by None (e.g. a false-ask rate without successes)."""
+    if isinstance(value, dict):
+        return {k: _nulls(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nulls(v) for v in value]
+    return None if isinstance(value, float) and value != value else value
