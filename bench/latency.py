@@ -142,7 +142,9 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
     ap.add_argument("--torch-threads", type=int, default=1, help="for the server and in-process alike")
-    ap.add_argument("--engines", default="v1,v2", help="v1: the previous commit's sidecar (--v1-tree)")
+    ap.add_argument("--engines", default="v1,v2,v2-1",
+                    help="v1: the previous commit's sidecar (--v1-tree); v2: default workers; "
+                         "v2-1: --workers 1")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
     ap.add_argument("--quick", action="store_true", help="100 steps per transport")
     args = ap.parse_args()
@@ -162,6 +164,8 @@ def main() -> None:
             zenoh_port = free_port()
             flags = ["--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}", "--drain-s", "0",
                      "--torch-threads", str(args.torch_threads)]
+            if engine == "v2-1":  # v2 as one process: no hop between workers
+                flags += ["--workers", "1"]
             with spawn_sidecar(ckpt, *flags, v1_tree=args.v1_tree if engine == "v1" else None) as sc:
                 engines[engine] = {"startup_s": sc.started_s,
                                    **transports(sc, zenoh_port, steps, args.steps, args.rate_hz)}
@@ -175,7 +179,8 @@ def main() -> None:
         "what": f"round trip at {args.rate_hz:g} Hz open loop, exact top-K payload, "
                 f"{ACTION_TOKENS} action tokens ({T_RAW} generated), K={K}, strong model "
                 "(285,697 parameters, random init), server in its own process on loopback; v1 = the "
-                "previous commit's engine, v2 = this one (default workers), measured in this run",
+                "previous commit's engine, v2 = this one (default workers), v2-1 = this one with "
+                "--workers 1, measured in this run",
         "command": " ".join(["python", "bench/latency.py", *sys.argv[1:]]),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
