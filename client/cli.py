@@ -38,6 +38,24 @@ def check_address(address: str, transport: str) -> str:
     return address
 
 
+def add_security(p: argparse.ArgumentParser) -> None:
+    """The gRPC credentials of a sidecar started with --tls-* / --auth-token-file / --admin-token-file."""
+    g = p.add_argument_group("gRPC security (a sidecar with TLS or tokens)")
+    g.add_argument("--tls", action="store_true", help="TLS with the system's trusted CAs")
+    g.add_argument("--root-cert", help="PEM of the CA that signed the sidecar's certificate (implies --tls)")
+    g.add_argument("--client-cert", help="PEM client certificate, for mutual TLS")
+    g.add_argument("--client-key", help="PEM key of --client-cert")
+    g.add_argument("--token-file", help="file holding the bearer token (the admin token for reload)")
+
+
+def security_kwargs(args: argparse.Namespace) -> dict:
+    """HelpClient keyword arguments from `add_security`'s flags (the token read from its file)."""
+    from insight_client.net import read_token
+
+    return {"tls": args.tls, "root_cert": args.root_cert, "client_cert": args.client_cert,
+            "client_key": args.client_key, "token": read_token(args.token_file, "--token-file")}
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("client", help="talk to a running sidecar")
     csub = p.add_subparsers(dest="client_command", required=True, metavar="CLIENT_COMMAND")
@@ -52,6 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--end", choices=["success", "failure", "unknown"], default=None,
                    help="end the episode with this outcome afterwards (gRPC only) and print its summary")
     s.add_argument("--timeout", type=seconds, default=2.0, help="per-call deadline, seconds")
+    add_security(s)
     s.set_defaults(func=_score)
     for name, text in (("info", "print the serving model's version, kind, contract and threshold"),
                        ("reload", "reload the sidecar's checkpoint (as SIGHUP does); a bad file keeps "
@@ -59,6 +78,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         c = csub.add_parser(name, help=text)
         c.add_argument("--address", default="127.0.0.1:50051", help="gRPC host:port")
         c.add_argument("--timeout", type=seconds, default=30.0, help="deadline, seconds")
+        add_security(c)
         c.set_defaults(func=_admin, client_command=name)
 
 
@@ -86,6 +106,10 @@ def _score(args: argparse.Namespace) -> int:
     check_address(args.address, args.transport)
     if args.end and args.transport == "zenoh":
         raise InsightError("--end", "the grpc or stream transport (EndEpisode is a gRPC call)", "zenoh")
+    given = [f for f in ("tls", "root_cert", "client_cert", "client_key", "token_file") if getattr(args, f)]
+    if given and args.transport == "zenoh":
+        raise InsightError("--" + given[0].replace("_", "-"), "the grpc or stream transport (Zenoh's TLS "
+                           "is set in its own configuration: docs/security.md)", "zenoh")
     steps = read_feature_steps(args.features)
     episode = args.episode_id or uuid.uuid4().hex[:12]
     reqs = []
@@ -105,7 +129,7 @@ def _score(args: argparse.Namespace) -> int:
         else:
             from insight_client.grpc_client import HelpClient
 
-            with HelpClient(args.address, deadline_s=args.timeout) as gc:
+            with HelpClient(args.address, deadline_s=args.timeout, **security_kwargs(args)) as gc:
                 if args.transport == "stream":
                     replies = list(gc.stream(reqs, timeout_s=args.timeout * max(1, len(reqs))))
                 else:
@@ -134,7 +158,7 @@ def _admin(args: argparse.Namespace) -> int:
 
     check_address(args.address, "grpc")
     try:
-        with HelpClient(args.address, deadline_s=args.timeout) as gc:
+        with HelpClient(args.address, deadline_s=args.timeout, **security_kwargs(args)) as gc:
             reply = gc.model_info() if args.client_command == "info" else gc.reload_model()
     except grpc.RpcError as e:
         print(f"insight client {args.client_command}: {e.code().name}: {e.details()}", file=sys.stderr)

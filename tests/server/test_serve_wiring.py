@@ -5,6 +5,9 @@ Real processes on 127.0.0.1 port 0; throwaway certificates made at test time.
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import urllib.request
 
 import grpc
@@ -98,3 +101,14 @@ def test_tls_listener_refuses_plaintext_and_serves_a_trusted_client(tmp_path, ch
                         token=TOKEN) as client:
             d = client.decide(features_request(steps[0], robot_id="r", episode_id="e", step_index=0))
             assert d.reason == "model" and np.isfinite(d.probability)
+
+        # the CLI takes the same credentials; without the token it is refused, in one line
+        info = [sys.executable, "-m", "insight_core.cli.main", "client", "info", "--address",
+                sc.grpc_address, "--root-cert", str(pki.ca)]
+        ok = subprocess.run([*info, "--token-file", str(tmp_path / "token")], capture_output=True,
+                            text=True, timeout=120)
+        assert ok.returncode == 0, ok.stderr
+        assert json.loads(ok.stdout)["version"].startswith("strong-")
+        refused = subprocess.run(info, capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 1
+        assert refused.stderr.strip().count("\n") == 0 and "UNAUTHENTICATED" in refused.stderr
