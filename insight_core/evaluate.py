@@ -38,76 +38,17 @@ from tqdm import tqdm
 
 from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
 from insight_core.config_io import to_dict
-from insight_core.conformal import ConformalConfig, calibrate, step_scores
+from insight_core.conformal import calibrate, step_scores
 from insight_core.errors import InsightError
+from insight_core.eval_config import METHODS, SPLITS, TEST_LABELS, EvalConfig, default_jobs, train_labels
 from insight_core.records import EpisodeRecord, RolloutDataset
 from insight_core.splits import episode_folds, release_folds, release_validation
 from insight_core.train import step_logits, train_model
-from insight_core.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
-METHODS = (
-    "insight-strong",
-    "insight-weak",
-    "cp-s-entropy",
-    "cp-s-perplexity",
-    "cp-w-entropy",
-    "cp-w-perplexity",
-)
-TEST_LABELS = ("strong", "weak")
-SPLITS = ("project", "release")
+# The run's settings live in the torch-free eval_config (the CLI builds its options from them).
+__all__ = ["METHODS", "SPLITS", "TEST_LABELS", "EvalConfig", "default_jobs", "train_labels"]
 
-
-def train_labels(method: str) -> str:
-    """Which labels a method learns from: strong (step labels) or weak (episode outcomes)."""
-    return "strong" if method in ("insight-strong", "cp-s-entropy", "cp-s-perplexity") else "weak"
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """One evaluation run; defaults are the paper's protocol."""
-
-    # Folds over episodes.
-    folds: int = 10
-    # Seed of the fold shuffle (training seeds come from `train`); "project" splits only.
-    seed: int = 1337
-    # "project" (seeded shuffle, `stratified_split` validation) or "release" (the official
-    # release's scikit-learn splits, seeds 42 and 42 + fold).
-    splits: str = "project"
-    # Methods to compare (see METHODS).
-    methods: tuple[str, ...] = METHODS
-    # Training recipe of both INSIGHT models (`supervision` is set per model).
-    train: TrainConfig = field(default_factory=TrainConfig)
-    # CP missed-help level, rule ("valid" or "release"), control ("missed_help" or "false_ask").
-    beta: float = 0.2
-    cp_rule: str = "valid"
-    cp_control: str = "missed_help"
-    # CP false-ask level (with cp_control "false_ask").
-    alpha: float = 0.1
-    # A step whose action failed to decode asks for help whatever the method says (as deployed).
-    # The headline rows follow this; the results also hold every row under the other rule.
-    decode_failed_asks: bool = True
-    # Write each fold's INSIGHT checkpoints under OUT/models/fold_<k>/<method>.
-    save_models: bool = False
-
-    def __post_init__(self) -> None:
-        if self.splits not in SPLITS:
-            raise InsightError("splits", f"one of {list(SPLITS)}", self.splits)
-        unknown = [m for m in self.methods if m not in METHODS]
-        if unknown or not self.methods:
-            raise InsightError("methods", f"a non-empty subset of {list(METHODS)}", list(self.methods))
-        ConformalConfig(beta=self.beta, alpha=self.alpha, rule=self.cp_rule, control=self.cp_control)
-
-    def conformal(self, method: str) -> ConformalConfig:
-        _, level, score = method.split("-")
-        return ConformalConfig(
-            level="step" if level == "s" else "episode",
-            score=score,
-            control=self.cp_control,
-            beta=self.beta,
-            alpha=self.alpha,
-            rule=self.cp_rule,
-        )
 
 
 @dataclass(frozen=True)
@@ -303,11 +244,6 @@ def torch_threads(n: int) -> None:
     import torch
 
     torch.set_num_threads(n)
-
-
-def default_jobs() -> int:
-    """The machine's cores available to this process."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def run_folds(

@@ -36,15 +36,7 @@ def test_insight_help_imports_no_heavy_module() -> None:
 
 
 # A command's own --help imports its module, whose heavy imports wait for the handler.
-_EAGER = {"evaluate", "report"}  # cli/evaluate.py reads EvalConfig's defaults from insight_core.evaluate
-
-
-@pytest.mark.parametrize(
-    "command",
-    [pytest.param(c.name, marks=[pytest.mark.xfail(
-        strict=True, reason="insight_core/cli/evaluate.py imports torch in add_parser")]
-        if c.name in _EAGER else []) for c in COMMANDS],
-)
+@pytest.mark.parametrize("command", [c.name for c in COMMANDS])
 def test_command_help_does_not_import_torch(command: str) -> None:
     assert "torch" not in loaded_after(command, "--help")
 

@@ -1,0 +1,81 @@
+"""`EvalConfig`: one evaluation run's settings, the paper's protocol by default (torch-free, so
+the CLI can build its options without importing torch). The protocol itself is
+`insight_core.evaluate`.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+from insight_core.conformal import ConformalConfig
+from insight_core.errors import InsightError
+from insight_core.train_config import TrainConfig
+
+METHODS = (
+    "insight-strong",
+    "insight-weak",
+    "cp-s-entropy",
+    "cp-s-perplexity",
+    "cp-w-entropy",
+    "cp-w-perplexity",
+)
+TEST_LABELS = ("strong", "weak")
+SPLITS = ("project", "release")
+
+
+def train_labels(method: str) -> str:
+    """Which labels a method learns from: strong (step labels) or weak (episode outcomes)."""
+    return "strong" if method in ("insight-strong", "cp-s-entropy", "cp-s-perplexity") else "weak"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run; defaults are the paper's protocol."""
+
+    # Folds over episodes.
+    folds: int = 10
+    # Seed of the fold shuffle (training seeds come from `train`); "project" splits only.
+    seed: int = 1337
+    # "project" (seeded shuffle, `stratified_split` validation) or "release" (the official
+    # release's scikit-learn splits, seeds 42 and 42 + fold).
+    splits: str = "project"
+    # Methods to compare (see METHODS).
+    methods: tuple[str, ...] = METHODS
+    # Training recipe of both INSIGHT models (`supervision` is set per model).
+    train: TrainConfig = field(default_factory=TrainConfig)
+    # CP missed-help level, rule ("valid" or "release"), control ("missed_help" or "false_ask").
+    beta: float = 0.2
+    cp_rule: str = "valid"
+    cp_control: str = "missed_help"
+    # CP false-ask level (with cp_control "false_ask").
+    alpha: float = 0.1
+    # A step whose action failed to decode asks for help whatever the method says (as deployed).
+    # The headline rows follow this; the results also hold every row under the other rule.
+    decode_failed_asks: bool = True
+    # Write each fold's INSIGHT checkpoints under OUT/models/fold_<k>/<method>.
+    save_models: bool = False
+
+    def __post_init__(self) -> None:
+        if self.splits not in SPLITS:
+            raise InsightError("splits", f"one of {list(SPLITS)}", self.splits)
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise InsightError("methods", f"a non-empty subset of {list(METHODS)}", list(self.methods))
+        ConformalConfig(beta=self.beta, alpha=self.alpha, rule=self.cp_rule, control=self.cp_control)
+
+    def conformal(self, method: str) -> ConformalConfig:
+        _, level, score = method.split("-")
+        return ConformalConfig(
+            level="step" if level == "s" else "episode",
+            score=score,
+            control=self.cp_control,
+            beta=self.beta,
+            alpha=self.alpha,
+            rule=self.cp_rule,
+        )
+
+
+def default_jobs() -> int:
+    """The machine's cores available to this process."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
