@@ -89,7 +89,12 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
         assert [s.index for s in ep.steps] == list(range(len(xs)))
         assert all(np.array_equal(s.features, x) for s, x in zip(ep.steps, xs, strict=True))
         assert ep.outcome == (1 if int(e[1:]) % 2 else 0) and ep.task == "push"
-    assert "scripted/in-flight" not in kept and summary.dropped_no_end >= 1
+    # the episode in flight is never kept; its steps are on disk (and counted as lacking an end)
+    # unless the kill came before the writer flushed them, which a loaded machine allows
+    assert "scripted/in-flight" not in kept
+    kinds, episodes = rec.table["kind"].to_pylist(), rec.table["episode_id"].to_pylist()
+    on_disk = [e for k, e in zip(kinds, episodes, strict=True) if k == "step" and e == "in-flight"]
+    assert summary.dropped_no_end >= (1 if on_disk else 0)
     # fleet episodes: at least every one whose EndEpisode came back before the kill
     fleet_ended = sum(v for k, v in report["episodes"].items() if k.startswith("ended_"))
     fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
