@@ -137,7 +137,7 @@ def main() -> None:
         core.close()
         recorder.close()
         out = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                           "load_avg_1m": os.getloadavg()[0], "note": "shared machine: on vs off only"},
+                           "load_avg_1m": os.getloadavg()[0], "note": "compare on vs off within this run"},
                "config": {"blocks_per_mode": blocks, "p1_steps_per_block": p1_steps,
                           "p1_rate_hz": args.rate_hz, "p2_seconds_per_block": p2_s, "p2_robots": 4,
                           "tokens": 64}}
