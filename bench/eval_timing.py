@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from insight_core.evaluate import EvalConfig, predict_fold
+from insight_core.eval_config import EvalConfig
+from insight_core.evaluate import predict_fold
 from insight_core.splits import episode_folds
 from insight_core.synthetic import synthetic_dataset
 

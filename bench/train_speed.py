@@ -36,7 +36,8 @@ from torch.utils.data import DataLoader
 
 from insight_core.batches import augmented_bags, pad_bags
 from insight_core.datasets import read_datasets
-from insight_core.evaluate import EvalConfig, run_folds
+from insight_core.eval_config import EvalConfig
+from insight_core.evaluate import run_folds
 from insight_core.metrics import confusion, from_confusion
 from insight_core.models import build_model
 from insight_core.splits import episode_folds, stratified_split

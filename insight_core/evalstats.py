@@ -20,7 +20,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.stats import wilcoxon
 
-from insight_core.evaluate import TEST_LABELS, FoldPredictions, train_labels
+from insight_core.eval_config import TEST_LABELS, train_labels
+from insight_core.evaluate import FoldPredictions
 from insight_core.metrics import CLASSIFICATION, RANKING, REALTIME, classification, from_confusion, realtime
 
 COUNTS = ("tp", "fp", "fn", "tn")

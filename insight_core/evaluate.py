@@ -40,15 +40,12 @@ from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
 from insight_core.config_io import to_dict
 from insight_core.conformal import calibrate, step_scores
 from insight_core.errors import InsightError
-from insight_core.eval_config import METHODS, SPLITS, TEST_LABELS, EvalConfig, default_jobs, train_labels
+from insight_core.eval_config import EvalConfig, train_labels
 from insight_core.records import EpisodeRecord, RolloutDataset
 from insight_core.splits import episode_folds, release_folds, release_validation
 from insight_core.train import step_logits, train_model
 
 log = logging.getLogger(__name__)
-# The run's settings live in the torch-free eval_config (the CLI builds its options from them).
-__all__ = ["METHODS", "SPLITS", "TEST_LABELS", "EvalConfig", "default_jobs", "train_labels"]
-
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from insight_core import evalstats, plots, report
 from insight_core.config_io import to_dict
-from insight_core.evaluate import EvalConfig, run_folds
+from insight_core.eval_config import EvalConfig
+from insight_core.evaluate import run_folds
 from insight_core.records import RolloutDataset, summarize
 
 

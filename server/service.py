@@ -125,13 +125,12 @@ class ScoringCore:
         """Score one step (blocking caller); `received` is time.perf_counter() when it arrived."""
         scorer, feats, deadline, session, digest = self._begin(step, timeout_s)
         with session.lock:
-            stored = session.replay(step.step_index, digest)
+            stored = self._replay(session, step, digest, received)
             if stored is not None:
-                return dataclasses.replace(stored, replayed=True,
-                                           server_seconds=time.perf_counter() - received)
+                return stored
             try:
                 logit = self.batcher.score(scorer, feats.values, deadline, step.robot_id)
-            except ModelFailure:
+            except ModelFailure:  # fail-safe help follows, or the failure is the answer
                 if not self.config.fail_safe:
                     raise
                 logit = None
@@ -146,13 +145,12 @@ class ScoringCore:
         if not session.lock.acquire(blocking=False):
             return await asyncio.to_thread(self.score_step, step, transport, received, timeout_s)
         try:
-            stored = session.replay(step.step_index, digest)
+            stored = self._replay(session, step, digest, received)
             if stored is not None:
-                return dataclasses.replace(stored, replayed=True,
-                                           server_seconds=time.perf_counter() - received)
+                return stored
             try:
                 logit = await self.batcher.score_async(scorer, feats.values, deadline, step.robot_id)
-            except ModelFailure:
+            except ModelFailure:  # fail-safe help follows, or the failure is the answer
                 if not self.config.fail_safe:
                     raise
                 logit = None
@@ -160,6 +158,14 @@ class ScoringCore:
         finally:
             session.lock.release()
         return self._count(step, transport, result)
+
+    @staticmethod
+    def _replay(session: Session, step: StepInput, digest: bytes, received: float) -> StepResult | None:
+        """The stored answer of an identical earlier request (an idempotent retry), else None."""
+        stored = session.replay(step.step_index, digest)
+        if stored is None:
+            return None
+        return dataclasses.replace(stored, replayed=True, server_seconds=time.perf_counter() - received)
 
     def _begin(self, step: StepInput, timeout_s: float | None):
         if self.draining:
@@ -219,13 +225,10 @@ class ScoringCore:
         if outcome not in OUTCOMES:
             raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
         session = self.sessions.end(robot_id, episode_id)
-        self._closed(session, outcome)
+        state = self._closed(session, outcome)
         if self.recorder is not None:  # waits (bounded) until the end row is on disk
-            with session.lock:
-                scored = session.state().steps
-            self.recorder.record_end(robot_id, episode_id, outcome, scored)
-        with session.lock:
-            return EpisodeEnd(robot_id, episode_id, outcome, session.state())
+            self.recorder.record_end(robot_id, episode_id, outcome, state.steps)
+        return EpisodeEnd(robot_id, episode_id, outcome, state)
 
     def label_steps(self, robot_id: str, episode_id: str, first_step: int, last_step: int, help_: bool,
                     labeller: str):
@@ -257,7 +260,8 @@ class ScoringCore:
         self.drain()
         self.batcher.stop()
 
-    def _closed(self, session: Session, outcome: str) -> None:
+    def _closed(self, session: Session, outcome: str) -> EpisodeState:
+        """Count a closed episode (ended or expired); returns its final state."""
         with session.lock:
             state = session.state()
         m = self.metrics
@@ -268,3 +272,4 @@ class ScoringCore:
         m.active_episodes.set(len(self.sessions))
         log.info("episode closed", extra={"robot_id": session.robot_id, "episode_id": session.episode_id,
                                           "outcome": outcome, "steps": state.steps, "flags": state.flags})
+        return state

@@ -8,11 +8,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from sklearn.model_selection import KFold, StratifiedShuffleSplit
 
 from insight_core.errors import InsightError
-from insight_core.evaluate import EvalConfig, fold_plan, run_folds
+from insight_core.eval_config import EvalConfig
+from insight_core.evaluate import fold_plan, run_folds
 from insight_core.metrics import confusion, from_confusion, pr_auc
 from insight_core.model_config import ModelConfig
 from insight_core.pipeline import evaluate
@@ -23,13 +23,7 @@ from insight_core.train_config import TrainConfig
 
 TINY = TrainConfig(max_epochs=2, patience=2, model=ModelConfig(d_ff=64))
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
 
 @pytest.fixture(scope="module")

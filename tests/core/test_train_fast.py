@@ -14,13 +14,7 @@ from insight_core.train import MaskDropout, episode_logits, packed_step_logits
 
 SMALL = ModelConfig(d_ff=128)
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
 
 def _steps(n=12, seed=0):
