@@ -1,0 +1,118 @@
+"""bench/seed_spread.py: seed spread beside fold spread, computed from results.json documents."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_SPEC = importlib.util.spec_from_file_location(
+    "seed_spread", Path(__file__).resolve().parents[1] / "bench" / "seed_spread.py"
+)
+seed_spread = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(seed_spread)
+
+METHODS = ("insight-strong", "cp-s-entropy")
+METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "pr_auc")
+
+
+def _results(seed: int, f1_strong: list[float], f1_model_only: list[float], epochs: int = 100) -> dict:
+    """A minimal results.json: per-fold values; every metric but F1 is 0.5 + the fold index / 100."""
+
+    def rows(f1: list[float]) -> list[dict]:
+        out = []
+        for method in METHODS:
+            for labels in ("strong", "weak"):
+                per_fold = {m: [0.5 + k / 100 for k in range(len(f1))] for m in METRICS}
+                per_fold["f1"] = list(f1) if method == "insight-strong" else [0.4] * len(f1)
+                out.append({"method": method, "test_labels": labels, "per_fold": per_fold})
+        return out
+
+    n = len(f1_strong)
+    return {
+        "config": {
+            "seed": seed,
+            "splits": "release",
+            "beta": 0.2,
+            "decode_failed_asks": True,
+            "train": {"seed": seed, "max_epochs": epochs, "patience": 10},
+        },
+        "data": {"sources": {"data": ["ds/in_distribution"], "test": []}},
+        "rows": rows(f1_strong),
+        "other_decode_rule": {"decode_failed_asks": False, "rows": rows(f1_model_only)},
+        "folds": [{"fold": k, "n_test_episodes": 16} for k in range(n)],
+        "wilcoxon": [
+            {
+                "method": "insight-strong",
+                "baseline": "cp-s-entropy",
+                "metric": "f1",
+                "test_labels": "strong",
+                "p_value": 0.25 if seed == 1337 else 0.5,
+            }
+        ],
+    }
+
+
+def _write(root: Path, name: str, doc: dict) -> None:
+    (root / name).mkdir(parents=True)
+    (root / name / "results.json").write_text(json.dumps(doc))
+
+
+def test_spread_figures_from_per_fold_values(tmp_path):
+    a, b = [0.2, 0.6, 0.7], [0.4, 0.6, 0.9]
+    _write(tmp_path, "in_distribution", _results(1337, a, [0.1, 0.1, 0.1]))
+    _write(tmp_path, "in_distribution_seed1338", _results(1338, b, [0.3, 0.3, 0.3]))
+    runs, unfinished = seed_spread.discover(tmp_path)
+    assert sorted(runs["in_distribution"]) == [1337, 1338] and unfinished == []
+
+    (e,) = [
+        x
+        for x in seed_spread.spread(runs["in_distribution"], True)
+        if (x["method"], x["test_labels"], x["metric"]) == ("insight-strong", "strong", "f1")
+    ]
+    means = np.array([np.mean(a), np.mean(b)])
+    assert e["seed_means"] == pytest.approx({1337: means[0], 1338: means[1]})
+    assert e["seed_std"] == pytest.approx(np.std(means))
+    assert e["seed_range"] == pytest.approx(means[1] - means[0])
+    assert e["fold_std"] == pytest.approx((np.std(a) + np.std(b)) / 2)
+    assert e["foldwise_seed_std"] == pytest.approx(np.mean(np.std([a, b], axis=0)))
+
+    # the other decode rule is read from other_decode_rule; a method without a seed effect has 0 spread
+    model_only = {(x["method"], x["metric"]): x for x in seed_spread.spread(runs["in_distribution"], False)}
+    assert model_only[("insight-strong", "f1")]["seed_means"] == pytest.approx({1337: 0.1, 1338: 0.3})
+    assert model_only[("cp-s-entropy", "f1")]["seed_std"] == 0.0
+
+    assert seed_spread.main(["--root", str(tmp_path), "--out", str(tmp_path / "seeds.md")]) == 0
+    text = (tmp_path / "seeds.md").read_text()
+    assert f"| Strong Superv. | strong | {means[0]:.3f} | {means[1]:.3f} |" in text
+    assert "| Strong Superv. | CP-S (entropy) | 0.250 / 0.500 |" in text
+
+
+def test_unfinished_run_is_listed_not_used(tmp_path):
+    _write(tmp_path, "shift", _results(1337, [0.5, 0.6], [0.5, 0.6]))
+    (tmp_path / "shift_seed1338" / "folds").mkdir(parents=True)
+    (tmp_path / "shift_seed1338" / "folds" / "fold_0.json").write_text("{}")
+    runs, unfinished = seed_spread.discover(tmp_path)
+    assert list(runs["shift"]) == [1337]
+    assert unfinished == ["`shift_seed1338` (1 fold files, no results.json)"]
+    text = seed_spread.markdown(runs, unfinished, "cmd")
+    assert "One seed only: no seed spread." in text and "shift_seed1338" in text
+
+
+def test_runs_differing_beyond_the_seed_are_refused(tmp_path, capsys):
+    _write(tmp_path, "in_distribution", _results(1337, [0.5, 0.6], [0.5, 0.6]))
+    _write(tmp_path, "in_distribution_seed1338", _results(1338, [0.5, 0.6], [0.5, 0.6], epochs=40))
+    assert seed_spread.main(["--root", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0
+    assert "in_distribution_seed1338.config: expected the config of seed 1337 but the seed" in err
+    assert not (tmp_path / "seeds.md").exists()
+
+
+def test_folder_name_and_config_seed_must_agree(tmp_path, capsys):
+    _write(tmp_path, "in_distribution_seed1339", _results(1338, [0.5], [0.5]))
+    assert seed_spread.main(["--root", str(tmp_path)]) == 2
+    assert "config.seed: expected 1339 (the folder's name), got 1338" in capsys.readouterr().err
