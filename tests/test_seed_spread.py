@@ -34,7 +34,7 @@ def _results(seed: int, f1_strong: list[float], f1_model_only: list[float], epoc
     n = len(f1_strong)
     return {
         "config": {
-            "seed": seed,
+            "seed": 1337,  # the fold seed: the same for every run of a setting
             "splits": "release",
             "beta": 0.2,
             "decode_failed_asks": True,
@@ -115,4 +115,53 @@ def test_runs_differing_beyond_the_seed_are_refused(tmp_path, capsys):
 def test_folder_name_and_config_seed_must_agree(tmp_path, capsys):
     _write(tmp_path, "in_distribution_seed1339", _results(1338, [0.5], [0.5]))
     assert seed_spread.main(["--root", str(tmp_path)]) == 2
-    assert "config.seed: expected 1339 (the folder's name), got 1338" in capsys.readouterr().err
+    assert "config.train.seed: expected 1339 (the folder's name), got 1338" in capsys.readouterr().err
+
+
+_SPEC2 = importlib.util.spec_from_file_location(
+    "paper_compare", Path(__file__).resolve().parents[1] / "bench" / "paper_compare.py"
+)
+paper_compare = importlib.util.module_from_spec(_SPEC2)
+_SPEC2.loader.exec_module(paper_compare)
+
+TEX = r"""
+\begin{table*}[htbp!]
+\begin{tabular}{lcccc}
+\toprule
+Method & Acc. & Prec. & Rec. & F1 \\
+\midrule
+Strong Superv. & \textbf{0.887 $\pm$ 0.044} & 0.800 $\pm$ 0.122 & 0.784 $\pm$ 0.102
+  & \textbf{0.782 $\pm$ 0.075} \\
+CP-S (entropy) & 0.484 $\pm$ 0.034 & 0.323 $\pm$ 0.100 & 0.818 $\pm$ 0.090 & 0.450 $\pm$ 0.096 \\
+\bottomrule
+\end{tabular}
+\label{tab:help_detection_test_strong_foldwise}
+\end{table*}
+"""
+TEX_BOTH = TEX + TEX.replace("test_strong_foldwise", "test_weak_foldwise").replace("0.782", "0.752")
+
+
+def test_paper_table_is_read_by_label():
+    rows = paper_compare.paper_table(TEX, "tab:help_detection_test_strong_foldwise")
+    assert rows["Strong Superv."]["f1"] == (0.782, 0.075)
+    assert rows["CP-S (entropy)"]["accuracy"] == (0.484, 0.034)
+    with pytest.raises(ValueError, match="--paper: expected a table labelled tab:nope, got none"):
+        paper_compare.paper_table(TEX, "tab:nope")
+
+
+def test_compare_puts_paper_and_both_decode_rules_side_by_side():
+    ours = _results(1337, [0.2, 0.6], [0.1, 0.3])
+    other = _results(1338, [0.2, 0.6], [0.5, 0.7])
+    text = paper_compare.compare(TEX_BOTH, {"in_distribution": ours}, {"in_distribution": [other]})
+    row = next(line for line in text.splitlines() if "| strong | Strong Superv." in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[3:7] == ["0.782 ± 0.075", "0.200 ± 0.100", "0.400 ± 0.200", "0.200-0.600 (2 seeds)"]
+    assert cells[7] == "0.887 ± 0.044"
+    weak = next(line for line in text.splitlines() if "| weak | Strong Superv." in line)
+    assert "| 0.752 ± 0.075 |" in weak
+    # a method the paper's table lacks reads n/a, not a made-up number; one we did not run has no row
+    cp = next(line for line in text.splitlines() if "| strong | CP-S (entropy)" in line)
+    assert "0.450 ± 0.096" in cp
+    assert "Weak Superv." not in text
+    with pytest.raises(ValueError, match="tab:ood_help_detection_test_strong_foldwise"):
+        paper_compare.compare(TEX_BOTH, {"shift": ours}, {})
