@@ -112,7 +112,12 @@ def compare(tex: str, runs: dict[str, dict], seeds: dict[str, list[dict]]) -> st
                 for v in [views, *extra]
                 if False in v and key in v[False]
             ]
-            spread = f"{min(f1s):.3f}-{max(f1s):.3f} ({len(f1s)} seeds)" if len(f1s) > 1 else "one seed"
+            if len(f1s) < 2:
+                spread = "one seed"
+            elif f"{min(f1s):.3f}" == f"{max(f1s):.3f}":
+                spread = f"{min(f1s):.3f} (all {len(f1s)} seeds)"
+            else:
+                spread = f"{min(f1s):.3f}-{max(f1s):.3f} ({len(f1s)} seeds)"
             lines.append(
                 f"| {setting} | {labels} | {name} | {_paper(p.get('f1'))} | {_ms(own[0], 'f1')} "
                 f"| {_ms(own[1], 'f1')} | {spread} | {_paper(p.get('accuracy'))} | {_ms(own[0], 'accuracy')} "

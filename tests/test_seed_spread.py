@@ -161,7 +161,7 @@ def test_compare_puts_paper_and_both_decode_rules_side_by_side():
     assert "| 0.752 ± 0.075 |" in weak
     # a method the paper's table lacks reads n/a, not a made-up number; one we did not run has no row
     cp = next(line for line in text.splitlines() if "| strong | CP-S (entropy)" in line)
-    assert "0.450 ± 0.096" in cp
+    assert "0.450 ± 0.096" in cp and "| 0.400 (all 2 seeds) |" in cp
     assert "Weak Superv." not in text
     with pytest.raises(ValueError, match="tab:ood_help_detection_test_strong_foldwise"):
         paper_compare.compare(TEX_BOTH, {"shift": ours}, {})
