@@ -140,7 +140,8 @@ def main() -> None:
                            "load_avg_1m": os.getloadavg()[0], "note": "compare on vs off within this run"},
                "config": {"blocks_per_mode": blocks, "p1_steps_per_block": p1_steps,
                           "p1_rate_hz": args.rate_hz, "p2_seconds_per_block": p2_s, "p2_robots": 4,
-                          "tokens": 64}}
+                          "tokens": 64, "recorder_flush_s": recorder.flush_s,
+                          "recorder_batch_rows": recorder.batch_rows}}
         for mode in ("off", "on"):
             a = np.array(lat[mode]) * 1e3
             out[mode] = {"p1_ms": {q: float(np.percentile(a, int(q[1:]))) for q in ("p50", "p90", "p99")},

@@ -1,17 +1,23 @@
 """`Recorder`: every scored step and every episode end appended to segment files, off the request path.
 
 The scoring core calls `record_step` after a step is scored and `record_end` at EndEpisode. Both
-only put a row on a bounded queue; one writer thread turns rows into Arrow record batches and
-appends them to this worker's open segment (layout and schema: `insight_core.recordings`). When
-the queue is full or the disk is (nearly) full, rows are dropped and counted in
-`insight_recorder_dropped_total{reason}`: scoring never blocks and never fails because of recording.
+only append references (the step, its features, its result) to a bounded deque: no lock, no
+thread wake-up per step, no copy. One writer thread wakes every `flush_s` (1 s), or as soon as
+`batch_rows` rows or an end row are waiting, builds Arrow record batches column by column (the
+features of all rows in one concatenation) and appends them to this worker's open segment
+(layout and schema: `insight_core.recordings`). Fewer, larger flushes keep the writer's Python
+work (which holds the GIL) from landing on most requests. When the deque is full or the disk is
+(nearly) full, rows are dropped and counted in `insight_recorder_dropped_total{reason}`: scoring
+never blocks and never fails because of recording.
 
 Durability: a batch is written with unbuffered `write` calls, so once written it survives
-`kill -9` of the process (the kernel holds it). `record_end` waits (up to `end_wait_s`) until the
-end row is written, so an episode whose EndEpisode was answered is on disk with all its steps
-(one FIFO queue, one writer). Segments are closed (end-of-stream marker, fsync, renamed from
-`.arrows.open` to `.arrows`) every `segment_s` seconds or `segment_bytes` bytes; past `max_bytes`
-on disk the oldest closed segments are deleted (`insight_recorder_rotated_segments_total`).
+`kill -9` of the process (the kernel holds it). `record_end` wakes the writer and waits (up to
+`end_wait_s`) until the end row is written, so an episode whose EndEpisode was answered is on
+disk with all its steps (one FIFO deque, one writer); what `kill -9` can lose is the steps of
+episodes still running, scored in the last `flush_s`. Segments are closed (end-of-stream
+marker, fsync, renamed from `.arrows.open` to `.arrows`) every `segment_s` seconds or
+`segment_bytes` bytes; past `max_bytes` on disk the oldest closed segments are deleted
+(`insight_recorder_rotated_segments_total`).
 
 Strong labels (`label_steps`, the LabelSteps RPC) are appended to `labels/w<worker>.jsonl`,
 validated against the episodes this recorder has seen recently; segments are never rewritten.
@@ -22,8 +28,8 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import operator
 import os
-import queue
 import shutil
 import threading
 import time
@@ -52,15 +58,24 @@ from insight_server.errors import UnknownEpisode
 
 log = logging.getLogger(__name__)
 DROP_REASONS = ("queue_full", "disk_full", "write_error")
-_STOP = object()
 _KNOWN_EPISODES = 4096  # recent episodes kept to validate LabelSteps (bounded)
+_FEATURES_AT = SCHEMA.get_field_index("features")
+_FEATURES = SCHEMA.field(_FEATURES_AT)
+_SCALARS = [f for f in SCHEMA if f.name != "features"]  # the other columns, in SCHEMA order
+# A step row's scalar columns, in SCHEMA order: kind, time_ns, worker, then these of the StepInput,
+# n_tokens, these of the StepResult, digest, and outcome and scored_steps (null).
+_step_fields = operator.attrgetter("robot_id", "episode_id", "step_index", "task", "form", "decode_failed")
+_result_fields = operator.attrgetter("help", "probability", "logit", "reason", "threshold",
+                                     "threshold_applies_to", "model_version", "approximate", "server_seconds")
+_END_NULLS = (None,) * 15  # an end row's step_index .. digest (features apart)
+_NO_FEATURES = np.zeros(0, np.float32)
 
 
 class Recorder:
     """Append-only recording of one worker into `directory` (see the module docstring)."""
 
     def __init__(self, directory: str | Path, max_bytes: int, registry: Any = None, worker_id: str = "0", *,
-                 segment_bytes: int | None = None, segment_s: float = 30.0, flush_s: float = 0.05,
+                 segment_bytes: int | None = None, segment_s: float = 30.0, flush_s: float = 1.0,
                  queue_size: int = 4096, batch_rows: int = 512, end_wait_s: float = 1.0,
                  min_free_bytes: int = 64 * 1024 * 1024):
         if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 1:
@@ -87,9 +102,15 @@ class Recorder:
         self.rotated = Counter("insight_recorder_rotated_segments",
                                "Oldest closed segments deleted to stay under --record-max-bytes",
                                registry=reg)
-        for reason in DROP_REASONS:
-            self.dropped.labels(reason)
-        self._queue: queue.Queue = queue.Queue(queue_size)
+        self._drop = {reason: self.dropped.labels(reason) for reason in DROP_REASONS}
+        self.queue_size = queue_size
+        # Pending rows, oldest first: ("step", time_ns, step, features, result, digest, contract) or
+        # ("end", time_ns, robot_id, episode_id, outcome, scored_steps, written). deque.append and
+        # popleft are atomic, so the request side takes no lock; the writer alone pops.
+        self._pending: collections.deque[tuple] = collections.deque()
+        self._wake = threading.Event()  # set for an end row, batch_rows pending rows, or close
+        self._wake_rows = batch_rows if flush_s > 0 else 1
+        self._stopping = False
         self._known: collections.OrderedDict[tuple[str, str], list[int]] = collections.OrderedDict()
         self._known_lock = threading.Lock()
         self._labels_lock = threading.Lock()
@@ -110,31 +131,38 @@ class Recorder:
     def record_step(self, step: Any, features: np.ndarray, result: Any, contract: FeatureContract,
                     digest: bytes) -> None:
         """Queue one scored step (`step` a StepInput, `result` its StepResult, `features` [T, 4],
-        `digest` the payload's identity)."""
-        row = ("step", time.time_ns(), self.worker_id, step.robot_id, step.episode_id, step.step_index,
-               step.task, step.form, step.decode_failed, int(features.shape[0]),
-               np.ascontiguousarray(features, dtype=np.float32).reshape(-1), result.help,
-               result.probability, result.logit, result.reason, result.threshold,
-               result.threshold_applies_to, result.model_version, result.approximate,
-               result.server_seconds, digest, None, None)
-        if self._put((row, contract, None)):
-            with self._known_lock:
-                key = (step.robot_id, step.episode_id)
-                lo_hi = self._known.pop(key, [step.step_index, step.step_index])
-                self._known[key] = [min(lo_hi[0], step.step_index), max(lo_hi[1], step.step_index)]
-                while len(self._known) > _KNOWN_EPISODES:
+        `digest` the payload's identity). Only references are kept: the writer converts them."""
+        pending = self._pending
+        if len(pending) >= self.queue_size:
+            self._drop["queue_full"].inc()
+            return
+        pending.append(("step", time.time_ns(), step, features, result, digest, contract))
+        if len(pending) >= self._wake_rows and not self._wake.is_set():
+            self._wake.set()
+        key, i = (step.robot_id, step.episode_id), step.step_index
+        with self._known_lock:
+            lo_hi = self._known.get(key)
+            if lo_hi is None:
+                self._known[key] = [i, i]
+                if len(self._known) > _KNOWN_EPISODES:
                     self._known.popitem(last=False)
+            else:
+                lo_hi[0], lo_hi[1] = min(lo_hi[0], i), max(lo_hi[1], i)
+                self._known.move_to_end(key)
 
     def record_end(self, robot_id: str, episode_id: str, outcome: str, scored_steps: int) -> bool:
         """Queue an episode end (`scored_steps`: the steps its session scored, so a reader can tell
-        an episode with lost steps) and wait at most end_wait_s until it is written; True if it was."""
+        an episode with lost steps), wake the writer and wait at most end_wait_s until it is
+        written; True if it was."""
         if outcome not in OUTCOMES:
             raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
-        row = ("end", time.time_ns(), self.worker_id, robot_id, episode_id, None, None, None, None, None,
-               None, None, None, None, None, None, None, None, None, None, None, outcome,
-               scored_steps)
+        if len(self._pending) >= self.queue_size:
+            self._drop["queue_full"].inc()
+            return False
         written = threading.Event()
-        return self._put((row, None, written)) and written.wait(self.end_wait_s)
+        self._pending.append(("end", time.time_ns(), robot_id, episode_id, outcome, scored_steps, written))
+        self._wake.set()
+        return written.wait(self.end_wait_s)
 
     def label_steps(self, robot_id: str, episode_id: str, first_step: int, last_step: int, help_: bool,
                     labeller: str) -> LabelRecord:
@@ -154,90 +182,70 @@ class Recorder:
         return label
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued, close the segment, stop the writer (idempotent)."""
+        """Write what is pending, close the segment, stop the writer (idempotent)."""
         if self._thread.is_alive():
-            try:
-                self._queue.put(_STOP, timeout=timeout_s)
-            except queue.Full:
-                log.warning("recorder queue still full at close; stopping without the rest")
+            self._stopping = True
+            self._wake.set()
             self._thread.join(timeout_s)
-
-    def _put(self, item: tuple) -> bool:
-        try:
-            self._queue.put_nowait(item)
-            return True
-        except queue.Full:
-            self.dropped.labels("queue_full").inc()
-            return False
+            if self._thread.is_alive():
+                log.warning("recorder writer still busy at close; stopping without the rest")
 
     # ---- writer thread ----
 
     def _run(self) -> None:
-        rows: list[tuple] = []
-        waiters: list[threading.Event] = []
-        first_at = 0.0
-        stop = False
-        while not stop:
-            try:
-                item = self._queue.get(timeout=self.flush_s if rows else min(self.segment_s, 1.0))
-            except queue.Empty:
-                item = None
-            while item is not None:
-                if item is _STOP:
-                    stop = True
-                    break
-                row, contract, written = item
-                if contract is not None and contract != self._contract:
-                    self._flush(rows, waiters)
-                    self._close_segment()
-                    self._contract = contract
-                if not rows:
-                    first_at = time.monotonic()
-                rows.append(row)
-                if written is not None:
-                    waiters.append(written)
-                if len(rows) >= self.batch_rows:
-                    break
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    item = None
-            if rows and (stop or waiters or len(rows) >= self.batch_rows
-                         or time.monotonic() - first_at >= self.flush_s):
-                self._flush(rows, waiters)
+        idle_s = self.flush_s if self.flush_s > 0 else min(self.segment_s, 1.0)
+        while True:
+            self._wake.wait(idle_s)
+            self._wake.clear()  # before draining: a row appended after this wakes the next round
+            stop = self._stopping
+            self._write_pending()
             if self._writer is not None and (stop or self._sink.tell() >= self.segment_bytes
                                              or time.monotonic() - self._opened >= self.segment_s):
                 self._close_segment()
-        self._flush(rows, waiters)
-        self._close_segment()
+            if stop:
+                return
 
-    def _flush(self, rows: list[tuple], waiters: list[threading.Event]) -> None:
-        if not rows:
+    def _write_pending(self) -> None:
+        """Everything pending now, in order, as record batches of at most batch_rows rows; a new
+        feature contract closes the segment first (a segment has one contract)."""
+        pending, chunk = self._pending, []
+        for _ in range(len(pending)):
+            item = pending.popleft()
+            contract = item[6] if item[0] == "step" else None
+            if contract is not None and contract != self._contract:
+                self._flush(chunk)
+                self._close_segment()
+                self._contract = contract
+            chunk.append(item)
+            if len(chunk) >= self.batch_rows:
+                self._flush(chunk)
+        self._flush(chunk)
+
+    def _flush(self, items: list[tuple]) -> None:
+        if not items:
             return
-        n_steps = sum(r[0] == "step" for r in rows)
+        n_steps = sum(it[0] == "step" for it in items)
         try:
             if shutil.disk_usage(self.directory).free < self.min_free_bytes:
-                self.dropped.labels("disk_full").inc(n_steps)
+                self._drop["disk_full"].inc(n_steps)
             else:
-                self._write(rows)
+                self._write(items)
                 self.recorded.inc(n_steps)
         except OSError as e:
             reason = "disk_full" if getattr(e, "errno", None) == 28 else "write_error"
-            self.dropped.labels(reason).inc(n_steps)
-            log.warning("recording dropped", extra={"reason": reason, "rows": len(rows), "error": str(e)})
+            self._drop[reason].inc(n_steps)
+            log.warning("recording dropped", extra={"reason": reason, "rows": len(items), "error": str(e)})
             self._abandon_segment()
         finally:
-            rows.clear()
-            for w in waiters:
-                w.set()
-            waiters.clear()
+            for it in items:
+                if it[0] == "end":
+                    it[6].set()
+            items.clear()
 
-    def _write(self, rows: list[tuple]) -> None:
+    def _write(self, items: list[tuple]) -> None:
         if self._writer is None:
             self._open_segment()
-        columns = list(zip(*rows, strict=True))
-        arrays = [pa.array(col, type=f.type) for col, f in zip(columns, SCHEMA, strict=True)]
-        self._writer.write_batch(pa.RecordBatch.from_arrays(arrays, schema=SCHEMA))
+        self._writer.write_batch(_batch(items, self.worker_id))
         self.bytes.set(self._closed_bytes + self._sink.tell())
 
     def _open_segment(self) -> None:
@@ -304,3 +312,30 @@ class Recorder:
             total -= sizes[p]
         self._closed_bytes = total
         self.bytes.set(total)
+
+
+def _batch(items: list[tuple], worker: str) -> pa.RecordBatch:
+    """One record batch (columns SCHEMA) of pending items, built column by column: scalars from
+    Python lists, the features of every step in one concatenation (end rows: null)."""
+    rows, feats, has_end = [], [], False
+    for it in items:
+        if it[0] == "step":
+            _, t, step, x, r, digest, _ = it
+            x = np.asarray(x, dtype=np.float32)
+            feats.append(x.reshape(-1))
+            rows.append(("step", t, worker, *_step_fields(step), int(x.shape[0]), *_result_fields(r), digest,
+                         None, None))
+        else:
+            _, t, robot_id, episode_id, outcome, scored_steps, _ = it
+            feats.append(_NO_FEATURES)
+            has_end = True
+            rows.append(("end", t, worker, robot_id, episode_id, *_END_NULLS, outcome, scored_steps))
+    offsets = np.zeros(len(feats) + 1, np.int32)
+    np.cumsum([f.size for f in feats], out=offsets[1:])
+    mask = pa.array([f is _NO_FEATURES for f in feats], pa.bool_()) if has_end else None
+    values = pa.array(np.concatenate(feats))
+    features = pa.ListArray.from_arrays(pa.array(offsets), values, type=_FEATURES.type, mask=mask)
+    columns = zip(*rows, strict=True)
+    arrays = [pa.array(col, type=f.type) for col, f in zip(columns, _SCALARS, strict=True)]
+    arrays.insert(_FEATURES_AT, features)
+    return pa.RecordBatch.from_arrays(arrays, schema=SCHEMA)

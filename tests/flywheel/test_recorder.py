@@ -89,7 +89,7 @@ def test_disk_full_drops_and_counts_and_scoring_goes_on(checkpoint, tmp_path, st
 def test_a_full_queue_drops_and_counts_without_blocking(checkpoint, tmp_path, steps):
     rc = recording_core(checkpoint, tmp_path / "rec", queue_size=1)
     rc.recorder.close()  # the writer stops, so the one-slot queue stays full once filled
-    rc.recorder._queue.put_nowait(("held", None, None))
+    rc.recorder._pending.append(("held",))
     rc.episode("r1", "e1", steps[:3], outcome=None)
     assert rc.value("insight_recorder_dropped_total", reason="queue_full") == 3
     assert rc.value("insight_steps_scored_total", transport="grpc") == 3
