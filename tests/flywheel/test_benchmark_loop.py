@@ -18,9 +18,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,8 +31,8 @@ from insight_core.default_model import DEFAULT_CHECKPOINT  # noqa: E402
 from insight_core.recordings import read_recording  # noqa: E402
 from insight_core.scoring import Scorer  # noqa: E402
 from insight_server.fleet import FleetConfig, run_fleet  # noqa: E402
+from insight_server.process import spawn_sidecar  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
 RATE_HZ, ROBOTS = 20.0, 2
 
 pytestmark = pytest.mark.slow
@@ -62,12 +59,8 @@ def test_record_label_build_train_promote_serve(tmp_path, capsys):
     serving = tmp_path / "serving-model"
     shutil.copytree(DEFAULT_CHECKPOINT, serving)
     rec = tmp_path / "rec"
-    cmd = [sys.executable, "-m", "tests.flywheel.record_host", str(serving), str(rec)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line, f"record_host exited with {proc.wait(10)}"
-        address = f"127.0.0.1:{json.loads(line)['grpc_port']}"
+    with spawn_sidecar(serving, "--workers", "1", "--record", str(rec)) as sidecar:  # insight serve --record
+        address = sidecar.grpc_address
         # 1. record: every source episode replayed once (robot r plays episodes r, r + ROBOTS, ...)
         per_robot = [sum(len(ep.steps) for ep in source.episodes[r::ROBOTS]) for r in range(ROBOTS)]
         duration = max(per_robot) / RATE_HZ + 0.5
@@ -118,8 +111,5 @@ def test_record_label_build_train_promote_serve(tmp_path, capsys):
         client.close()
         assert served == (candidate if verdict["promote"] else baseline)
         stage("serve", baseline=baseline, candidate=candidate, serving=served)
-    finally:
-        proc.kill()
-        proc.wait()
     versions = set(read_recording(rec).table["model_version"].drop_null().to_pylist())
     assert versions == {baseline}  # every recorded step names the model that decided it

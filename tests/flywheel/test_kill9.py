@@ -1,11 +1,12 @@
 """kill -9 of a recording sidecar mid-run, driven by the fleet simulator and a scripted robot.
 
-A real process (`record_host`: a ScoringCore with a Recorder behind gRPC, what `insight serve
---record` runs) records while 4 simulated robots replay episodes and one scripted robot ends
-episodes one by one. After the scripted robot's EndEpisode calls returned for K episodes and a
-further episode is half sent, the sidecar gets SIGKILL. Every episode whose EndEpisode was
-answered is then read back complete (features equal to what was sent), the half-sent one is left
-out, and a segment the process never closed is reported, its tail (if torn) skipped.
+The real sidecar (`insight serve --record DIR`, one worker process) records while 4 simulated
+robots replay episodes and one scripted robot ends episodes one by one. `--record-max-bytes`
+makes segments small (max_bytes / 8 = 128 KiB), so the kill lands among closed segments and an
+open one. After the scripted robot's EndEpisode calls returned for K episodes and a further
+episode is half sent, the sidecar gets SIGKILL. Every episode whose EndEpisode was answered is
+then read back complete (features equal to what was sent), the half-sent one is left out, and
+the segment the process never closed is reported, its tail (if torn) skipped.
 """
 
 from __future__ import annotations
@@ -13,8 +14,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -29,9 +28,10 @@ from insight_core.from_recordings import dataset_from_recording
 from insight_core.recordings import OPEN_SUFFIX, read_recording
 from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
 from insight_server.fleet import FleetConfig, run_fleet
+from insight_server.process import spawn_sidecar
 
-ROOT = Path(__file__).resolve().parents[2]
 K = 6  # scripted episodes acknowledged before the kill
+MAX_BYTES = 1 << 20  # segments of max_bytes / 8 = 128 KiB; the run writes far less than 1 MiB (no rotation)
 
 
 @pytest.fixture
@@ -45,12 +45,9 @@ def fleet_data(tmp_path, steps) -> Path:
 @pytest.mark.slow
 def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, checkpoint, steps, fleet_data):
     rec_dir = tmp_path / "rec"
-    cmd = [sys.executable, "-m", "tests.flywheel.record_host", str(checkpoint), str(rec_dir)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line, f"record_host exited with {proc.wait(10)}"
-        address = f"127.0.0.1:{json.loads(line)['grpc_port']}"
+    with spawn_sidecar(checkpoint, "--workers", "1", "--record", str(rec_dir),
+                       "--record-max-bytes", str(MAX_BYTES)) as sidecar:
+        address = sidecar.grpc_address
         report: dict = {}
         fleet = threading.Thread(target=lambda: report.update(run_fleet(FleetConfig(
             address, str(fleet_data), robots=4, rate_hz=40.0, duration_s=20.0, timeout_s=2.0))))
@@ -66,20 +63,22 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
             sent[f"s{e}"] = xs
         for i in range(3):  # an episode in flight at the kill
             client.score(features_request(steps[i], "scripted", "in-flight", i, task="push"))
-        for _ in range(300):  # read while it writes, until a fleet robot's episode end is on disk
-            t = read_recording(rec_dir).table
-            if any(k == "end" and r.startswith("sim-robot") for k, r in zip(
-                    t["kind"].to_pylist(), t["robot_id"].to_pylist(), strict=True)):
+        for _ in range(300):  # read while it writes, until a fleet episode's end, a closed segment
+            try:  # and rows in the open one after it are on disk
+                rec = read_recording(rec_dir)
+            except FileNotFoundError:  # a segment was closed (renamed) between listing and reading
+                continue
+            t = rec.table
+            fleet_end = any(k == "end" and r.startswith("sim-robot") for k, r in zip(
+                t["kind"].to_pylist(), t["robot_id"].to_pylist(), strict=True))
+            if fleet_end and any(s.closed for s in rec.segments) and any(
+                    s.rows and s.path.endswith(OPEN_SUFFIX) for s in rec.segments):
                 break
             threading.Event().wait(0.1)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        os.kill(sidecar.proc.pid, signal.SIGKILL)
+        assert sidecar.proc.wait(10) == -signal.SIGKILL
         client.close()
         fleet.join(60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     rec = read_recording(rec_dir)
     ds, summary, _ = dataset_from_recording(rec)
     kept = {ep.episode_id: ep for ep in ds.episodes}
@@ -99,11 +98,16 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
     fleet_ended = sum(v for k, v in report["episodes"].items() if k.startswith("ended_"))
     fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
     assert 1 <= fleet_ended <= fleet_kept <= fleet_ended + 4  # + at most one in flight per robot
-    # the killed process never closed its last segment; its tail, if cut, was skipped
+    # closed segments, and the one the killed process never closed (its tail, if cut, skipped);
+    # none rotated out (sequence numbers 1..n)
     open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
-    assert not any(s.closed for s in open_segments)
+    assert len(open_segments) == 1 and not open_segments[0].closed and open_segments[0].rows > 0
+    assert sum(s.closed for s in rec.segments) == len(rec.segments) - 1 >= 1
+    seqs = sorted(int(Path(s.path).name.split("-")[2].split(".")[0]) for s in rec.segments)
+    assert seqs == list(range(1, len(seqs) + 1))
     print(json.dumps({"kill9": {"scripted_ended": len(sent), "scripted_recovered": sum(
         f"scripted/{e}" in kept for e in sent), "fleet_ended_acknowledged": fleet_ended,
         "fleet_recovered_complete": fleet_kept, "incomplete_dropped": summary.dropped_no_end,
+        "rows": rec.table.num_rows, "bytes": sum(Path(s.path).stat().st_size for s in rec.segments),
         "segments": len(rec.segments), "open_segments": len(open_segments),
         "torn_bytes_skipped": sum(s.torn_bytes for s in rec.segments)}}))

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -21,10 +20,9 @@ from insight_core.cli.main import main
 from insight_core.datasets import read_dataset, write_dataset
 from insight_core.recordings import read_recording
 from insight_core.scoring import Scorer
+from insight_server.process import spawn_sidecar
 
 from .conftest import recording_core
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _with_threshold(src: Path, dst: Path, threshold: Threshold) -> Path:
@@ -64,21 +62,13 @@ def test_promote_passes_an_equal_candidate_and_refuses_a_worse_one(checkpoint, h
     assert "REFUSE: step F1 0.000 < baseline 1.000 - tolerance 0.02" in out and "false_ask_rate" in out
 
 
-def _serve(model_dir: Path, rec_dir: Path) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "tests.flywheel.record_host", str(model_dir), str(rec_dir)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()
-    assert line, f"record_host exited with {proc.wait(10)}"
-    return proc, f"127.0.0.1:{json.loads(line)['grpc_port']}"
-
-
 @pytest.mark.slow
 def test_the_loop_end_to_end(checkpoint, tmp_path, steps, capsys):
     serving = tmp_path / "serving-model"
     shutil.copytree(checkpoint, serving)
     rec = tmp_path / "rec"
-    proc, address = _serve(serving, rec)
-    try:
+    with spawn_sidecar(serving, "--workers", "1", "--record", str(rec)) as sidecar:  # insight serve --record
+        address = sidecar.grpc_address
         client = HelpClient(address, deadline_s=5.0)
         client.wait_ready(10)
         # 1. the sidecar records while the robot runs; privileged label: a step needs help when
@@ -114,9 +104,6 @@ def test_the_loop_end_to_end(checkpoint, tmp_path, steps, capsys):
         client.score(features_request(steps[0], "robot-1", "after", 0, task="push"))
         client.end_episode("robot-1", "after", "success")
         client.close()
-    finally:
-        proc.kill()
-        proc.wait()
     t = read_recording(rec).table
     versions = {(r, v) for k, r, v in zip(t["kind"].to_pylist(), t["episode_id"].to_pylist(),
                                           t["model_version"].to_pylist(), strict=True) if k == "step"}
