@@ -17,7 +17,8 @@ class StepOutput:
 
     ids: list[int]  # generated token ids, prefix to EOS (T,)
     logits: np.ndarray  # (T, V) float32 full-vocabulary logits each id was chosen from
-    chunk: np.ndarray  # (H, 4) float32 actions to execute; zeros when decode_failed
+    chunk: np.ndarray  # (H, 4) float32 actions to execute (the first `execute_steps` when set); zeros when
+    # decode_failed
     decode_failed: bool  # the generated text was not `prefix FAST... BAR EOS` or FAST decoding failed
 
 
@@ -44,4 +45,6 @@ class Agent:
         ids, logits = self.model.generate(torch.as_tensor(obs, dtype=torch.float32),
                                           torch.tensor(task_id, dtype=torch.long))
         decoded = self.parse(ids)
-        return StepOutput(ids, logits.numpy().astype(np.float32), decoded.actions, decoded.failed)
+        execute = self.model.config.execute_steps
+        actions = decoded.actions[:execute] if execute else decoded.actions
+        return StepOutput(ids, logits.numpy().astype(np.float32), actions, decoded.failed)

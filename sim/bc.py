@@ -25,6 +25,7 @@ from insight_sim.policy_model import ActionTokenPolicy, PolicyConfig
 log = logging.getLogger(__name__)
 POLICY_JSON = "policy.json"
 POLICY_WEIGHTS = "policy.safetensors"
+BUCKET_POOL = 8  # batches drawn and sorted together by `BCConfig.bucketed`
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,11 @@ class BCConfig:
     weight_decay: float = 0.01
     # Seed for initialisation and batch order.
     seed: int = 0
+    # Length-bucketed batches: draw `BUCKET_POOL` batches' worth of samples at a time, sort them by
+    # length, cut them into batches (in random order) and trim each to its longest sequence, so
+    # long-tailed token counts cost little padding. False: uniform batches padded to the longest
+    # sequence of the whole set (the default build).
+    bucketed: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size"):
@@ -85,12 +91,24 @@ def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * min(s, bc.steps) / bc.steps)))
     gen = torch.Generator().manual_seed(bc.seed)
+    lengths = (targets >= 0).sum(1)  # (N,)
+    pending: list[torch.Tensor] = []
     model.train()
-    t0, losses = time.perf_counter(), []
+    t0, losses, padded = time.perf_counter(), [], 0
     for step in range(bc.steps):
-        idx = torch.randint(len(targets), (bc.batch_size,), generator=gen)
-        logits = model(obs[idx], task[idx], inputs[idx])  # (B, L, V)
-        loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1), targets[idx].flatten(),
+        if not bc.bucketed:
+            idx = torch.randint(len(targets), (bc.batch_size,), generator=gen)
+            length = targets.shape[1]
+        else:
+            if not pending:
+                pool = torch.randint(len(targets), (bc.batch_size * BUCKET_POOL,), generator=gen)
+                batches = pool[torch.argsort(lengths[pool], stable=True)].split(bc.batch_size)
+                pending = [batches[int(i)] for i in torch.randperm(len(batches), generator=gen)]
+            idx = pending.pop()
+            length = int(lengths[idx].max())
+        padded += length
+        logits = model(obs[idx], task[idx], inputs[idx, :length])  # (B, L, V)
+        loss = torch.nn.functional.cross_entropy(logits.flatten(0, 1), targets[idx, :length].flatten(),
                                                  ignore_index=-100)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -105,6 +123,7 @@ def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
         "bc": to_dict(bc),
         "samples": len(targets),
         "mean_fast_tokens": float((targets >= 0).sum(1).float().mean()) - 5,
+        **({"mean_batch_length": padded / bc.steps} if bc.bucketed else {}),
         "final_loss": float(np.mean(losses[-100:])),
         "train_seconds": round(time.perf_counter() - t0, 1),
         "expert_success": demos.expert_success,

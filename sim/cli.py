@@ -25,7 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     b = sim.add_parser("build", help="demonstrations, tokenizer, policy and all three settings")
     b.add_argument("--out", required=True, help="benchmark folder (re-running resumes it)")
-    b.add_argument("--small", action="store_true", help="a tiny build for tests (about a minute)")
+    b.add_argument("--profile", choices=["default", "pi0fast-like"], default="default",
+                   help="default: (10, 4) chunks, scale 10, about 7 FAST tokens per step; pi0fast-like: "
+                        "(30, 4) chunks of which 10 actions execute, scale 40, tens of tokens per step")
+    b.add_argument("--small", action="store_true",
+                   help="a tiny build of the profile for tests (about a minute)")
     b.add_argument("--seed", type=int, default=0, help="master seed")
     b.add_argument("--workers", type=int, default=2, help="rollout processes")
     for name in ("in_distribution", "shift", "ood"):
@@ -63,10 +67,10 @@ def _build(args: argparse.Namespace) -> int:
     _require_sim()
     import dataclasses
 
-    from insight_sim.build import SMALL, BuildConfig, build
+    from insight_sim.build import PROFILES, SMALL_PROFILES, build
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO)
-    cfg = SMALL if args.small else BuildConfig()
+    cfg = (SMALL_PROFILES if args.small else PROFILES)[args.profile]
     sizes = {k: getattr(args, k) for k in ("in_distribution", "shift", "ood") if getattr(args, k)}
     cfg = dataclasses.replace(cfg, seed=args.seed, workers=args.workers, **sizes)
     result = build(cfg, args.out, progress=not args.quiet)

@@ -24,6 +24,9 @@ from insight_core.errors import InsightError
 
 TOKENIZER_FILE = "fast_tokenizer.json"
 CONFIG_FILE = "fast_config.json"
+# The widest shifted range of coefficient values per alphabet (unicode: below the surrogates U+D800).
+MAX_UNICODE_RANGE = 0xD7FF
+ALPHABETS = {"byte": 255, "unicode": MAX_UNICODE_RANGE}
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,10 @@ class FastConfig:
     vocab_size: int = 1024
     # A merge must occur this often in the corpus (FAST's default).
     min_frequency: int = 2
+    # How many characters the coefficients may span: "byte" (at most 256, the default build) or
+    # "unicode" (FAST's own mapping, one character per value for any range up to MAX_UNICODE_RANGE,
+    # the byte-level BPE then seeing UTF-8 bytes), for finer quantisation.
+    alphabet: str = "byte"
 
     def __post_init__(self) -> None:
         for name in ("horizon", "action_dim", "vocab_size", "min_frequency"):
@@ -52,10 +59,13 @@ class FastConfig:
                 raise InsightError(name, "an integer >= 1", value)
         if not self.scale > 0:
             raise InsightError("scale", "a number > 0", self.scale)
-        # Values become single bytes: the shifted range must fit in 0..255.
-        if not self.min_token < self.max_token or self.max_token - self.min_token > 255:
-            raise InsightError("max_token", f"min_token < max_token <= min_token + 255 "
-                               f"(min_token = {self.min_token})", self.max_token)
+        if self.alphabet not in ALPHABETS:
+            raise InsightError("alphabet", f"one of {list(ALPHABETS)}", self.alphabet)
+        # "byte": values become characters 0..255; "unicode": any character below the surrogates.
+        span = ALPHABETS[self.alphabet]
+        if not self.min_token < self.max_token or self.max_token - self.min_token > span:
+            raise InsightError("max_token", f"min_token < max_token <= min_token + {span} "
+                               f"(min_token = {self.min_token}, alphabet {self.alphabet})", self.max_token)
 
 
 @dataclass(frozen=True)
@@ -88,7 +98,7 @@ class FastTokenizer:
         return np.clip(coeff, c.min_token, c.max_token).astype(np.int64).reshape(-1)
 
     def _text(self, chunk: np.ndarray) -> str:
-        shifted = self.coefficients(chunk) - self.config.min_token  # (H*D,) in 0..255
+        shifted = self.coefficients(chunk) - self.config.min_token  # (H*D,) in 0..max_token - min_token
         return "".join(chr(int(v)) for v in shifted)
 
     # -- public API -------------------------------------------------------------------------

@@ -43,6 +43,12 @@ class PolicyConfig:
     dropout: float = 0.1
     # Most FAST tokens one step may generate before it is cut off (and flagged malformed).
     max_fast_tokens: int = 48
+    # Actions of each decoded chunk a step executes before the policy is queried again (openpi's
+    # `replan_steps`); 0 executes the whole chunk (the default build).
+    execute_steps: int = 0
+    # Greedy decoding with a key/value cache (one position per new token) instead of re-running the
+    # whole sequence for every token: the same model, logits equal up to float rounding.
+    cached_decoding: bool = False
 
     def __post_init__(self) -> None:
         for name in ("fast_vocab", "obs_dim", "n_tasks", "d_model", "n_heads", "n_layers", "d_ff",
@@ -50,6 +56,11 @@ class PolicyConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InsightError(name, "an integer >= 1", value)
+        steps = self.execute_steps
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+            raise InsightError("execute_steps", "an integer >= 0 (0: the whole chunk)", self.execute_steps)
+        if not isinstance(self.cached_decoding, bool):
+            raise InsightError("cached_decoding", "true or false", self.cached_decoding)
         if self.d_model % self.n_heads:
             raise InsightError("d_model", f"a multiple of n_heads = {self.n_heads}", self.d_model)
         if not 0 <= self.dropout < 1:
@@ -128,6 +139,8 @@ class ActionTokenPolicy(nn.Module):
         full vocabulary (BOS, and EOS before MIN_NEW_TOKENS, are masked to -inf there).
         """
         c = self.config
+        if c.cached_decoding:
+            return self._generate_cached(obs, task)
         tokens = torch.tensor([[c.bos_id]], dtype=torch.long)
         out_ids, out_logits = [], []
         for step in range(c.max_new_tokens):
@@ -141,4 +154,50 @@ class ActionTokenPolicy(nn.Module):
             if nxt == c.eos_id:
                 break
             tokens = torch.cat([tokens, torch.tensor([[nxt]])], dim=1)
+        return out_ids, torch.stack(out_logits)
+
+    # -- cached decoding (PolicyConfig.cached_decoding) --------------------------------------------
+    def _attend(self, x: torch.Tensor, cache: list) -> torch.Tensor:
+        """New positions `x (n, D)` through every block, extending each block's key/value cache.
+
+        The blocks are `nn.TransformerEncoderLayer`s (pre-norm, GELU) in eval mode, written out
+        so that keys and values are computed once per position. A first call with n > 1 (no
+        cache yet) is causal within itself; later calls add one position that sees them all.
+        """
+        n, d = x.shape
+        heads = self.config.n_heads
+        for i, layer in enumerate(self.blocks.layers):
+            attn = layer.self_attn
+            qkv = nn.functional.linear(layer.norm1(x), attn.in_proj_weight, attn.in_proj_bias)  # (n, 3D)
+            q, k, v = qkv.view(n, 3, heads, d // heads).permute(1, 2, 0, 3)  # each (H, n, D/H)
+            if cache[i] is not None:
+                k = torch.cat([cache[i][0], k], dim=1)
+                v = torch.cat([cache[i][1], v], dim=1)
+            cache[i] = (k, v)
+            o = nn.functional.scaled_dot_product_attention(q, k, v, is_causal=n > 1)  # (H, n, D/H)
+            x = x + attn.out_proj(o.transpose(0, 1).reshape(n, d))
+            x = x + layer.linear2(nn.functional.gelu(layer.linear1(layer.norm2(x))))
+        return x
+
+    @torch.no_grad()
+    def _generate_cached(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[list[int], torch.Tensor]:
+        c = self.config
+        if self.training:
+            raise InsightError("policy", "eval mode for cached decoding", "training mode")
+        ctx = self.obs_proj((obs - self.obs_mean) / self.obs_std) + self.task_emb(task.reshape(()))  # (D,)
+        x = torch.stack([ctx, self.tok_emb.weight[c.bos_id]]) + self.pos_emb.weight[:2]  # (2, D)
+        cache: list = [None] * len(self.blocks.layers)
+        out_ids, out_logits = [], []
+        for step in range(c.max_new_tokens):
+            h = self._attend(x, cache)[-1]  # (D,)
+            z = self.lm_head(self.norm(h)).clone()  # (V,)
+            z[c.bos_id] = float("-inf")
+            if step < MIN_NEW_TOKENS - 1:
+                z[c.eos_id] = float("-inf")
+            nxt = int(torch.argmax(z))
+            out_ids.append(nxt)
+            out_logits.append(z)
+            if nxt == c.eos_id:
+                break
+            x = (self.tok_emb.weight[nxt] + self.pos_emb.weight[2 + step])[None]  # (1, D)
         return out_ids, torch.stack(out_logits)

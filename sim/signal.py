@@ -45,3 +45,28 @@ def signal_table(ds: RolloutDataset) -> dict:
             row["p_value"] = float(test.pvalue)
         out["features"][name] = row
     return out
+
+
+def setting_figures(ds: RolloutDataset) -> dict:
+    """What a build records per setting beside its success rates: FAST tokens per step, decode
+    failures and the single-feature signal (`signal_table`).
+
+    A step's token count is its trimmed feature rows (the FAST tokens the models read), over all
+    steps and over the steps that decoded.
+    """
+    lengths = np.asarray([s.features.shape[0] for ep in ds.episodes for s in ep.steps])
+    failed = np.asarray([s.decode_failed for ep in ds.episodes for s in ep.steps], dtype=bool)
+
+    def spread(v: np.ndarray) -> dict:
+        if not v.size:
+            return {"steps": 0, **dict.fromkeys(("median", "p10", "p90", "mean", "min", "max"))}
+        return {"steps": int(v.size), "median": float(np.median(v)), "p10": float(np.percentile(v, 10)),
+                "p90": float(np.percentile(v, 90)), "mean": float(v.mean()), "min": int(v.min()),
+                "max": int(v.max())}
+
+    return {
+        "fast_tokens_per_step": spread(lengths),
+        "fast_tokens_per_decoded_step": spread(lengths[~failed]),
+        "decode_failed_share": float(failed.mean()) if failed.size else None,
+        "signal": signal_table(ds),
+    }
