@@ -349,10 +349,13 @@ class _Supervisor:
         from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 
         from insight_server.metrics_http import start_metrics_server
+        from insight_server.routing import create_claims
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
         sockets = tempfile.mkdtemp(prefix="insight-workers-")  # 0700: the workers' private hops
         self.worker_addresses = [f"unix:{sockets}/worker-{i}.sock" for i in range(self.n)]
+        self.claims = os.path.join(sockets, "claims")  # which worker owns each robot
+        create_claims(self.claims)
         Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S,
                 on_force=self._kill_workers)
         http = None
@@ -423,7 +426,8 @@ class _Supervisor:
             overrides["zenoh_endpoint"] = DISABLED  # one Zenoh owner: each message answered once
         config = dataclasses.replace(self.config, **overrides)
         spec = {"config": dataclasses.asdict(config), "model": self.model_path, "index": i,
-                "fd": child_sock.fileno(), "workers": self.worker_addresses}
+                "fd": child_sock.fileno(), "workers": self.worker_addresses,
+                "claims": self.claims}
         env = {**os.environ, WORKER_ENV: json.dumps(spec), "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
         proc = subprocess.Popen([sys.executable, "-m", "insight_server.app"], env=env,
                                 pass_fds=(child_sock.fileno(),))
@@ -464,7 +468,7 @@ def _worker_main() -> int:
     from insight_server.routing import Router
 
     sidecar = Sidecar(config, spec["model"], reload=reload_all,
-                      router=Router(spec["index"], spec["workers"]))
+                      router=Router(spec["index"], spec["workers"], spec["claims"]))
     holder.append(sidecar)
     channel.send({"op": "ready", "grpc_port": sidecar.grpc_port, "version": sidecar.scorer.version,
                   "kind": sidecar.scorer.kind, "pid": os.getpid()})

@@ -27,6 +27,7 @@ ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:
                             r"(6553[0-5]|655[0-2]\d|65[0-4]\d\d|6[0-4]\d{3}|[1-5]?\d{1,4})(#.*)?")
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
+MAX_WORKERS = 254  # insight_server.routing stores a robot's owner as worker index + 1 in one byte
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -54,6 +55,10 @@ class ServeConfig:
     max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
     max_queue_per_robot: int = _f(8, "most waiting steps of one robot (fairness); beyond: the same")
     batch_wait_s: float = _f(0.0, "extra time the batcher waits to fill a batch, seconds")
+    keep_warm_s: float = _f(0.005, "while idle, re-run the model on the latest step this often, for "
+                            "up to 1 s after it, so a robot's next step finds it warm (0: off)")
+    inline_gap_s: float = _f(0.002, "a step arriving this long after the previous one, with the model "
+                             "idle, is scored on the event loop without the hand-off (0: never)")
     max_sessions: int = _f(4096, "open episodes; the least recently used is evicted beyond")
     session_memory_bytes: int = _f(64 * 2**20, "accounted bytes of all open sessions (ids, task, "
                                    "retry window); the least recently used is evicted beyond")
@@ -93,8 +98,9 @@ class ServeConfig:
             raise InsightError("log_level", "DEBUG, INFO, WARNING or ERROR", self.log_level)
         if self.log_format not in ("json", "text"):
             raise InsightError("log_format", "json or text", self.log_format)
-        if self.workers < 0:
-            raise InsightError("workers", "an integer >= 0 (0: one per CPU core)", self.workers)
+        if not 0 <= self.workers <= MAX_WORKERS:
+            raise InsightError("workers", f"an integer from 0 to {MAX_WORKERS} (0: one per CPU core)",
+                               self.workers)
         if self.torch_threads < 1:
             raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
         if self.runtime not in RUNTIMES:
@@ -134,7 +140,7 @@ class ServeConfig:
     def worker_count(self) -> int:
         """Worker processes to run (`workers`, with 0 meaning one per usable CPU core: the CPUs
         this process may run on, fewer under a cgroup CPU quota such as a Kubernetes limit)."""
-        return self.workers or usable_cpus()
+        return self.workers or min(usable_cpus(), MAX_WORKERS)
 
 
 def usable_cpus() -> int:

@@ -299,7 +299,9 @@ async def _run(cfg: FleetConfig, episodes) -> tuple[Recorder, float]:
     zenoh_session = None
 
     def channel(address: str) -> grpc.aio.Channel:
-        ch = grpc.aio.insecure_channel(address)
+        # Every robot its own connection, as robots on their own machines have (gRPC would
+        # otherwise share one connection among the channels of a process).
+        ch = grpc.aio.insecure_channel(address, options=[("grpc.use_local_subchannel_pool", 1)])
         channels.append(ch)
         return ch
 

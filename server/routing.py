@@ -2,33 +2,90 @@
 
 With several worker processes, the kernel gives each connection to any worker; a robot's calls
 may come over several connections (a policy server scores the steps, the robot ends the
-episode). So each robot has one owner, `crc32(robot_id) % N`, that keeps its sessions: a worker
-that receives a call for another worker's robot forwards the request bytes, unchanged and with
-their metadata (an auth token, say), to the owner over its private Unix socket, and relays the
-answer or the status. The owner scores it exactly as if it had come directly.
+episode). So each robot has one owner that keeps its sessions: a worker that receives a call for
+another worker's robot forwards the request bytes, unchanged and with their metadata (an auth
+token, say), to the owner over its private Unix socket, and relays the answer or the status. The
+owner scores it exactly as if it had come directly.
+
+The owner is the first worker to see the robot: robot ids hash into `BUCKETS` buckets, and a
+worker that receives a call for a robot of an unclaimed bucket claims that bucket for good. A
+robot that keeps one connection (the usual control loop) is therefore always served where its
+connection landed, without a hop; only its calls over another connection that the kernel gave
+to another worker are relayed. The claims live in a file of one byte per bucket (the worker's
+index + 1, 0 when unclaimed) that every worker maps: a read is one byte, a claim takes the file's
+lock, and a claim never changes once made, so two workers can never both own a robot.
 """
 
 from __future__ import annotations
 
+import fcntl
+import mmap
+import os
 import zlib
 from collections.abc import Sequence
+from pathlib import Path
 
 import grpc.aio
 
+from insight_server.config import MAX_WORKERS
+
 FORWARDED = "x-insight-forwarded-transport"  # metadata: the transport the step first came in on
+BUCKETS = 4096  # robot-id buckets; two robots of one bucket share an owner
 _DROP = ("user-agent", "content-type", "te", "grpc-")
 
 
-class Router:
-    """Worker `index` of `len(addresses)`; `addresses[i]` is worker i's private listener."""
+def create_claims(path: str | Path) -> None:
+    """The empty claims file (every bucket unclaimed), made by the parent before its workers start."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.write(fd, bytes(BUCKETS))
+    finally:
+        os.close(fd)
 
-    def __init__(self, index: int, addresses: Sequence[str]):
+
+class Claims:
+    """The shared bucket -> owner table (see the module docstring)."""
+
+    def __init__(self, path: str | Path):
+        self._fd = os.open(path, os.O_RDWR)
+        self._map = mmap.mmap(self._fd, BUCKETS)
+
+    @staticmethod
+    def bucket(robot_id: str) -> int:
+        return zlib.crc32(robot_id.encode()) % BUCKETS
+
+    def owner(self, robot_id: str, claimant: int) -> int:
+        """The robot's owner; `claimant` becomes it when nobody is yet."""
+        b = self.bucket(robot_id)
+        if held := self._map[b]:
+            return held - 1
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        try:
+            if not self._map[b]:
+                self._map[b] = claimant + 1
+            return self._map[b] - 1
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def close(self) -> None:
+        self._map.close()
+        os.close(self._fd)
+
+
+class Router:
+    """Worker `index` of `len(addresses)`; `addresses[i]` is worker i's private listener; `claims`
+    is the file made by `create_claims`."""
+
+    def __init__(self, index: int, addresses: Sequence[str], claims: str | Path):
+        if not 0 <= index < len(addresses) <= MAX_WORKERS:
+            raise ValueError(f"worker index {index} of {len(addresses)} (at most {MAX_WORKERS})")
         self.index = index
         self.addresses = tuple(addresses)
+        self._claims = Claims(claims)
         self._channels: dict[int, grpc.aio.Channel] = {}
 
     def owner(self, robot_id: str) -> int:
-        return zlib.crc32(robot_id.encode()) % len(self.addresses)
+        return self._claims.owner(robot_id, self.index)
 
     def channel(self, robot_id: str) -> grpc.aio.Channel | None:
         """The channel to the robot's owner; None when this worker owns it. Call on the loop."""
@@ -49,3 +106,4 @@ class Router:
     async def close(self) -> None:
         for ch in self._channels.values():
             await ch.close()
+        self._claims.close()

@@ -25,7 +25,11 @@ from tests.server.certs import make_pki
 
 TOKEN = "scoring-token-0123456789abcdef"
 ADMIN = "admin-token-0123456789abcdef"
-ROBOTS = [f"robot-{i}" for i in range(6)]  # crc32 spreads them over both workers
+# Each robot scores over its own connection, which the kernel gives to either worker (the robot's
+# owner from then on): with 20, both workers own some (all on one: p = 2 * 2**-20). Episode ends
+# and labels go over one shared connection, so those of the other worker's robots are relayed.
+ROBOTS = [f"robot-{i}" for i in range(20)]
+OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
 
 
 def _counter(port: int, name: str, **labels: str) -> float:
@@ -59,10 +63,13 @@ def test_tokens_recording_and_labels_across_two_workers(tmp_path, checkpoint, st
             assert scoring_token_for_admin.value.code() == grpc.StatusCode.UNAUTHENTICATED
 
             for robot in ROBOTS:
-                for i in range(3):
-                    r = help_stub.ScoreStep(features_request(steps[i], robot_id=robot, episode_id="e0",
-                                                             step_index=i), timeout=10, metadata=_auth(TOKEN))
-                    assert np.isfinite(r.probability) and r.model_version
+                with grpc.insecure_channel(sc.grpc_address, options=OWN_CONNECTION) as own:
+                    robot_stub = pb_grpc.HelpServiceStub(own)
+                    for i in range(3):
+                        r = robot_stub.ScoreStep(features_request(steps[i], robot_id=robot, episode_id="e0",
+                                                                  step_index=i),
+                                                 timeout=10, metadata=_auth(TOKEN))
+                        assert np.isfinite(r.probability) and r.model_version
                 help_stub.EndEpisode(pb.EndEpisodeRequest(robot_id=robot, episode_id="e0",
                                                           outcome=pb.OUTCOME_FAILURE),
                                      timeout=10, metadata=_auth(TOKEN))
