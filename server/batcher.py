@@ -4,15 +4,27 @@ One model thread runs every batched forward pass; one lock keeps the model to on
 
 - `score` (a thread: Zenoh's workers) runs the model in the caller's thread when nothing is
   queued and the model is idle, else queues the step and waits for its batch.
-- `score_async` (the gRPC event loop) never runs the model on the loop: the step is handed to
-  the model thread, which scores it at once when idle (a batch of one, no wait) and batches
-  across robots under load. The loop keeps answering health and other calls meanwhile.
+- `score_async` (the gRPC event loop) runs a lone step inline too: when the model is idle,
+  nothing is queued and the previous step arrived at least `inline_gap_s` before (a robot at its
+  cadence, a small fleet; 0 turns it off). Under load steps arrive closer than that, and each is handed to the
+  model thread, which batches across robots while the loop keeps answering health and other
+  calls. The hand-off costs two thread wake-ups and a GIL switch, measured at 1-2 ms per step
+  at 10 Hz on a loaded 2-core machine (docs/serving-engine.md): that is why a lone step skips
+  it. The price: while a lone step runs inline (one forward pass, about a millisecond) the loop
+  answers nothing else; a model slow enough for that to matter wants `inline_gap_s` = 0.
 
 Fairness: every robot has its own lane (at most `max_per_robot` waiting steps) and batches take
 one step per robot in turn, so one flooding robot fills its own lane, not the queue. Bucketing:
 a batch holds steps of similar token count (within `BUCKET_TOKENS`), so padding stays small; the
 rest wait for the next pass. A full queue or lane refuses at once (`Overloaded`); a step whose
 deadline passed while queued is dropped unscored (`DeadlineExceeded`).
+
+Keep-warm: a robot at 10 Hz leaves the model idle for 100 ms between steps, and the next forward
+pass then costs two to three times a back-to-back one (caches and branch predictors hold other
+work by then; a busy-waiting CPU does not help). With `keep_warm_s` > 0 the model thread, while
+idle, re-runs the model on the latest real step every `keep_warm_s`, for at most
+`KEEP_WARM_FOR_S` after that step: a fleet that stops costs nothing, and a warm pass never
+counts in the metrics. Measured in docs/serving-engine.md.
 """
 
 from __future__ import annotations
@@ -33,6 +45,7 @@ from insight_server.metrics import Metrics
 
 log = logging.getLogger(__name__)
 BUCKET_TOKENS = 16  # steps in one batch differ by at most this many tokens (less padding)
+KEEP_WARM_FOR_S = 1.0  # keep-warm passes stop this long after the latest real step
 _EXPIRED = "deadline: expected a reply within the request's deadline, got expired while queued"
 _LATE = "deadline: expected a reply within the request's deadline, got none in time"
 
@@ -50,8 +63,15 @@ class MicroBatcher:
     """Robot lanes, one model thread, inline scoring for an idle model."""
 
     def __init__(self, metrics: Metrics, max_batch: int = 16, max_queue: int = 64,
-                 max_wait_s: float = 0.0, max_per_robot: int = 8):
+                 max_wait_s: float = 0.0, max_per_robot: int = 8, keep_warm_s: float = 0.0,
+                 inline_gap_s: float = 0.0):
         self._metrics = metrics
+        self._inline_gap_s = inline_gap_s
+        self._keep_warm_s = keep_warm_s
+        self._latest: tuple[Scorer, np.ndarray] | None = None  # the latest real step, for keep-warm
+        self._latest_at = 0.0
+        self._arrived_at = 0.0  # time.monotonic() of the latest score_async call
+        self._asleep = False  # the model thread waits without a keep-warm timeout
         self._max_batch = max_batch
         self._max_queue = max_queue
         self._max_per_robot = max_per_robot
@@ -106,8 +126,17 @@ class MicroBatcher:
 
     async def score_async(self, scorer: Scorer, features: np.ndarray, deadline: float,
                           robot: str = "") -> float:
-        """The same for a coroutine: the model runs on the model thread, the loop stays free.
+        """The same for a coroutine: a lone step runs inline, others on the model thread.
         Cancelling the caller (a client that gave up) drops the step if it is still queued."""
+        now = time.monotonic()
+        lone = self._inline_gap_s > 0 and now - self._arrived_at >= self._inline_gap_s
+        self._arrived_at = now
+        if lone and self._waiting == 0 and self._model_lock.acquire(blocking=False):
+            try:
+                if self._waiting == 0:  # still nothing waiting: score inline, on the loop
+                    return float(self._forward(scorer, [features])[0])
+            finally:
+                self._model_lock.release()
         cf = self.submit(scorer, features, deadline, robot)
         fut = asyncio.wrap_future(cf)
         try:
@@ -152,11 +181,16 @@ class MicroBatcher:
         return batch
 
     def _next_batch(self) -> list[_Item] | None:
+        """The next batch; [] when a keep-warm pass is due; None once stopping with nothing queued."""
         with self._cv:
             while not self._waiting:
                 if self._stopping:
                     return None
-                self._cv.wait()
+                warm = (self._keep_warm_s > 0 and self._latest is not None
+                        and time.monotonic() - self._latest_at < KEEP_WARM_FOR_S)
+                self._asleep = not warm  # until a step arrives or an inline pass wakes it
+                if not self._cv.wait(self._keep_warm_s if warm else None) and not self._waiting:
+                    return []
             if self._max_wait_s > 0 and self._waiting < self._max_batch:
                 until = time.monotonic() + self._max_wait_s
                 while self._waiting < self._max_batch and not self._stopping:
@@ -170,6 +204,9 @@ class MicroBatcher:
 
     def _run(self) -> None:
         while (batch := self._next_batch()) is not None:
+            if not batch:
+                self._warm()
+                continue
             now = time.monotonic()
             live = []
             for item in batch:
@@ -182,8 +219,25 @@ class MicroBatcher:
             for scorer in {id(i.scorer): i.scorer for i in live}.values():
                 self._score([i for i in live if i.scorer is scorer], scorer)
 
+    def _warm(self) -> None:
+        """One uncounted pass on the latest real step, unless the model is busy (keep-warm)."""
+        if self._latest is None or not self._model_lock.acquire(blocking=False):
+            return
+        try:
+            scorer, features = self._latest
+            scorer.step_logits([features])
+        except Exception:  # noqa: BLE001 - a real step meets (and reports) any model failure
+            log.debug("keep-warm pass failed", exc_info=True)
+        finally:
+            self._model_lock.release()
+
     def _forward(self, scorer: Scorer, features: list[np.ndarray]) -> np.ndarray:
         """Logits (N,) of one padded batch; the caller holds the model lock."""
+        self._latest, self._latest_at = (scorer, features[0]), time.monotonic()
+        if self._asleep and self._keep_warm_s > 0:  # an inline pass: the model thread keeps it warm
+            with self._cv:
+                self._asleep = False
+                self._cv.notify()
         t0 = time.perf_counter()
         try:
             logits = scorer.step_logits(features)  # (N,)

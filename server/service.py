@@ -43,6 +43,8 @@ class CoreConfig:
     retry_window: int = 8  # replies kept per episode for idempotent retries
     fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
     request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
+    keep_warm_s: float = 0.005  # idle model re-run on the latest step this often (0: off; batcher.py)
+    inline_gap_s: float = 0.002  # a lone step (this long after the previous) scores on the loop (0: off)
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "max_queue_per_robot", "max_sessions", "retry_window",
@@ -50,7 +52,8 @@ class CoreConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InsightError(name, "an integer >= 1", v)
-        for name in ("batch_wait_s", "session_idle_s", "request_timeout_s"):
+        for name in ("batch_wait_s", "session_idle_s", "request_timeout_s", "keep_warm_s",
+                     "inline_gap_s"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < math.inf:
                 raise InsightError(name, "a finite number >= 0", v)
@@ -113,7 +116,7 @@ class ScoringCore:
         self.metrics = metrics
         self.config = config
         self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s,
-                                    config.max_queue_per_robot)
+                                    config.max_queue_per_robot, config.keep_warm_s, config.inline_gap_s)
         self.sessions = SessionTable(config.max_sessions, config.session_idle_s, config.retry_window,
                                      self._closed, max_bytes=config.session_memory_bytes)
         self.draining = False

@@ -48,6 +48,11 @@ class GatedScorer(Scorer):
         return super().step_logits(steps)
 
 
+# The gated tests hold a step in the model thread and watch the server meanwhile; a lone step
+# would otherwise be scored inline, holding the event loop itself at the gate.
+MODEL_THREAD = CoreConfig(inline_gap_s=0.0)
+
+
 class BrokenScorer(Scorer):
     """Stands in for a model that fails at run time, after a good warm-up (cannot be provoked
     with valid input)."""
@@ -83,7 +88,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
     gated = GatedScorer(inner)
     # One token-count bucket (one batch); au within its bound of log(top_k).
     steps = [x for x in make_steps(40, seed=5, tokens=(20, 30)) if x[:, 0].max() < 3.0][:6]
-    s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16))
+    s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16, inline_gap_s=0.0))
     gated.armed = True
     try:
         with HelpClient(s.address, deadline_s=1.0) as c:
@@ -115,7 +120,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
 
 def test_deadline_exceeded_while_queued(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
-    s = serve(gated)
+    s = serve(gated, config=MODEL_THREAD)
     gated.armed = True
     try:
         with HelpClient(s.address, deadline_s=0.3) as c:
@@ -193,7 +198,7 @@ def test_hot_reload_good_then_bad(tmp_path, capsys):
 
 def test_graceful_shutdown_finishes_in_flight(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
-    s = serve(gated)
+    s = serve(gated, config=MODEL_THREAD)
     gated.armed = True
     c = HelpClient(s.address, deadline_s=1.0)
     try:

@@ -11,6 +11,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -101,11 +102,64 @@ def test_batcher_is_fair_per_robot_and_buckets_by_tokens(checkpoint):
     b.stop()
 
 
+class _Watched(Scorer):
+    """The real model, noting which thread ran each forward pass."""
+
+    def __init__(self, inner: Scorer):
+        super().__init__(inner.model, inner.meta, inner.version)
+        self.threads: list[str] = []
+
+    def step_logits(self, steps):
+        self.threads.append(threading.current_thread().name)
+        return super().step_logits(steps)
+
+
+def test_a_lone_step_runs_on_the_loop_and_a_crowd_on_the_model_thread(checkpoint):
+    from prometheus_client import CollectorRegistry
+
+    scorer = _Watched(Scorer.from_checkpoint(checkpoint))
+    b = MicroBatcher(Metrics(CollectorRegistry()), inline_gap_s=60.0)  # later steps: never lone
+
+    async def run() -> str:
+        far = time.monotonic() + 30
+        await b.score_async(scorer, _step(0), far, "r0")  # the first: lone, the model idle
+        await asyncio.gather(*(b.score_async(scorer, _step(i), far, f"r{i}") for i in range(1, 5)))
+        return threading.current_thread().name
+
+    try:
+        loop_thread = asyncio.run(run())
+    finally:
+        b.stop()
+    assert scorer.threads[0] == loop_thread
+    assert scorer.threads[1:] and set(scorer.threads[1:]) == {"insight-batcher"}
+
+
+def test_keep_warm_reruns_the_idle_model_uncounted_and_stops(checkpoint):
+    from prometheus_client import CollectorRegistry
+
+    from insight_server.batcher import KEEP_WARM_FOR_S
+
+    registry = CollectorRegistry()
+    scorer = _Watched(Scorer.from_checkpoint(checkpoint))
+    b = MicroBatcher(Metrics(registry), keep_warm_s=0.01)
+    try:
+        assert np.isfinite(b.score(scorer, _step(0), time.monotonic() + 30, "r0"))
+        time.sleep(KEEP_WARM_FOR_S + 1.0)  # warm passes ran, then stopped
+        passes = len(scorer.threads)
+        time.sleep(1.0)
+        assert len(scorer.threads) == passes  # none after KEEP_WARM_FOR_S
+    finally:
+        b.stop()
+    assert passes > 2  # the real step and warm passes on the model thread
+    assert set(scorer.threads[1:]) == {"insight-batcher"}
+    assert registry.get_sample_value("insight_model_duration_seconds_count") == 1  # warm ones uncounted
+
+
 def test_cancelled_step_is_counted_as_deadline(checkpoint):
-    from .test_core import GatedScorer
+    from .test_core import MODEL_THREAD, GatedScorer
 
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
-    s = serve(gated)
+    s = serve(gated, config=MODEL_THREAD)
     gated.armed = True
     try:
         with HelpClient(s.address, deadline_s=5.0) as c:
