@@ -56,6 +56,8 @@ def feature_bounds(contract: FeatureContract) -> FeatureBounds:
 
 def _check_logit_range(z: np.ndarray, field: str) -> None:
     """Finite logits within +-MAX_ABS_LOGIT (-inf marks a masked token and is allowed)."""
+    if z.size == 0 or (z.max() <= MAX_ABS_LOGIT and z.min() >= -MAX_ABS_LOGIT):
+        return  # the common case in two reductions; NaN fails both and is found below
     bad = np.isfinite(z) & (np.abs(z) > MAX_ABS_LOGIT)
     if bad.any():
         raise InsightError(field, f"logits within +-{MAX_ABS_LOGIT:g} (or -inf for a masked token)",
@@ -111,6 +113,8 @@ def _as_float(a: object, field: str, rank: int) -> np.ndarray:
     if arr.ndim != rank:
         raise InsightError(field, f"a rank-{rank} array", f"shape {tuple(arr.shape)}")
     arr = arr.astype(np.float64)
+    if arr.size == 0 or arr.max() < np.inf:
+        return arr  # no NaN (max would be NaN) and no +inf: the common case in one reduction
     if np.isnan(arr).any():
         raise InsightError(field, "no NaN values", f"NaN at index {_first(np.isnan(arr))}")
     if np.isposinf(arr).any():
@@ -124,6 +128,8 @@ def _first(mask: np.ndarray) -> tuple[int, ...] | int:
 
 
 def _finite(arr: np.ndarray, field: str) -> None:
+    if arr.size == 0 or np.isfinite(arr.sum()):
+        return  # a finite sum has finite terms; an overflowing one falls through to the exact check
     bad = ~np.isfinite(arr)
     if bad.any():
         raise InsightError(field, "finite values", f"{arr[bad][0]} at index {_first(bad)}")
