@@ -111,7 +111,8 @@ class Sidecar:
 
                 self.zenoh = ZenohBridge(self.core, [config.zenoh_endpoint], config.zenoh_connect,
                                          max_message_bytes=config.max_message_bytes,
-                                         tls=security.zenoh_tls(config))
+                                         tls=security.zenoh_tls(config),
+                                         elsewhere=router.elsewhere if router is not None else None)
             if config.grpc_address != DISABLED:
                 auth = security.AuthInterceptor(
                     security.read_tokens(config.auth_token_file),

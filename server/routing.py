@@ -87,10 +87,15 @@ class Router:
     def owner(self, robot_id: str) -> int:
         return self._claims.owner(robot_id, self.index)
 
+    def elsewhere(self, robot_id: str) -> int | None:
+        """The other worker owning the robot; None when this one does (claiming it if nobody did)."""
+        i = self.owner(robot_id)
+        return None if i == self.index else i
+
     def channel(self, robot_id: str) -> grpc.aio.Channel | None:
         """The channel to the robot's owner; None when this worker owns it. Call on the loop."""
-        i = self.owner(robot_id)
-        if i == self.index:
+        i = self.elsewhere(robot_id)
+        if i is None:
             return None
         if i not in self._channels:
             self._channels[i] = grpc.aio.insecure_channel(self.addresses[i])

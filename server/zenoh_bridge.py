@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -32,7 +32,7 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.zenoh_client import ZenohTls, zenoh_config
 from insight_core.errors import InsightError
 from insight_server import wire
-from insight_server.errors import Malformed, MessageTooLarge, Overloaded
+from insight_server.errors import Malformed, MessageTooLarge, Overloaded, OwnedElsewhere
 from insight_server.payload import check_id
 from insight_server.service import ScoringCore
 
@@ -65,10 +65,14 @@ class ZenohBridge:
 
     def __init__(self, core: ScoringCore, listen: Sequence[str], connect: Sequence[str] = (),
                  prefix: str = "insight", max_message_bytes: int = 4 * 1024 * 1024,
-                 workers: int = 4, capacity: int = 64, tls: ZenohTls | None = None):
+                 workers: int = 4, capacity: int = 64, tls: ZenohTls | None = None,
+                 elsewhere: Callable[[str], int | None] | None = None):
+        """`elsewhere` (several workers): robot_id -> the index of another worker that owns the
+        robot, or None when this one does or now claims it (insight_server.routing.Router)."""
         import zenoh
 
         self.core = core
+        self.elsewhere = elsewhere
         self.prefix = prefix
         self.max_message_bytes = max_message_bytes
         self._queries = _Lane(workers, capacity, "insight-zenoh-query")
@@ -153,6 +157,9 @@ class ZenohBridge:
             if req.robot_id != key_robot:
                 raise InsightError("robot_id", f"{key_robot!r} (the key's robot segment)",
                                    repr(req.robot_id))
+            if self.elsewhere is not None and (held := self.elsewhere(req.robot_id)) is not None:
+                raise OwnedElsewhere("robot_id", "a robot whose first calls came over Zenoh (or --workers 1)",
+                                     f"{req.robot_id!r}, owned by gRPC worker {held}")
             result = self.core.score_step(wire.step_from_proto(req), transport, t0)
             return pb.ZenohReply(reply=wire.reply_to_proto(result), robot_id=req.robot_id,
                                  episode_id=req.episode_id, step_index=req.step_index)
