@@ -7,7 +7,10 @@ For each engine: startup time (process start to "sidecar serving"), resident mem
 workers) after warm-up and after the runs, the fleet simulator (control-loop robots, 10 Hz, unary
 gRPC) at each `--robots` count, closed-loop throughput (`--throughput-robots` robots on streams
 sending as fast as their replies come), and 1,000 idle StreamSteps calls with health and
-ScoreStep timed beside them. The in-process baselines of this run: the eager model's batch-1
+ScoreStep timed beside them. During the throughput run it also reads the sidecar's own CPU time
+(parent and workers, /proc) per scored step: the load generator shares the two cores, so the
+steps/s two free cores could carry is given as a projection beside the measured rate. The
+in-process baselines of this run: the eager model's batch-1
 forward (p50/p99 at 10 Hz and back to back) and a single-threaded batch-1 scoring loop (steps/s).
 
 v1 runs from a checkout of the previous engine: `git worktree add /tmp/v1 d1b54d3`. Sidecar and
@@ -129,8 +132,21 @@ async def idle_streams(address: str, n: int = 1000, probes: int = 100) -> dict:
         await asyncio.gather(*(ch.close() for ch in chans))
 
 
+def _cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time so far of these processes (their threads included)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / tick
+
+
+ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"]}  # v2 with the reduced-precision model (docs/runtime.md)
+
+
 def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
-    flags = [] if engine == "v1" else ["--workers", str(args.workers)]
+    flags = [] if engine == "v1" else ["--workers", str(args.workers), *ENGINE_FLAGS.get(engine, [])]
     tree = args.v1_tree if engine == "v1" else None
     out: dict = {"engine": engine}
     with spawn_sidecar(model, *flags, v1_tree=tree) as sc:
@@ -147,10 +163,18 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
             out["fleet"].append(r)
             print(json.dumps({"engine": engine, "robots": robots, "achieved_rate_hz": r["achieved_rate_hz"],
                               "error_count": r["error_count"], "latency_ms": r["latency_ms"]}))
+        pids = [sc.proc.pid, *sc.worker_pids]
+        cpu0 = _cpu_seconds(pids)
         r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
+        cpu = _cpu_seconds(pids) - cpu0
+        steps = r["completed_steps"]  # (the CPU window also holds the episodes' starts and ends)
         out["throughput"] = {"robots": args.throughput_robots, "transport": "stream",
                              "steps_per_s": r["achieved_rate_hz"], "error_count": r["error_count"],
-                             "errors": r["errors"], "latency_ms": r["latency_ms"]}
+                             "errors": r["errors"], "latency_ms": r["latency_ms"],
+                             # the sidecar's own CPU per step: what its cores could carry with the
+                             # load generator on other cores (a projection, not a measured rate)
+                             "server_cpu_ms_per_step": 1e3 * cpu / steps,
+                             "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu}
         print(json.dumps({"engine": engine, "throughput": out["throughput"]}))
         out["rss_after_runs"] = rss()
         if engine == "v1":  # v1 has 16 handler threads: 16 idle streams already block it
@@ -169,7 +193,8 @@ def main() -> int:
     ap.add_argument("--robots", default="1,10,100,200")
     ap.add_argument("--throughput-robots", type=int, default=64)
     ap.add_argument("--workers", type=int, default=0, help="v2 worker processes (0: one per core)")
-    ap.add_argument("--engines", default="v1,v2")
+    ap.add_argument("--engines", default="v1,v2,v2-bf16", help="v1: the previous engine (--v1-tree); "
+                    "v2: this one; v2-bf16: this one with --runtime bf16")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
     ap.add_argument("--quick", action="store_true", help="10 s runs at 1,10,200 robots (a few minutes)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "fleet.json"))

@@ -9,8 +9,10 @@ needed), then for each transport sends one step every 1/rate seconds on a fixed 
 loop: a slow reply does not delay the next send) and records the client-side round trip: gRPC
 unary, gRPC bidirectional stream, Zenoh query. Each step is the exact top-K payload (69
 generated tokens = 64 action tokens + the 3 + 2 trimmed, K = 30). In the same run and on the
-same schedule it times the in-process costs: model forward alone (the eager baseline),
-features + model, and the whole scoring core without a transport.
+same schedule it times the in-process costs: model forward alone (the eager baseline), the
+robot's request encoding (done before each round trip's clock starts), features + model, the
+whole scoring core without a transport, and the floor: the same client stream against a bare
+Python gRPC echo server.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ ACTION_TOKENS = 64
 T_RAW = ACTION_TOKENS + DEFAULT_CONTRACT.head_trim + DEFAULT_CONTRACT.tail_trim
 K = DEFAULT_CONTRACT.top_k
 WARMUP = 20
+ENGINE_FLAGS = {"v2-1": ["--workers", "1"],  # v2 as one process: no hop between workers
+                "v2-1-cold": ["--workers", "1", "--keep-warm-s", "0"]}  # and without keep-warm
 
 
 def free_port() -> int:
@@ -90,6 +94,54 @@ def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
     return [dt for dt, _ in calls], [reply.server_seconds for _, reply in calls]
 
 
+def request(steps: list, i: int, episode: str):
+    """Step i's StepRequest: the exact top-K payload a robot sends."""
+    lg, lse, ent = steps[i % len(steps)]
+    return top_k_request(lg, lse, ent, "bench", episode, i)
+
+
+def _echo_server(port_q) -> None:
+    """A grpc.aio server whose stream answers each message with a reply-sized message at once."""
+    import asyncio
+
+    import grpc
+
+    async def serve() -> None:
+        async def echo(requests, context):
+            async for _ in requests:
+                yield bytes(120)  # about a StepReply's size
+        server = grpc.aio.server()
+        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+            "bench.Echo", {"Stream": grpc.stream_stream_rpc_method_handler(echo)}),))
+        port_q.put(server.add_insecure_port("127.0.0.1:0"))
+        await server.start()
+        await server.wait_for_termination()
+    asyncio.run(serve())
+
+
+def transport_floor(steps: list, n: int, rate_hz: float) -> dict:
+    """The same client stream against a bare Python gRPC echo server (no scoring): the round trip
+    that Python gRPC itself costs on this machine at this cadence, the floor under every engine."""
+    import multiprocessing
+
+    import grpc
+
+    port_q = multiprocessing.Queue()
+    proc = multiprocessing.Process(target=_echo_server, args=(port_q,), daemon=True)
+    proc.start()
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port_q.get(timeout=30)}") as ch:
+            payloads = [request(steps, i, "floor").SerializeToString() for i in range(n + WARMUP)]
+            q: queue.Queue = queue.Queue()
+            replies = ch.stream_stream("/bench.Echo/Stream")(iter(q.get, None))
+            calls = scheduled(lambda i: (q.put(payloads[i]), next(replies)), n, rate_hz)
+            q.put(None)
+        return summarize([dt for dt, _ in calls])
+    finally:
+        proc.terminate()
+        proc.join()
+
+
 def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
     """The same schedule in this process, no transport, each cost measured on its own: model
     forward alone, features + model, and the whole scoring core (validation, features, batcher,
@@ -110,6 +162,7 @@ def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
 
     try:
         runs = {"model_forward": lambda i: scorer.step_logits([feats[i % len(feats)]]),
+                "client_encode": lambda i: request(steps, i, "encode"),
                 "features_and_model": full, "scoring_core": whole_core}
         return {k: summarize([dt for dt, _ in scheduled(fn, n, rate_hz)]) for k, fn in runs.items()}
     finally:
@@ -119,19 +172,21 @@ def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
 def transports(sidecar, zenoh_port: int, steps: list, n: int, rate_hz: float) -> dict:
     """Round trips (and the replies' server-side times) of the three transports, one after the other."""
     results = {}
-    with HelpClient(sidecar.grpc_address, deadline_s=2.0) as gc:
-        def req(i: int, episode: str):
-            lg, lse, ent = steps[i % len(steps)]
-            return top_k_request(lg, lse, ent, "bench", episode, i)
+    def requests(episode: str) -> list:  # built before the clock starts (client_encode times it)
+        return [request(steps, i, episode) for i in range(n + WARMUP)]
 
-        results["grpc_unary"] = open_loop(lambda i: gc.score(req(i, "unary")), n, rate_hz)
+    with HelpClient(sidecar.grpc_address, deadline_s=2.0) as gc:
+        unary = requests("unary")
+        results["grpc_unary"] = open_loop(lambda i: gc.score(unary[i]), n, rate_hz)
         q: queue.Queue = queue.Queue()
         replies = gc.stream(iter(q.get, None))
-        results["grpc_stream"] = open_loop(lambda i: (q.put(req(i, "stream")), next(replies))[1], n, rate_hz)
+        stream = requests("stream")
+        results["grpc_stream"] = open_loop(lambda i: (q.put(stream[i]), next(replies))[1], n, rate_hz)
         q.put(None)
         with ZenohHelpClient(f"tcp/127.0.0.1:{zenoh_port}", deadline_s=2.0) as zc:
             zc.wait_ready(10)
-            results["zenoh_query"] = open_loop(lambda i: zc.score(req(i, "zenoh")), n, rate_hz)
+            zen = requests("zenoh")
+            results["zenoh_query"] = open_loop(lambda i: zc.score(zen[i]), n, rate_hz)
     return {"round_trip": {k: summarize(v[0]) for k, v in results.items()},
             "server_side": {k: summarize(v[1]) for k, v in results.items()}}
 
@@ -142,9 +197,9 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
     ap.add_argument("--torch-threads", type=int, default=1, help="for the server and in-process alike")
-    ap.add_argument("--engines", default="v1,v2,v2-1",
+    ap.add_argument("--engines", default="v1,v2,v2-1,v2-1-cold",
                     help="v1: the previous commit's sidecar (--v1-tree); v2: default workers; "
-                         "v2-1: --workers 1")
+                         "v2-1: --workers 1; v2-1-cold: --workers 1 --keep-warm-s 0")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
     ap.add_argument("--quick", action="store_true", help="100 steps per transport")
     args = ap.parse_args()
@@ -164,12 +219,12 @@ def main() -> None:
             zenoh_port = free_port()
             flags = ["--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}", "--drain-s", "0",
                      "--torch-threads", str(args.torch_threads)]
-            if engine == "v2-1":  # v2 as one process: no hop between workers
-                flags += ["--workers", "1"]
+            flags += ENGINE_FLAGS.get(engine, [])
             with spawn_sidecar(ckpt, *flags, v1_tree=args.v1_tree if engine == "v1" else None) as sc:
                 engines[engine] = {"startup_s": sc.started_s,
                                    **transports(sc, zenoh_port, steps, args.steps, args.rate_hz)}
         local = in_process(scorer, steps, args.steps, args.rate_hz)
+        local["grpc_echo_stream_round_trip"] = transport_floor(steps, args.steps, args.rate_hz)
     forward = local["model_forward"]["p50_ms"]
     for e in engines.values():
         e["stream_p50_x_eager_forward"] = e["round_trip"]["grpc_stream"]["p50_ms"] / forward
