@@ -2,8 +2,9 @@
 optional reflection, message-size limits, keepalive, deadlines and graceful shutdown.
 
 No thread per call: every RPC is a coroutine on one event loop (its own thread), and an open but
-idle stream costs a few KiB, not a worker. Scoring never runs the model on the loop (the
-batcher's model thread does), so health and other calls answer while the model is busy.
+idle stream costs a few KiB, not a worker. Under load the batcher's model thread runs the model,
+so health and other calls answer while it is busy; a lone step runs inline on the loop
+(`insight_server.batcher`: it saves the hand-off, and nothing else is waiting).
 
 The servicer only translates: bytes -> proto -> `insight_server.wire` -> `ScoringCore` -> proto,
 and any exception -> `core.failure` -> `context.abort(code, message)`. Requests arrive as raw
