@@ -169,12 +169,19 @@ def _f(x: float) -> str:
     return "n/a" if x is None or math.isnan(x) else f"{x:.3f}"
 
 
-def _seed_p(by_seed: dict[int, dict], method: str, baseline: str, metric: str) -> str:
+def _wilcoxon(results: dict, decode_failed_asks: bool) -> list[dict]:
+    if results["config"].get("decode_failed_asks", True) == decode_failed_asks:
+        return results["wilcoxon"]
+    other = results.get("other_decode_rule") or {}
+    return other.get("wilcoxon", []) if other.get("decode_failed_asks") == decode_failed_asks else []
+
+
+def _seed_p(by_seed: dict[int, dict], method: str, baseline: str, metric: str, asks: bool) -> str:
     ps = []
     for s in sorted(by_seed):
         hit = [
             t
-            for t in by_seed[s]["wilcoxon"]
+            for t in _wilcoxon(by_seed[s], asks)
             if (t["method"], t["baseline"], t["metric"], t["test_labels"])
             == (method, baseline, metric, "strong")
         ]
@@ -241,18 +248,20 @@ def setting_markdown(setting: str, by_seed: dict[int, dict]) -> str:
                 row.append(f"{_f(e['mean'])} ({_f(e['seed_std'])} / {_f(e['fold_std'])})")
             lines.append(f"| {NAMES.get(method, method)} | {labels} | " + " | ".join(row) + " |")
         lines.append("")
-    lines += [
-        "**Does the verdict depend on the seed?** Paired two-sided Wilcoxon p across folds, strong test "
-        f"labels, decode failures ask, per seed ({' / '.join(map(str, seeds))})",
-        "",
-        "| Model | Baseline | p (F1) | p (accuracy) | p (ROC-AUC) |",
-        "|---|---|---|---|---|",
-    ]
-    for method in ("insight-strong", "insight-weak"):
-        for baseline in ("cp-s-entropy", "cp-s-perplexity", "cp-w-entropy", "cp-w-perplexity"):
-            ps = [_seed_p(by_seed, method, baseline, m) for m in ("f1", "accuracy", "roc_auc")]
-            lines.append(f"| {NAMES[method]} | {NAMES[baseline]} | " + " | ".join(ps) + " |")
-    lines.append("")
+    for asks, rule in RULES:
+        lines += [
+            "**Does the verdict depend on the seed?** Paired two-sided Wilcoxon p across folds, strong test "
+            f"labels, {rule}, per seed ({' / '.join(map(str, seeds))}); two-sided, so the direction is in the "
+            "tables above",
+            "",
+            "| Model | Baseline | p (F1) | p (accuracy) | p (ROC-AUC) |",
+            "|---|---|---|---|---|",
+        ]
+        for method in ("insight-strong", "insight-weak"):
+            for baseline in ("cp-s-entropy", "cp-s-perplexity", "cp-w-entropy", "cp-w-perplexity"):
+                ps = [_seed_p(by_seed, method, baseline, m, asks) for m in ("f1", "accuracy", "roc_auc")]
+                lines.append(f"| {NAMES[method]} | {NAMES[baseline]} | " + " | ".join(ps) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 

@@ -42,7 +42,19 @@ def _results(seed: int, f1_strong: list[float], f1_model_only: list[float], epoc
         },
         "data": {"sources": {"data": ["ds/in_distribution"], "test": []}},
         "rows": rows(f1_strong),
-        "other_decode_rule": {"decode_failed_asks": False, "rows": rows(f1_model_only)},
+        "other_decode_rule": {
+            "decode_failed_asks": False,
+            "rows": rows(f1_model_only),
+            "wilcoxon": [
+                {
+                    "method": "insight-strong",
+                    "baseline": "cp-s-entropy",
+                    "metric": "f1",
+                    "test_labels": "strong",
+                    "p_value": 0.125,
+                }
+            ],
+        },
         "folds": [{"fold": k, "n_test_episodes": 16} for k in range(n)],
         "wilcoxon": [
             {
@@ -88,7 +100,9 @@ def test_spread_figures_from_per_fold_values(tmp_path):
     assert seed_spread.main(["--root", str(tmp_path), "--out", str(tmp_path / "seeds.md")]) == 0
     text = (tmp_path / "seeds.md").read_text()
     assert f"| Strong Superv. | strong | {means[0]:.3f} | {means[1]:.3f} |" in text
-    assert "| Strong Superv. | CP-S (entropy) | 0.250 / 0.500 |" in text
+    deployed, model_only = text.split("**Does the verdict depend on the seed?**")[1:]
+    assert "| Strong Superv. | CP-S (entropy) | 0.250 / 0.500 |" in deployed
+    assert "| Strong Superv. | CP-S (entropy) | 0.125 / 0.125 |" in model_only
 
 
 def test_unfinished_run_is_listed_not_used(tmp_path):
