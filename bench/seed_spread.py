@@ -251,8 +251,8 @@ def setting_markdown(setting: str, by_seed: dict[int, dict]) -> str:
     for asks, rule in RULES:
         lines += [
             "**Does the verdict depend on the seed?** Paired two-sided Wilcoxon p across folds, strong test "
-            f"labels, {rule}, per seed ({' / '.join(map(str, seeds))}); two-sided, so the direction is in the "
-            "tables above",
+            f"labels, {rule}, per seed ({' / '.join(map(str, seeds))}); two-sided, so the direction "
+            "is in the tables above",
             "",
             "| Model | Baseline | p (F1) | p (accuracy) | p (ROC-AUC) |",
             "|---|---|---|---|---|",
