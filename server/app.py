@@ -25,6 +25,7 @@ import dataclasses
 import json
 import logging
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -112,10 +113,13 @@ class Sidecar:
                 self.zenoh = ZenohBridge(self.core, [config.zenoh_endpoint], config.zenoh_connect,
                                          max_message_bytes=config.max_message_bytes,
                                          tls=security.zenoh_tls(config),
-                                         elsewhere=router.elsewhere if router is not None else None)
+                                         router=router)
             if config.grpc_address != DISABLED:
+                scoring_tokens = security.read_tokens(config.auth_token_file)
+                if scoring_tokens is not None and router is not None:  # Zenoh's relays carry the internal one
+                    scoring_tokens = (*scoring_tokens, router.token)
                 auth = security.AuthInterceptor(
-                    security.read_tokens(config.auth_token_file),
+                    scoring_tokens,
                     security.read_tokens(config.admin_token_file, "admin_token_file"),
                     admin_allowed=security.is_loopback(config.grpc_address),
                     on_reject=lambda reason: self.metrics.rejected.labels(reason).inc())
@@ -357,6 +361,7 @@ class _Supervisor:
         self.worker_addresses = [f"unix:{sockets}/worker-{i}.sock" for i in range(self.n)]
         self.claims = os.path.join(sockets, "claims")  # which worker owns each robot
         create_claims(self.claims)
+        self.token = secrets.token_urlsafe(32)  # the workers' internal scoring token (relays)
         Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S,
                 on_force=self._kill_workers)
         http = None
@@ -428,7 +433,7 @@ class _Supervisor:
         config = dataclasses.replace(self.config, **overrides)
         spec = {"config": dataclasses.asdict(config), "model": self.model_path, "index": i,
                 "fd": child_sock.fileno(), "workers": self.worker_addresses,
-                "claims": self.claims}
+                "claims": self.claims, "token": self.token}
         env = {**os.environ, WORKER_ENV: json.dumps(spec), "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
         proc = subprocess.Popen([sys.executable, "-m", "insight_server.app"], env=env,
                                 pass_fds=(child_sock.fileno(),))
@@ -469,7 +474,7 @@ def _worker_main() -> int:
     from insight_server.routing import Router
 
     sidecar = Sidecar(config, spec["model"], reload=reload_all,
-                      router=Router(spec["index"], spec["workers"], spec["claims"]))
+                      router=Router(spec["index"], spec["workers"], spec["claims"], spec["token"]))
     holder.append(sidecar)
     channel.send({"op": "ready", "grpc_port": sidecar.grpc_port, "version": sidecar.scorer.version,
                   "kind": sidecar.scorer.kind, "pid": os.getpid()})

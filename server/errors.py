@@ -18,10 +18,6 @@ class OutOfOrderStep(InsightError):
     """A step index at or below the last answered one that is not a stored retry."""
 
 
-class OwnedElsewhere(InsightError):
-    """A Zenoh step of a robot that another worker owns (its gRPC calls reached that one first)."""
-
-
 class DuplicateStep(InsightError):
     """A step index already answered, with a different payload."""
 
@@ -74,7 +70,6 @@ class Failure:
 # Most specific class first: (exception class, status code, reject reason).
 _TABLE: tuple[tuple[type[BaseException], str, str], ...] = (
     (OutOfOrderStep, "FAILED_PRECONDITION", "out_of_order"),
-    (OwnedElsewhere, "FAILED_PRECONDITION", "other_worker"),
     (DuplicateStep, "ALREADY_EXISTS", "duplicate_step"),
     (UnknownEpisode, "NOT_FOUND", "unknown_episode"),
     (MessageTooLarge, "RESOURCE_EXHAUSTED", "too_large"),

@@ -14,6 +14,10 @@ connection landed, without a hop; only its calls over another connection that th
 to another worker are relayed. The claims live in a file of one byte per bucket (the worker's
 index + 1, 0 when unclaimed) that every worker maps: a read is one byte, a claim takes the file's
 lock, and a claim never changes once made, so two workers can never both own a robot.
+
+Zenoh runs in worker 0 and takes part in the same claims: a Zenoh step of a robot that another
+worker owns (its episode was started over gRPC there) is relayed to that owner too, with the
+sidecar's internal token (made by the parent, accepted by every worker besides the operator's).
 """
 
 from __future__ import annotations
@@ -21,10 +25,12 @@ from __future__ import annotations
 import fcntl
 import mmap
 import os
+import threading
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
+import grpc
 import grpc.aio
 
 from insight_server.config import MAX_WORKERS
@@ -76,13 +82,16 @@ class Router:
     """Worker `index` of `len(addresses)`; `addresses[i]` is worker i's private listener; `claims`
     is the file made by `create_claims`."""
 
-    def __init__(self, index: int, addresses: Sequence[str], claims: str | Path):
+    def __init__(self, index: int, addresses: Sequence[str], claims: str | Path, token: str):
         if not 0 <= index < len(addresses) <= MAX_WORKERS:
             raise ValueError(f"worker index {index} of {len(addresses)} (at most {MAX_WORKERS})")
         self.index = index
         self.addresses = tuple(addresses)
+        self.token = token  # the sidecar's internal scoring token: Zenoh's relays carry it
         self._claims = Claims(claims)
         self._channels: dict[int, grpc.aio.Channel] = {}
+        self._blocking: dict[int, grpc.Channel] = {}
+        self._lock = threading.Lock()
 
     def owner(self, robot_id: str) -> int:
         return self._claims.owner(robot_id, self.index)
@@ -101,6 +110,17 @@ class Router:
             self._channels[i] = grpc.aio.insecure_channel(self.addresses[i])
         return self._channels[i]
 
+    def call(self, owner: int, method: str, data: bytes, transport: str, timeout_s: float) -> bytes:
+        """Relay request bytes to worker `owner` from a thread (Zenoh's; gRPC relays use
+        `channel`), authorised by the internal token: a Zenoh step carries no bearer token (its
+        session's TLS guards it). Raises grpc.RpcError with the owner's status."""
+        with self._lock:
+            if owner not in self._blocking:
+                self._blocking[owner] = grpc.insecure_channel(self.addresses[owner])
+            ch = self._blocking[owner]
+        return ch.unary_unary(method)(data, timeout=timeout_s, metadata=(
+            (FORWARDED, transport), ("authorization", f"Bearer {self.token}")))
+
     @staticmethod
     def metadata(context, transport: str) -> tuple[tuple[str, str], ...]:
         """The caller's metadata to pass on, plus the transport it used."""
@@ -111,4 +131,6 @@ class Router:
     async def close(self) -> None:
         for ch in self._channels.values():
             await ch.close()
+        for blocking in self._blocking.values():
+            blocking.close()
         self._claims.close()

@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -32,9 +32,12 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.zenoh_client import ZenohTls, zenoh_config
 from insight_core.errors import InsightError
 from insight_server import wire
-from insight_server.errors import Malformed, MessageTooLarge, Overloaded, OwnedElsewhere
+from insight_server.errors import Malformed, MessageTooLarge, Overloaded
 from insight_server.payload import check_id
+from insight_server.routing import Router
 from insight_server.service import ScoringCore
+
+RELAY_METHOD = "/insight.v1.HelpService/ScoreStep"  # what a relayed Zenoh step is, to its owner
 
 log = logging.getLogger(__name__)
 
@@ -66,13 +69,12 @@ class ZenohBridge:
     def __init__(self, core: ScoringCore, listen: Sequence[str], connect: Sequence[str] = (),
                  prefix: str = "insight", max_message_bytes: int = 4 * 1024 * 1024,
                  workers: int = 4, capacity: int = 64, tls: ZenohTls | None = None,
-                 elsewhere: Callable[[str], int | None] | None = None):
-        """`elsewhere` (several workers): robot_id -> the index of another worker that owns the
-        robot, or None when this one does or now claims it (insight_server.routing.Router)."""
+                 router: Router | None = None):
+        """`router` (several workers): a step of a robot that another worker owns is relayed there."""
         import zenoh
 
         self.core = core
-        self.elsewhere = elsewhere
+        self.router = router
         self.prefix = prefix
         self.max_message_bytes = max_message_bytes
         self._queries = _Lane(workers, capacity, "insight-zenoh-query")
@@ -157,14 +159,24 @@ class ZenohBridge:
             if req.robot_id != key_robot:
                 raise InsightError("robot_id", f"{key_robot!r} (the key's robot segment)",
                                    repr(req.robot_id))
-            if self.elsewhere is not None and (held := self.elsewhere(req.robot_id)) is not None:
-                raise OwnedElsewhere("robot_id", "a robot whose first calls came over Zenoh (or --workers 1)",
-                                     f"{req.robot_id!r}, owned by gRPC worker {held}")
+            ids = {"robot_id": req.robot_id, "episode_id": req.episode_id, "step_index": req.step_index}
+            if self.router is not None and (owner := self.router.elsewhere(req.robot_id)) is not None:
+                return self._relayed(owner, data, transport, ids)
             result = self.core.score_step(wire.step_from_proto(req), transport, t0)
-            return pb.ZenohReply(reply=wire.reply_to_proto(result), robot_id=req.robot_id,
-                                 episode_id=req.episode_id, step_index=req.step_index)
+            return pb.ZenohReply(reply=wire.reply_to_proto(result), **ids)
         except Exception as e:  # every failure is answered as an Error, never a traceback
             return self._error(e, req)
+
+    def _relayed(self, owner: int, data: bytes, transport: str, ids: dict) -> pb.ZenohReply:
+        """The owner worker's answer, or its status as an Error (counted there, not here)."""
+        import grpc
+
+        try:
+            budget = self.core.config.request_timeout_s + 1.0
+            raw = self.router.call(owner, RELAY_METHOD, data, transport, budget)
+        except grpc.RpcError as e:
+            return pb.ZenohReply(error=pb.Error(code=e.code().name, message=e.details() or ""), **ids)
+        return pb.ZenohReply(reply=pb.StepReply.FromString(raw), **ids)
 
     def stop(self) -> None:
         """Stop taking messages, finish the ones in hand, close the session."""

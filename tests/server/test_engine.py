@@ -312,6 +312,30 @@ def _scrape(port: int) -> dict[tuple[str, str], float]:
 
 
 @pytest.mark.slow
+def test_zenoh_steps_reach_the_owner_of_an_episode_started_over_grpc(tmp_path, checkpoint):
+    """Each robot starts and ends its episode over its own gRPC connection (either worker, its
+    owner from then on) and sends its steps over Zenoh (worker 0): the steps are relayed to the
+    owner, with the internal token where scoring needs one, so every episode stays whole."""
+    pytest.importorskip("zenoh")
+    from insight_client.zenoh_client import ZenohHelpClient
+
+    token = "scoring-token-0123456789abcdef"
+    (tmp_path / "token").write_text(token + "\n")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (spawn_sidecar(checkpoint, "--workers", "2", "--zenoh-endpoint", endpoint,
+                        "--auth-token-file", str(tmp_path / "token")) as sidecar,
+          ZenohHelpClient(endpoint, deadline_s=PROMPT_S) as z):
+        z.wait_ready(PROMPT_S * 2)
+        for r in range(8):  # both workers own some (all on one: p = 2 * 2**-8)
+            robot = f"mixed-{r}"
+            with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S, token=token) as c:  # a new connection
+                c.start_episode(robot, "e")
+                replies = [z.score(features_request(_step(i), robot, "e", i)) for i in range(3)]
+                summary = c.end_episode(robot, "e", "failure")
+            assert [rep.episode.steps for rep in replies] == [1, 2, 3]
+            assert summary.episode.steps == 3  # one session, at the owner
+
+
 def test_zenoh_with_workers_scores_each_step_once(checkpoint):
     pytest.importorskip("zenoh")
     from insight_client.zenoh_client import ZenohHelpClient

@@ -13,7 +13,7 @@ from prometheus_client import CollectorRegistry
 
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.zenoh_client import ZenohCallError, ZenohHelpClient, ZenohTls
+from insight_client.zenoh_client import ZenohHelpClient, ZenohTls
 from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
@@ -163,29 +163,3 @@ def test_zenoh_tls_from_serve_config(pki):
     with pytest.raises(InsightError, match="zenoh_allowed_names"):
         zenoh_tls(ServeConfig(zenoh_endpoint="tls/127.0.0.1:7447", zenoh_allowed_names=("r",), **files))
 
-
-def test_zenoh_refuses_a_robot_another_worker_owns(core, tmp_path):
-    """Several workers: Zenoh (worker 0) claims the robots it sees first and refuses, with
-    FAILED_PRECONDITION, a robot whose gRPC calls made another worker its owner."""
-    from insight_server.routing import Router, create_claims
-
-    create_claims(tmp_path / "claims")
-    addresses = [f"unix:{tmp_path}/w0.sock", f"unix:{tmp_path}/w1.sock"]
-    zenoh_worker = Router(0, addresses, tmp_path / "claims")
-    grpc_worker = Router(1, addresses, tmp_path / "claims")
-    assert grpc_worker.elsewhere("grpc-first") is None  # worker 1 saw it first: its owner now
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    bridge = ZenohBridge(core, [endpoint], elsewhere=zenoh_worker.elsewhere)
-    before = _rejected(core, "other_worker")
-    try:
-        with ZenohHelpClient(endpoint, deadline_s=5.0) as z:
-            z.wait_ready()
-            ok = z.score(features_request(STEP, "zenoh-first", "e", 0))
-            with pytest.raises(ZenohCallError) as refused:
-                z.score(features_request(STEP, "grpc-first", "e", 0))
-    finally:
-        bridge.stop()
-    assert np.isfinite(ok.probability)
-    assert grpc_worker.elsewhere("zenoh-first") == 0  # worker 0 claimed it: gRPC calls relay there
-    assert refused.value.code == "FAILED_PRECONDITION" and "worker 1" in str(refused.value)
-    assert _rejected(core, "other_worker") == before + 1
