@@ -199,6 +199,17 @@ class Recording:
         return {k: np.array(sorted(v), dtype=np.int64) for k, v in out.items()}
 
 
+def _scan_live(path: Path) -> tuple[pa.Table | None, SegmentScan] | None:
+    """`scan_segment` of a segment a running sidecar may close (rename .open -> closed) or rotate
+    out (delete) between the listing and the read: the closed file then, or None when it is gone."""
+    for candidate in (path, path.with_name(path.name.removesuffix(OPEN_SUFFIX) + CLOSED_SUFFIX)):
+        try:
+            return scan_segment(candidate)
+        except FileNotFoundError:
+            continue
+    return None
+
+
 def read_recording(directory: str | Path) -> Recording:
     """Read and merge every segment and label file of a recording folder (torn tails skipped)."""
     directory = Path(directory)
@@ -207,7 +218,9 @@ def read_recording(directory: str | Path) -> Recording:
                            str(directory))
     tables, scans, contracts = [], [], []
     for f in segment_files(directory):
-        table, scan = scan_segment(f)
+        if (found := _scan_live(f)) is None:
+            continue  # rotated out (deleted) since the listing
+        table, scan = found
         scans.append(scan)
         if table is None or table.num_rows == 0:
             continue

@@ -142,3 +142,18 @@ def test_a_torn_tail_is_detected_and_skipped_at_every_cut(tmp_path, checkpoint, 
         assert s.torn_bytes == cut - ends[complete - 1], cut
         assert table.num_rows == complete and table.to_pylist() == full.slice(0, complete).to_pylist()
     assert path.name.endswith(CLOSED_SUFFIX)
+
+
+def test_a_segment_closed_or_rotated_out_while_listed_is_read_or_skipped(tmp_path, checkpoint, steps,
+                                                                         monkeypatch):
+    """A live sidecar renames a segment .open -> closed, or deletes it (rotation), between the
+    reader's listing and its read: the reader takes the closed file, or skips the gone one."""
+    import insight_core.recordings as recordings
+
+    path = _segment_with_batches(tmp_path, checkpoint, steps)
+    rows = read_recording(tmp_path / "rec").table.num_rows
+    stale = path.with_name(path.name.removesuffix(CLOSED_SUFFIX) + OPEN_SUFFIX)  # as listed before the rename
+    monkeypatch.setattr(recordings, "segment_files", lambda d: [stale])
+    assert read_recording(tmp_path / "rec").table.num_rows == rows
+    path.unlink()  # rotated out after the listing
+    assert read_recording(tmp_path / "rec").table.num_rows == 0
