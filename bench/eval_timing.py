@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from insight_core.eval_config import EvalConfig
-from insight_core.evaluate import predict_fold
-from insight_core.splits import episode_folds
-from insight_core.synthetic import synthetic_dataset
+from insight_core.research.eval_config import EvalConfig
+from insight_core.research.evaluate import predict_fold
+from insight_core.research.splits import episode_folds
+from insight_core.research.synthetic import synthetic_dataset
 
 
 def main() -> None:

@@ -41,11 +41,11 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
-from insight_core.datasets import write_dataset
 from insight_core.default_model import default_model_path
 from insight_core.models import ModelConfig, build_model
+from insight_core.research.datasets import write_dataset
+from insight_core.research.synthetic import synthetic_replay_dataset
 from insight_core.scoring import Scorer
-from insight_core.synthetic import synthetic_replay_dataset
 from insight_server.process import spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]

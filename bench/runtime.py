@@ -35,12 +35,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from insight_core.datasets import read_dataset
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.models import pad_steps
+from insight_core.research.datasets import read_dataset
+from insight_core.research.synthetic import synthetic_features
 from insight_core.runtime import cpu_flags, default_cache_dir, has_bf16
 from insight_core.scoring import Scorer
-from insight_core.synthetic import synthetic_features
 
 TOKENS = 64
 CADENCE_S = 0.1

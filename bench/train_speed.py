@@ -34,16 +34,16 @@ import torch
 from torch.nn.utils.rnn import pad_sequence
 from torch.utils.data import DataLoader
 
-from insight_core.batches import augmented_bags, pad_bags
-from insight_core.datasets import read_datasets
-from insight_core.eval_config import EvalConfig
-from insight_core.evaluate import run_folds
-from insight_core.metrics import confusion, from_confusion
 from insight_core.models import build_model
-from insight_core.splits import episode_folds, stratified_split
-from insight_core.synthetic import synthetic_dataset
-from insight_core.train import step_logits, train_model
-from insight_core.train_config import TrainConfig
+from insight_core.research.batches import augmented_bags, pad_bags
+from insight_core.research.datasets import read_datasets
+from insight_core.research.eval_config import EvalConfig
+from insight_core.research.evaluate import run_folds
+from insight_core.research.metrics import confusion, from_confusion
+from insight_core.research.splits import episode_folds, stratified_split
+from insight_core.research.synthetic import synthetic_dataset
+from insight_core.research.train import step_logits, train_model
+from insight_core.research.train_config import TrainConfig
 
 
 def _collate_steps(items):
@@ -218,8 +218,9 @@ def main() -> None:
         jobs["speedup"] = jobs["seconds_jobs_1"] / jobs[f"seconds_jobs_{args.jobs}"]
         print(json.dumps(jobs))
     out = {
-        "what": "seconds per epoch: the release's DataLoader loop vs insight_core.train.train_model, "
-        "same folds / thread count / machine, interleaved in one run",
+        "what": "seconds per epoch: the release's DataLoader loop vs "
+        "insight_core.research.train.train_model, same folds / thread count / machine, "
+        "interleaved in one run",
         "data": {
             "source": source,
             "episodes": len(ds.episodes),

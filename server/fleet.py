@@ -27,9 +27,9 @@ from insight_client import payload
 from insight_client.net import is_loopback
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
-from insight_core.datasets import read_dataset
 from insight_core.errors import InsightError
-from insight_core.records import EpisodeRecord
+from insight_core.research.datasets import read_dataset
+from insight_core.research.records import EpisodeRecord
 
 TRANSPORTS = ("grpc", "stream", "zenoh")
 OUTCOMES = {0: pb.OUTCOME_SUCCESS, 1: pb.OUTCOME_FAILURE, -1: pb.OUTCOME_UNKNOWN}
@@ -42,7 +42,7 @@ class FleetConfig:
 
     # The sidecar: gRPC host:port, or a Zenoh endpoint such as tcp/127.0.0.1:7447 for zenoh.
     address: str
-    # Rollout dataset (insight_core.datasets) whose episodes are replayed.
+    # Rollout dataset (insight_core.research.datasets) whose episodes are replayed.
     data: str
     # Concurrent robots.
     robots: int = 10

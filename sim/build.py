@@ -2,7 +2,7 @@
 
 Layout of `OUT/`:
 - `policy/`: the FAST tokenizer and the behaviour-cloned policy (`insight_sim.bc`).
-- `datasets/<setting>/`: one rollout dataset per setting (`insight_core.datasets` format).
+- `datasets/<setting>/`: one rollout dataset per setting (`insight_core.research.datasets` format).
 - `parts/`: the shards collection resumes from (safe to delete once the build is done).
 - `build.json`: the profile, sizes, seeds, package versions, wall times, per setting the policy's
   success rate and the label balance, and (`figures`) the FAST tokens per step, the decode-failure

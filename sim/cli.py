@@ -94,7 +94,7 @@ def _collect(args: argparse.Namespace) -> int:
 def _summarize(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from insight_core.datasets import read_dataset
+    from insight_core.research.datasets import read_dataset
     from insight_sim.build import BUILD_JSON
     from insight_sim.signal import signal_table
     from insight_sim.tasks import SETTINGS

@@ -1,7 +1,7 @@
 """`collect`: roll a trained policy out in one setting, in parallel, resumably, deterministically.
 
 Episodes are grouped into shards of `shard_size`. Each shard is written (through
-`insight_core.datasets`) to `WORK/parts/<setting>/shard-NNNNN/` with a `summary.json` beside it;
+`insight_core.research.datasets`) to `WORK/parts/<setting>/shard-NNNNN/` with a `summary.json` beside it;
 a shard whose summary exists is done, so an interrupted run resumes where it stopped. When every
 shard is done they are merged into one dataset folder. Episode `i` of a setting draws its start
 from `numpy.random.default_rng([seed, setting, i])`, so the result does not depend on the number
@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from insight_core.contract import DEFAULT_CONTRACT, FeatureContract
-from insight_core.datasets import DatasetWriter, read_dataset, write_dataset
 from insight_core.errors import InsightError
-from insight_core.records import RolloutDataset
+from insight_core.research.datasets import DatasetWriter, read_dataset, write_dataset
+from insight_core.research.records import RolloutDataset
 from insight_sim.rollout import RolloutConfig
 from insight_sim.tasks import SETTINGS
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from insight_core.contract import FeatureContract
 from insight_core.features import features_from_stats, token_stats
-from insight_core.records import EpisodeRecord, StepRecord
+from insight_core.research.records import EpisodeRecord, StepRecord
 from insight_sim.agent import Agent
 from insight_sim.labels import ProgressAnnotator, potential, run_chunk
 from insight_sim.tasks import TRAIN_TASKS, EpisodeSpec, reset

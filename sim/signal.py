@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import mannwhitneyu
 
-from insight_core.records import RolloutDataset
+from insight_core.research.records import RolloutDataset
 
 
 def step_means(ds: RolloutDataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

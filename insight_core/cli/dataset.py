@@ -59,8 +59,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _import(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from insight_core.datasets import DatasetWriter
-    from insight_core.npz_io import episode_from_npz
+    from insight_core.research.datasets import DatasetWriter
+    from insight_core.research.npz_io import episode_from_npz
 
     files = sorted(Path(args.dir).glob("*.npz"))
     if not files:
@@ -79,8 +79,8 @@ def _import(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from insight_core.datasets import read_dataset
-    from insight_core.npz_io import episode_to_npz, npz_filename
+    from insight_core.research.datasets import read_dataset
+    from insight_core.research.npz_io import episode_to_npz, npz_filename
 
     ds = read_dataset(args.data)
     out = Path(args.out)
@@ -92,9 +92,9 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _from_recordings(args: argparse.Namespace) -> int:
-    from insight_core.datasets import write_dataset
-    from insight_core.from_recordings import dataset_from_recording, write_decisions
     from insight_core.recordings import read_recording
+    from insight_core.research.datasets import write_dataset
+    from insight_core.research.from_recordings import dataset_from_recording, write_decisions
 
     ds, summary, decisions = dataset_from_recording(read_recording(args.dir), args.split, args.policy_id)
     if not ds.episodes:
@@ -113,7 +113,7 @@ def _from_recordings(args: argparse.Namespace) -> int:
 
 
 def _export_lerobot(args: argparse.Namespace) -> int:
-    from insight_core.lerobot_io import export_lerobot
+    from insight_core.research.lerobot_io import export_lerobot
 
     n = export_lerobot(args.data, args.out, args.repo_id, args.fps)
     print(f"wrote LeRobotDataset {args.repo_id} at {args.out}: {n['episodes']} episodes, "
@@ -122,7 +122,7 @@ def _export_lerobot(args: argparse.Namespace) -> int:
 
 
 def _import_lerobot(args: argparse.Namespace) -> int:
-    from insight_core.lerobot_io import import_lerobot
+    from insight_core.research.lerobot_io import import_lerobot
 
     n = import_lerobot(args.dir, args.out, overwrite=args.overwrite)
     print(f"wrote {args.out}: {n['episodes']} episodes, {n['frames']} steps")
@@ -130,7 +130,7 @@ def _import_lerobot(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from insight_core.datasets import read_datasets, summarize
+    from insight_core.research.datasets import read_datasets, summarize
 
     ds = read_datasets(args.data)
     table = summarize(ds)

@@ -11,7 +11,7 @@ from insight_core.cli.train import add_train_args, train_config_from_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from insight_core.eval_config import METHODS, SPLITS, EvalConfig, default_jobs
+    from insight_core.research.eval_config import METHODS, SPLITS, EvalConfig, default_jobs
 
     c = EvalConfig()
     p = sub.add_parser("evaluate", help="the paper's protocol: k folds, INSIGHT vs CP, tables and figures")
@@ -75,9 +75,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     import torch
 
-    from insight_core.datasets import read_datasets
-    from insight_core.eval_config import EvalConfig
-    from insight_core.pipeline import evaluate
+    from insight_core.research.datasets import read_datasets
+    from insight_core.research.eval_config import EvalConfig
+    from insight_core.research.pipeline import evaluate
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
@@ -115,7 +115,7 @@ def _report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from insight_core.errors import InsightError
-    from insight_core.pipeline import write_reports
+    from insight_core.research.pipeline import write_reports
 
     path = Path(args.dir) / "results.json"
     if not path.is_file():

@@ -1,6 +1,6 @@
 """`insight promote --candidate CKPT --baseline CKPT --data DS [--apply ADDRESS --install-to DIR]`.
 
-Scores both checkpoints on the held-out recorded episodes of DS (`insight_core.promote`), prints
+Scores both checkpoints on the held-out recorded episodes of DS (`insight_core.research.promote`), prints
 the comparison and exits 1 when the candidate is worse beyond `--tolerance` (2 on bad input).
 With `--apply`, a promoted candidate is copied into the folder the sidecar serves (its `--model`,
 given as `--install-to`; the previous files are kept in `<DIR>.previous/`) and the sidecar at
@@ -37,8 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _promote(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from insight_core.datasets import read_dataset
-    from insight_core.promote import evaluate_checkpoint, gate
+    from insight_core.research.datasets import read_dataset
+    from insight_core.research.promote import evaluate_checkpoint, gate
     from insight_core.scoring import Scorer
 
     if not 0 <= args.tolerance < 1:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from insight_core.model_config import ModelConfig
-from insight_core.train_config import TrainConfig
+from insight_core.research.train_config import TrainConfig
 
 
 def add_train_args(p: argparse.ArgumentParser) -> None:
@@ -92,8 +92,8 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
-    from insight_core.datasets import read_datasets
-    from insight_core.train import train_model
+    from insight_core.research.datasets import read_datasets
+    from insight_core.research.train import train_model
 
     torch.set_num_threads(args.threads)
     config = train_config_from_args(args, args.supervision)

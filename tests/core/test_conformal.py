@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from insight_core.conformal import (
+from insight_core.errors import InsightError
+from insight_core.research.conformal import (
     ConformalConfig,
     calibrate,
     false_ask_threshold,
@@ -15,8 +16,7 @@ from insight_core.conformal import (
     step_score,
     step_scores,
 )
-from insight_core.errors import InsightError
-from insight_core.synthetic import synthetic_features
+from insight_core.research.synthetic import synthetic_features
 
 
 def test_step_scores_match_their_definitions():

@@ -11,7 +11,9 @@ import pytest
 
 from insight_core.cli.main import main
 from insight_core.contract import DEFAULT_CONTRACT
-from insight_core.datasets import (
+from insight_core.errors import ContractMismatch, InsightError
+from insight_core.features import features_from_topk
+from insight_core.research.datasets import (
     DatasetWriter,
     EpisodeRecord,
     RolloutDataset,
@@ -21,10 +23,8 @@ from insight_core.datasets import (
     summarize,
     write_dataset,
 )
-from insight_core.errors import ContractMismatch, InsightError
-from insight_core.features import features_from_topk
-from insight_core.npz_io import episode_from_npz, episode_to_npz
-from insight_core.synthetic import synthetic_dataset
+from insight_core.research.npz_io import episode_from_npz, episode_to_npz
+from insight_core.research.synthetic import synthetic_dataset
 
 
 def _raw_step(rng: np.random.Generator, index: int, t_raw: int = 12) -> StepRecord:

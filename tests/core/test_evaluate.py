@@ -11,11 +11,11 @@ import torch
 from scipy.stats import wilcoxon
 
 from insight_core.cli.main import main
-from insight_core.datasets import write_dataset
-from insight_core.evalstats import paired_wilcoxon, stars
-from insight_core.metrics import pr_auc, realtime, roc_auc
-from insight_core.splits import episode_folds
-from insight_core.synthetic import synthetic_dataset
+from insight_core.research.datasets import write_dataset
+from insight_core.research.evalstats import paired_wilcoxon, stars
+from insight_core.research.metrics import pr_auc, realtime, roc_auc
+from insight_core.research.splits import episode_folds
+from insight_core.research.synthetic import synthetic_dataset
 
 FAST = ["--epochs", "2", "--d-ff", "64", "--patience", "2"]  # a tiny recipe for CI time
 
@@ -155,7 +155,7 @@ def test_outcome_only_data_needs_weak_methods(tmp_path):
     """Flywheel data often has outcomes but no step labels: weak methods run, strong ones refuse."""
     import dataclasses
 
-    from insight_core.records import RolloutDataset
+    from insight_core.research.records import RolloutDataset
 
     ds = synthetic_dataset(8, seed=3, steps=(4, 6), tokens=(6, 10))
     eps = tuple(

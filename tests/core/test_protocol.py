@@ -11,15 +11,15 @@ import pytest
 from sklearn.model_selection import KFold, StratifiedShuffleSplit
 
 from insight_core.errors import InsightError
-from insight_core.eval_config import EvalConfig
-from insight_core.evaluate import fold_plan, run_folds
-from insight_core.metrics import confusion, from_confusion, pr_auc
 from insight_core.model_config import ModelConfig
-from insight_core.pipeline import evaluate
-from insight_core.records import RolloutDataset
-from insight_core.splits import release_folds, release_validation
-from insight_core.synthetic import synthetic_dataset
-from insight_core.train_config import TrainConfig
+from insight_core.research.eval_config import EvalConfig
+from insight_core.research.evaluate import fold_plan, run_folds
+from insight_core.research.metrics import confusion, from_confusion, pr_auc
+from insight_core.research.pipeline import evaluate
+from insight_core.research.records import RolloutDataset
+from insight_core.research.splits import release_folds, release_validation
+from insight_core.research.synthetic import synthetic_dataset
+from insight_core.research.train_config import TrainConfig
 
 TINY = TrainConfig(max_epochs=2, patience=2, model=ModelConfig(d_ff=64))
 
@@ -140,7 +140,7 @@ def test_scikit_learn_metrics_equal_the_hand_written_ones():
 
 def test_cli_evaluate_release_splits_in_parallel_then_resumes(data, tmp_path, capsys, caplog):
     from insight_core.cli.main import main
-    from insight_core.datasets import write_dataset
+    from insight_core.research.datasets import write_dataset
 
     write_dataset(tmp_path / "ds", data)
     argv = ["evaluate", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "ev"), "--folds", "3"]

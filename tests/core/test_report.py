@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from insight_core import plots
-from insight_core.evalstats import jsonable, wilcoxon_tests
-from insight_core.pipeline import write_reports
-from insight_core.report import tables
+from insight_core.research import plots
+from insight_core.research.evalstats import jsonable, wilcoxon_tests
+from insight_core.research.pipeline import write_reports
+from insight_core.research.report import tables
 
 
 def _results() -> dict:

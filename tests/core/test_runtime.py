@@ -17,9 +17,9 @@ import torch
 
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.errors import InsightError
+from insight_core.research.synthetic import synthetic_features
 from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key, parity_delta
 from insight_core.scoring import Scorer
-from insight_core.synthetic import synthetic_features
 
 pytestmark = pytest.mark.slow
 
@@ -83,7 +83,7 @@ def test_compiled_matches_eager_on_meta_world_steps(tmp_path: Path, eager: Score
     """Real rollout steps of all three settings, from the benchmark builder's tiny preset."""
     pytest.importorskip("metaworld", reason="the sim extra is not installed")
     from insight_core.cli.main import main
-    from insight_core.datasets import read_dataset
+    from insight_core.research.datasets import read_dataset
 
     assert main(["sim", "build", "--out", str(tmp_path / "small"), "--small", "--quiet"]) == 0
     for setting in ("in_distribution", "shift", "ood"):

@@ -8,19 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from insight_core.batches import augmented_bags, pad_bags
 from insight_core.checkpoint import read_meta
 from insight_core.cli.main import main
-from insight_core.conformal import ConformalConfig, calibrate, step_scores
-from insight_core.datasets import write_dataset
-from insight_core.metrics import confusion, from_confusion
 from insight_core.models import ModelConfig
-from insight_core.records import EpisodeRecord, StepRecord
+from insight_core.research.batches import augmented_bags, pad_bags
+from insight_core.research.conformal import ConformalConfig, calibrate, step_scores
+from insight_core.research.datasets import write_dataset
+from insight_core.research.metrics import confusion, from_confusion
+from insight_core.research.records import EpisodeRecord, StepRecord
+from insight_core.research.splits import stratified_split
+from insight_core.research.synthetic import synthetic_dataset, synthetic_features
+from insight_core.research.train import best_f1_threshold, step_logits, train_model
+from insight_core.research.train_config import TrainConfig
 from insight_core.scoring import Scorer
-from insight_core.splits import stratified_split
-from insight_core.synthetic import synthetic_dataset, synthetic_features
-from insight_core.train import best_f1_threshold, step_logits, train_model
-from insight_core.train_config import TrainConfig
 
 SMALL = ModelConfig(d_ff=128)  # a narrower feed-forward keeps CI fast; same architecture
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from insight_core.batches import BagTable, StepTable, augmented_bags, bag_indices, pad_bags
 from insight_core.models import ModelConfig, build_model, pad_steps
-from insight_core.synthetic import synthetic_dataset
-from insight_core.train import MaskDropout, episode_logits, packed_step_logits
+from insight_core.research.batches import BagTable, StepTable, augmented_bags, bag_indices, pad_bags
+from insight_core.research.synthetic import synthetic_dataset
+from insight_core.research.train import MaskDropout, episode_logits, packed_step_logits
 
 SMALL = ModelConfig(d_ff=128)
 
@@ -80,8 +80,8 @@ def test_mask_dropout_is_inverted_dropout_under_a_seed():
 
 def test_bf16_feed_forward_trains_and_unknown_precision_is_refused():
     from insight_core.errors import InsightError
-    from insight_core.train import train_model
-    from insight_core.train_config import TrainConfig
+    from insight_core.research.train import train_model
+    from insight_core.research.train_config import TrainConfig
 
     eps = list(synthetic_dataset(10, seed=4, steps=(4, 8), tokens=(6, 12), separation=0.5).episodes)
     r = train_model(eps, TrainConfig(max_epochs=2, model=SMALL, precision="bf16"), progress=False)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from insight_core.datasets import read_dataset
 from insight_core.errors import InsightError
+from insight_core.research.datasets import read_dataset
 from insight_server.fleet import FleetConfig, run_fleet
 
 from .conftest import sidecar_process

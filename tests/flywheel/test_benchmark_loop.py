@@ -26,9 +26,9 @@ pytest.importorskip("metaworld", reason="the sim extra is not installed (pip ins
 
 from insight_client.grpc_client import HelpClient  # noqa: E402
 from insight_core.cli.main import main  # noqa: E402
-from insight_core.datasets import merge_datasets, read_dataset, write_dataset  # noqa: E402
 from insight_core.default_model import DEFAULT_CHECKPOINT  # noqa: E402
 from insight_core.recordings import read_recording  # noqa: E402
+from insight_core.research.datasets import merge_datasets, read_dataset, write_dataset  # noqa: E402
 from insight_core.scoring import Scorer  # noqa: E402
 from insight_server.fleet import FleetConfig, run_fleet  # noqa: E402
 from insight_server.process import spawn_sidecar  # noqa: E402

@@ -9,8 +9,8 @@ import json
 import pytest
 
 from insight_core.cli.main import main
-from insight_core.datasets import read_dataset
 from insight_core.recordings import LABELS, read_recording
+from insight_core.research.datasets import read_dataset
 
 from .conftest import recording_core
 

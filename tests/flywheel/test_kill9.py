@@ -23,10 +23,10 @@ import pytest
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.contract import FeatureContract
-from insight_core.datasets import write_dataset
-from insight_core.from_recordings import dataset_from_recording
 from insight_core.recordings import OPEN_SUFFIX, read_recording
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.research.datasets import write_dataset
+from insight_core.research.from_recordings import dataset_from_recording
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
 from insight_server.fleet import FleetConfig, run_fleet
 from insight_server.process import spawn_sidecar
 

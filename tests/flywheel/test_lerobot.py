@@ -22,8 +22,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from insight_core.cli.main import main
-from insight_core.datasets import read_dataset
-from insight_core.from_recordings import read_decisions
+from insight_core.research.datasets import read_dataset
+from insight_core.research.from_recordings import read_decisions
 
 from .conftest import recording_core
 

@@ -17,8 +17,8 @@ from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.checkpoint import Threshold, load_checkpoint, save_checkpoint
 from insight_core.cli.main import main
-from insight_core.datasets import read_dataset, write_dataset
 from insight_core.recordings import read_recording
+from insight_core.research.datasets import read_dataset, write_dataset
 from insight_core.scoring import Scorer
 from insight_server.process import spawn_sidecar
 

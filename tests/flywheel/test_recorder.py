@@ -8,8 +8,8 @@ import pyarrow as pa
 import pytest
 
 from insight_core.errors import InsightError
-from insight_core.from_recordings import dataset_from_recording
 from insight_core.recordings import CLOSED_SUFFIX, OPEN_SUFFIX, read_recording, scan_segment, segment_files
+from insight_core.research.from_recordings import dataset_from_recording
 from insight_server.errors import UnknownEpisode
 
 from .conftest import recording_core

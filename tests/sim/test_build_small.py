@@ -19,8 +19,8 @@ pytest.importorskip("tokenizers", reason=NO_SIM)
 
 from insight_core.cli.main import main  # noqa: E402
 from insight_core.contract import DEFAULT_CONTRACT  # noqa: E402
-from insight_core.datasets import read_dataset  # noqa: E402
 from insight_core.features import features_from_topk  # noqa: E402
+from insight_core.research.datasets import read_dataset  # noqa: E402
 from insight_sim.collect import CollectConfig, collect  # noqa: E402
 from insight_sim.tasks import OOD_TASKS, SETTINGS, TRAIN_TASKS  # noqa: E402
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from insight_core.contract import DEFAULT_CONTRACT
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
 from insight_sim.signal import signal_table
 
 

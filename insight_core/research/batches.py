@@ -21,7 +21,7 @@ import torch
 
 from insight_core.errors import InsightError
 from insight_core.models import pad_steps
-from insight_core.records import EpisodeRecord
+from insight_core.research.records import EpisodeRecord
 
 Bag = tuple[EpisodeRecord, np.ndarray]  # an episode and the indices of the steps in the bag
 

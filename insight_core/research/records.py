@@ -1,7 +1,8 @@
 """In-memory rollout records: steps, episodes and datasets, validated on construction.
 
 A `RolloutDataset` is what the research pipeline trains and evaluates on. Its on-disk form is
-`insight_core.datasets` (Parquet); its hand-writable interchange form is `insight_core.npz_io`.
+`insight_core.research.datasets` (Parquet); its hand-writable interchange form is
+`insight_core.research.npz_io`.
 Codings (also the npz interchange's): step `label` 1 = help, 0 = no help, -1 = unknown; episode
 `outcome` 1 = failure, 0 = success, -1 = unknown.
 """

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from insight_core.batches import chunked_logits
-from insight_core.metrics import classification, realtime
-from insight_core.records import RolloutDataset
+from insight_core.research.batches import chunked_logits
+from insight_core.research.metrics import classification, realtime
+from insight_core.research.records import RolloutDataset
 from insight_core.scoring import Scorer
 
 

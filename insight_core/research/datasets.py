@@ -17,7 +17,7 @@ Layout of a dataset folder `DS/` (format "insight-rollouts", version 1):
   (T_raw each).
 
 `read_dataset` checks the header, both schemas (names and types), every count and length, and
-every record against the contract (`insight_core.records`); errors are `InsightError`s naming the
+every record against the contract (`insight_core.research.records`); errors are `InsightError`s naming the
 field. `DatasetWriter` streams episodes to disk (row groups of `row_group_steps` steps), so
 datasets larger than memory can be written; `write_dataset` writes a whole `RolloutDataset`.
 """
@@ -33,7 +33,8 @@ import pyarrow.parquet as pq
 
 from insight_core.config_io import from_dict
 from insight_core.contract import FeatureContract
-from insight_core.dataset_writer import (
+from insight_core.errors import InsightError
+from insight_core.research.dataset_writer import (
     EPISODE_SCHEMA,
     EPISODES_FILE,
     FORMAT,
@@ -45,8 +46,7 @@ from insight_core.dataset_writer import (
     DatasetWriter,
     write_dataset,
 )
-from insight_core.errors import InsightError
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord, merge_datasets, summarize
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord, merge_datasets, summarize
 
 __all__ = [
     "FORMAT",

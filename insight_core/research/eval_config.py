@@ -1,6 +1,6 @@
 """`EvalConfig`: one evaluation run's settings, the paper's protocol by default (torch-free, so
 the CLI can build its options without importing torch). The protocol itself is
-`insight_core.evaluate`.
+`insight_core.research.evaluate`.
 """
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-from insight_core.conformal import ConformalConfig
 from insight_core.errors import InsightError
-from insight_core.train_config import TrainConfig
+from insight_core.research.conformal import ConformalConfig
+from insight_core.research.train_config import TrainConfig
 
 METHODS = (
     "insight-strong",

@@ -12,7 +12,7 @@ import numpy as np
 
 from insight_core.contract import DEFAULT_CONTRACT, FeatureContract
 from insight_core.features import features_from_stats, token_stats
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
 
 
 def synthetic_features(rng: np.random.Generator, n_tokens: int, badness: float) -> np.ndarray:
@@ -77,7 +77,7 @@ def synthetic_dataset(
                 task=tasks[e % len(tasks)],
             )
         )
-    meta = {"source": "insight_core.synthetic (fixture)", "seed": str(seed)}
+    meta = {"source": "insight_core.research.synthetic (fixture)", "seed": str(seed)}
     return RolloutDataset(contract, tuple(episodes), meta)
 
 
@@ -119,5 +119,5 @@ def synthetic_replay_dataset(
             ))
         episodes.append(EpisodeRecord(f"replay-{e:04d}", "robot-0", "reach", "in_distribution",
                                       int(failed), "synthetic", tuple(records)))
-    meta = {"source": "insight_core.synthetic.synthetic_replay_dataset (fixture)", "seed": str(seed)}
+    meta = {"source": "insight_core.research.synthetic.synthetic_replay_dataset (fixture)", "seed": str(seed)}
     return RolloutDataset(contract, tuple(episodes), meta)

@@ -1,13 +1,13 @@
 """Strong and weak training with the release's recipe (REFERENCE.md section 1).
 
 Defaults: BCE with logits, Adam lr 1e-4, batch 16 steps (strong) or 4 episode bags (weak, with
-bag augmentation, see `insight_core.batches`), up to 100 epochs, early stop with patience 10 on
+bag augmentation, see `insight_core.research.batches`), up to 100 epochs, early stop with patience 10 on
 validation loss (the best epoch's weights are kept), gradient clip 1.0, seed 1337, a 12%
 validation split of episodes stratified by outcome. The decision threshold is probability 0.5,
 or the best validation F1 (strong: steps; weak: episodes, flagged when any step is).
 
 Speed without touching the recipe (bench/train_speed.py measures it against the release's loop):
-a fold's steps are padded into tensors once (`insight_core.batches`), the feed-forward blocks of
+a fold's steps are padded into tensors once (`insight_core.research.batches`), the feed-forward blocks of
 the encoder run on real tokens only (`packed_step_logits`: padding costs attention, not the
 64 x 2048 feed-forward that dominates) with its inner dropout mask drawn from a numpy stream
 seeded by the training seed (`MaskDropout`), Adam is the fused kernel, validation scores all steps
@@ -27,7 +27,10 @@ import torch
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.batches import (
+from insight_core.checkpoint import Threshold
+from insight_core.errors import InsightError
+from insight_core.models import EpisodeScorer, StepScorer, build_model, pad_steps, pool_episode
+from insight_core.research.batches import (
     BagTable,
     StepTable,
     bag_batches,
@@ -36,13 +39,10 @@ from insight_core.batches import (
     labelled_steps,
     step_batches,
 )
-from insight_core.checkpoint import Threshold
-from insight_core.errors import InsightError
-from insight_core.metrics import confusion, from_confusion
-from insight_core.models import EpisodeScorer, StepScorer, build_model, pad_steps, pool_episode
-from insight_core.records import EpisodeRecord
-from insight_core.splits import stratified_split
-from insight_core.train_config import TrainConfig
+from insight_core.research.metrics import confusion, from_confusion
+from insight_core.research.records import EpisodeRecord
+from insight_core.research.splits import stratified_split
+from insight_core.research.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""A rollout dataset (`insight_core.records`) from a sidecar recording (`insight_core.recordings`).
+"""A rollout dataset (`insight_core.research.records`) from a sidecar recording (`insight_core.recordings`).
 
 Per recorded episode (robot id, episode id):
 - steps: one per step index; a repeat with the same payload digest is an idempotent retry and is
@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 
 from insight_core.errors import InsightError
 from insight_core.recordings import Recording
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
 
 OUTCOME_CODES = {"success": 0, "failure": 1, "unknown": -1}
 DECISIONS_FILE = "decisions.parquet"

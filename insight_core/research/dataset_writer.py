@@ -1,4 +1,4 @@
-"""`DatasetWriter`: stream episodes into a new dataset folder (format in `insight_core.datasets`)."""
+"""`DatasetWriter`: stream episodes into a new dataset folder (format in `insight_core.research.datasets`)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from insight_core.config_io import to_dict
 from insight_core.contract import FeatureContract
 from insight_core.errors import InsightError
-from insight_core.records import EpisodeRecord, RolloutDataset, check_episode
+from insight_core.research.records import EpisodeRecord, RolloutDataset, check_episode
 
 FORMAT = "insight-rollouts"
 FORMAT_VERSION = 1

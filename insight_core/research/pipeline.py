@@ -18,11 +18,11 @@ import json
 import time
 from pathlib import Path
 
-from insight_core import evalstats, plots, report
 from insight_core.config_io import to_dict
-from insight_core.eval_config import EvalConfig
-from insight_core.evaluate import run_folds
-from insight_core.records import RolloutDataset, summarize
+from insight_core.research import evalstats, plots, report
+from insight_core.research.eval_config import EvalConfig
+from insight_core.research.evaluate import run_folds
+from insight_core.research.records import RolloutDataset, summarize
 
 
 def evaluate(

@@ -1,12 +1,12 @@
 """The paper's evaluation protocol: k folds over episodes, INSIGHT models against CP baselines.
 
-In each fold the INSIGHT models are trained (`insight_core.train`, with its own stratified
+In each fold the INSIGHT models are trained (`insight_core.research.train`, with its own stratified
 validation split) and the CP baselines calibrated on the training episodes; all of them then
 flag the test episodes step by step. Without `test` the test episodes are the fold's held-out
 episodes (cross-validation); with `test` (a second dataset) every fold's models are tested on all
 of it (the paper's distribution-shift and transfer settings). A strong test scores labelled steps;
 a weak test scores episodes with a known outcome, flagged when any step is.
-`insight_core.evalstats` turns the per-fold predictions into the results document.
+`insight_core.research.evalstats` turns the per-fold predictions into the results document.
 
 Folds are the project's (`episode_folds`, seeded shuffle; validation by `stratified_split`) or,
 with `splits="release"`, exactly the official release's (scikit-learn `KFold(10, shuffle=True,
@@ -38,12 +38,12 @@ from tqdm import tqdm
 
 from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
 from insight_core.config_io import to_dict
-from insight_core.conformal import calibrate, step_scores
 from insight_core.errors import InsightError
-from insight_core.eval_config import EvalConfig, train_labels
-from insight_core.records import EpisodeRecord, RolloutDataset
-from insight_core.splits import episode_folds, release_folds, release_validation
-from insight_core.train import step_logits, train_model
+from insight_core.research.conformal import calibrate, step_scores
+from insight_core.research.eval_config import EvalConfig, train_labels
+from insight_core.research.records import EpisodeRecord, RolloutDataset
+from insight_core.research.splits import episode_folds, release_folds, release_validation
+from insight_core.research.train import step_logits, train_model
 
 log = logging.getLogger(__name__)
 

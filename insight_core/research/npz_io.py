@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from insight_core.errors import InsightError
-from insight_core.records import EpisodeRecord, StepRecord
+from insight_core.research.records import EpisodeRecord, StepRecord
 
 REQUIRED = ("tokens", "step_lengths", "step_labels", "outcome", "task", "episode_id")
 OPTIONAL = ("robot_id", "split", "policy_id", "step_indices", "decode_failed")

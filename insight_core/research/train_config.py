@@ -1,5 +1,5 @@
 """`TrainConfig`: one training run's settings, the release's recipe by default (torch-free, so
-the CLI can build its options without importing torch). The loop is `insight_core.train`.
+the CLI can build its options without importing torch). The loop is `insight_core.research.train`.
 """
 
 from __future__ import annotations

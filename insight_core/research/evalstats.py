@@ -20,9 +20,16 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.stats import wilcoxon
 
-from insight_core.eval_config import TEST_LABELS, train_labels
-from insight_core.evaluate import FoldPredictions
-from insight_core.metrics import CLASSIFICATION, RANKING, REALTIME, classification, from_confusion, realtime
+from insight_core.research.eval_config import TEST_LABELS, train_labels
+from insight_core.research.evaluate import FoldPredictions
+from insight_core.research.metrics import (
+    CLASSIFICATION,
+    RANKING,
+    REALTIME,
+    classification,
+    from_confusion,
+    realtime,
+)
 
 COUNTS = ("tp", "fp", "fn", "tn")
 

@@ -28,10 +28,10 @@ import pyarrow as pa
 
 from insight_core.config_io import from_dict, to_dict
 from insight_core.contract import FeatureContract
-from insight_core.datasets import read_dataset, write_dataset
 from insight_core.errors import InsightError
-from insight_core.from_recordings import DECISIONS_SCHEMA, read_decisions, write_decisions
-from insight_core.records import EpisodeRecord, RolloutDataset, StepRecord
+from insight_core.research.datasets import read_dataset, write_dataset
+from insight_core.research.from_recordings import DECISIONS_SCHEMA, read_decisions, write_decisions
+from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
 
 NO_TASK = "(no task)"  # LeRobot needs a task per frame; an empty one is stored as this
 EPISODE_FIELDS = ("episode_id", "robot_id", "task", "split", "outcome", "policy_id")
