@@ -9,8 +9,7 @@ are optional and imported lazily by the modules that use them. Installed from th
 - `payload` (request builders), `logits` / `logits_torch` (full-vocabulary logits -> top-K
   payload), `openpi_contract` (the official release's openpi output -> features).
 - `hf.InsightLogitsProcessor` (transformers), `lerobot_adapter.Pi0FastCapture` (LeRobot pi0-FAST).
-- `openpi_policy.HelpGatedPolicy`, `openpi_server.PolicyServer` (`insight openpi-serve`), and the
-  demo (`insight demo`: `demo_cli`, `demo_policy`, `demo_robot`).
+- `openpi_policy.HelpGatedPolicy`, `openpi_server.PolicyServer` (`insight openpi-serve`).
 """
 
 __version__ = "0.1.0"

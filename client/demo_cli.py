@@ -5,7 +5,7 @@
    trained once with the benchmark's own configuration and seed, `insight_sim.build.BuildConfig()`,
    about 7 minutes on 2 cores, and cached) behind `HelpGatedPolicy` and the openpi-compatible
    websocket server, in this process;
-3. the robot (`insight_client.demo_robot`) on the real openpi-client in its own venv (numpy < 2,
+3. the robot (`insight_sim.demo.robot`) on the real openpi-client in its own venv (numpy < 2,
    created once under `--robot-venv` from the package index), which drives the simulator,
    executes or withholds each chunk and reports each episode to the sidecar.
 One JSON line per episode: episode, task, outcome, steps, help_steps, and the label comparison.
@@ -78,12 +78,12 @@ def demo_policy(folder: str | None) -> Path:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from insight_client.demo_policy import MetaWorldPolicy
     from insight_client.grpc_client import HelpClient
     from insight_client.openpi_policy import HelpGatedPolicy
     from insight_client.openpi_server import PolicyServer
     from insight_core.default_model import shipped_checkpoint
     from insight_server.process import spawn_sidecar
+    from insight_sim.demo.policy import MetaWorldPolicy
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     model = args.model or shipped_checkpoint()
@@ -101,7 +101,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _run_robot(py: Path, port: int, sidecar: str, args: argparse.Namespace) -> int:
-    cmd = [str(py), "-m", "insight_client.demo_robot", "--port", str(port), "--sidecar", sidecar,
+    cmd = [str(py), "-m", "insight_sim.demo.robot", "--port", str(port), "--sidecar", sidecar,
            "--episodes", str(args.episodes), "--setting", args.setting, "--mode", args.mode,
            "--seed", str(args.seed)]
     robot = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)

@@ -1,5 +1,5 @@
 """The Meta-World benchmark's action-token policy (`insight_sim`) behind openpi's policy interface,
-for `insight demo` and `insight openpi-serve --policy insight_client.demo_policy:make`.
+for `insight demo` and `insight openpi-serve --policy insight_sim.demo.policy:make`.
 
 `infer({"state": obs (39,), "task_id": int})` generates the step's tokens greedily, decodes the FAST
 chunk and returns `actions [10, 4]` plus the step's exact top-K payload (`insight_top_k`,

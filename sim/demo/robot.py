@@ -1,7 +1,7 @@
 """The robot side of `insight demo`, built on the real openpi-client (run in its own venv, numpy < 2):
 
-    python -m insight_client.demo_robot --port P --sidecar ADDR [--episodes N] [--setting S]
-                                        [--mode gate|observe] [--seed 0]
+    python -m insight_sim.demo.robot --port P --sidecar ADDR [--episodes N] [--setting S]
+                                     [--mode gate|observe] [--seed 0]
 
 Drives Meta-World (`insight_sim.tasks`) with `WebsocketClientPolicy`: every step sends the state,
 gets an action chunk with the sidecar's help fields, and
