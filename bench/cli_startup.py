@@ -1,7 +1,7 @@
 """`insight --help` and every command's `--help`: wall time, before and after the lazy CLI.
 
 Both entry points run in the same invocation, interleaved, on the same machine: the current
-`insight_core/cli/main.py` and the one at `--baseline` (a git revision, default the commit before
+`cli/main.py` (insight_cli.main) and the one at `--baseline` (a git revision, default the commit before
 the lazy command table), taken from git into a temp folder and run with the same interpreter and
 the same installed packages. Each figure is the median of `--repeats` fresh processes.
 
@@ -52,13 +52,13 @@ def main() -> None:
     args = ap.parse_args()
     load_before = os.getloadavg()
 
-    from insight_core.cli.main import COMMANDS
+    from insight_cli.main import COMMANDS
 
     with tempfile.TemporaryDirectory() as tmp:
         before = Path(tmp) / "main_before.py"
         before.write_text(subprocess.run(["git", "show", f"{args.baseline}:insight_core/cli/main.py"],
                                          cwd=ROOT, capture_output=True, text=True, check=True).stdout)
-        after = ROOT / "insight_core" / "cli" / "main.py"
+        after = ROOT / "cli" / "main.py"
         invocations = [["--help"]] + [[c.name, "--help"] for c in COMMANDS]
         rows = []
         for argv in invocations:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 
 def run(mode: str, episodes: int, setting: str) -> list[dict]:
-    done = subprocess.run([sys.executable, "-m", "insight_core.cli.main", "demo", "--episodes", str(episodes),
+    done = subprocess.run([sys.executable, "-m", "insight_cli.main", "demo", "--episodes", str(episodes),
                            "--setting", setting, "--mode", mode], capture_output=True, text=True, check=True)
     return [json.loads(line) for line in done.stdout.splitlines()]
 

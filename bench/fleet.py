@@ -83,7 +83,7 @@ def in_process(model: Path, seconds: float) -> dict:
 def run_fleet(address: str, data: str, robots: int, rate: float, duration: float, transport: str,
               tmp: Path) -> dict:
     out = tmp / f"fleet-{robots}-{rate}-{transport}.json"
-    cmd = [sys.executable, "-m", "insight_core.cli.main", "fleet", "--address", address, "--data", data,
+    cmd = [sys.executable, "-m", "insight_cli.main", "fleet", "--address", address, "--data", data,
            "--robots", str(robots), "--rate", str(rate), "--duration", str(duration),
            "--transport", transport, "--out", str(out)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from insight_core.cli.main import COMMANDS, build_parser, missing_module
+from insight_cli.main import COMMANDS, build_parser, missing_module
 from tests.readme_tour import FENCE, README, ROOT, run_tour
 
 DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]

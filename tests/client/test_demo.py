@@ -32,12 +32,12 @@ def test_insight_demo_prints_one_json_line_per_episode(small_policy, mode):
     if shipped_checkpoint() is None:
         pytest.skip("no shipped default model in this checkout")
     try:
-        from insight_client.demo_cli import CACHE, robot_python
+        from insight_cli.demo import CACHE, robot_python
 
         robot_python(CACHE / "robot-venv")
     except subprocess.CalledProcessError as e:
         pytest.skip(f"could not build the robot venv from the package index: {e}")
-    done = subprocess.run([sys.executable, "-m", "insight_core.cli.main", "demo", "--episodes", "2",
+    done = subprocess.run([sys.executable, "-m", "insight_cli.main", "demo", "--episodes", "2",
                            "--policy", str(small_policy), "--mode", mode, "--deadline", "2"],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -136,7 +136,7 @@ def _openpi_venv() -> Path:
 @pytest.mark.slow
 def test_real_openpi_client_against_insight_openpi_serve(sidecar):
     py = _openpi_venv()
-    cmd = [sys.executable, "-m", "insight_core.cli.main", "openpi-serve",
+    cmd = [sys.executable, "-m", "insight_cli.main", "openpi-serve",
            "--policy", "tests.client.scripted_policy:make", "--policy-arg", "horizon=5",
            "--port", "0", "--sidecar", sidecar[0].grpc_address, "--deadline", "5"]
     server = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)

@@ -17,7 +17,7 @@ from insight_core.models import ModelConfig, build_model, pad_steps
 
 def insight(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "insight_core.cli.main", *args], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "insight_cli.main", *args], capture_output=True, text=True, timeout=120
     )
 
 

@@ -100,7 +100,7 @@ def busy_port() -> Iterator[int]:
 
 
 def insight(argv: list[str], cwd: Path, exe: list[str] | None = None) -> subprocess.CompletedProcess[str]:
-    cmd = exe or [sys.executable, "-m", "insight_core.cli.main"]
+    cmd = exe or [sys.executable, "-m", "insight_cli.main"]
     return subprocess.run([*cmd, *argv], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
@@ -148,7 +148,7 @@ def test_client_only_install(client_only: Path, inputs: Path) -> None:
     # the listing marks every command whose extra is missing, and only those
     listing = insight(["--help"], inputs, [str(client_only)])
     assert listing.returncode == 0, listing.stderr
-    from insight_core.cli.main import COMMANDS
+    from insight_cli.main import COMMANDS
 
     assert listing.stdout.count("(unavailable: needs the") == len(COMMANDS) - 1, listing.stdout
     client = [line for line in listing.stdout.splitlines() if line.split()[:1] == ["client"]]

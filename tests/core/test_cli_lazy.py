@@ -12,13 +12,13 @@ import sys
 
 import pytest
 
-from insight_core.cli.main import COMMANDS, build_parser, missing_module
+from insight_cli.main import COMMANDS, build_parser, missing_module
 
 HEAVY = ("torch", "scipy", "grpc", "zenoh", "pyarrow", "prometheus_client")
 # Runs the entry point in-process and prints which heavy modules it left behind.
 PROBE = (
     "import sys\n"
-    "from insight_core.cli.main import main\n"
+    "from insight_cli.main import main\n"
     "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    assert e.code in (0, None), e.code\n"
     f"print('LOADED', ','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
 )

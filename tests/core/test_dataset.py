@@ -9,7 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from insight_core.cli.main import main
+from insight_cli.main import main
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.errors import ContractMismatch, InsightError
 from insight_core.features import features_from_topk

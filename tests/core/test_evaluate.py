@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.stats import wilcoxon
 
-from insight_core.cli.main import main
+from insight_cli.main import main
 from insight_core.research.datasets import write_dataset
 from insight_core.research.evalstats import paired_wilcoxon, stars
 from insight_core.research.metrics import pr_auc, realtime, roc_auc

@@ -139,7 +139,7 @@ def test_scikit_learn_metrics_equal_the_hand_written_ones():
 
 
 def test_cli_evaluate_release_splits_in_parallel_then_resumes(data, tmp_path, capsys, caplog):
-    from insight_core.cli.main import main
+    from insight_cli.main import main
     from insight_core.research.datasets import write_dataset
 
     write_dataset(tmp_path / "ds", data)

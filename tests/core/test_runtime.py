@@ -82,7 +82,7 @@ def test_threads_scoring_at_once_get_their_own_logits(eager: Scorer, compiled: S
 def test_compiled_matches_eager_on_meta_world_steps(tmp_path: Path, eager: Scorer, compiled: Scorer) -> None:
     """Real rollout steps of all three settings, from the benchmark builder's tiny preset."""
     pytest.importorskip("metaworld", reason="the sim extra is not installed")
-    from insight_core.cli.main import main
+    from insight_cli.main import main
     from insight_core.research.datasets import read_dataset
 
     assert main(["sim", "build", "--out", str(tmp_path / "small"), "--small", "--quiet"]) == 0

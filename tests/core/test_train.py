@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from insight_cli.main import main
 from insight_core.checkpoint import read_meta
-from insight_core.cli.main import main
 from insight_core.models import ModelConfig
 from insight_core.research.batches import augmented_bags, pad_bags
 from insight_core.research.conformal import ConformalConfig, calibrate, step_scores

@@ -66,7 +66,7 @@ def test_fleet_cli_writes_a_json_report(checkpoint: Path, dataset: Path, tmp_pat
             [
                 sys.executable,
                 "-m",
-                "insight_core.cli.main",
+                "insight_cli.main",
                 "fleet",
                 "--address",
                 sidecar.grpc_address,

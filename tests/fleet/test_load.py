@@ -41,7 +41,7 @@ def test_fifty_robots_at_ten_hz(checkpoint: Path, dataset: Path) -> None:
             [
                 sys.executable,
                 "-m",
-                "insight_core.cli.main",
+                "insight_cli.main",
                 "fleet",
                 "--address",
                 sidecar.grpc_address,

@@ -24,8 +24,8 @@ import pytest
 
 pytest.importorskip("metaworld", reason="the sim extra is not installed (pip install 'insight-sidecar[sim]')")
 
+from insight_cli.main import main  # noqa: E402
 from insight_client.grpc_client import HelpClient  # noqa: E402
-from insight_core.cli.main import main  # noqa: E402
 from insight_core.default_model import DEFAULT_CHECKPOINT  # noqa: E402
 from insight_core.recordings import read_recording  # noqa: E402
 from insight_core.research.datasets import merge_datasets, read_dataset, write_dataset  # noqa: E402

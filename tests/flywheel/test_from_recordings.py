@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from insight_core.cli.main import main
+from insight_cli.main import main
 from insight_core.recordings import LABELS, read_recording
 from insight_core.research.datasets import read_dataset
 

@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from insight_core.cli.main import main
+from insight_cli.main import main
 from insight_core.research.datasets import read_dataset
 from insight_core.research.from_recordings import read_decisions
 
@@ -63,7 +63,7 @@ def test_lerobot_round_trip_is_lossless(checkpoint, tmp_path, steps, capsys):
     ds_dir, lr_dir, back_dir = tmp_path / "ds", tmp_path / "lerobot", tmp_path / "back"
     assert main(["dataset", "from-recordings", str(tmp_path / "rec"), "--out", str(ds_dir)]) == 0
     version = _in_venv(py, "-c", "import lerobot, torch; print(lerobot.__version__, torch.__version__)")
-    cli = ("-m", "insight_core.cli.main", "dataset")
+    cli = ("-m", "insight_cli.main", "dataset")
     exp = _in_venv(py, *cli, "export-lerobot", str(ds_dir), "--out", str(lr_dir), "--repo-id", "local/rec")
     assert exp.returncode == 0, exp.stderr[-3000:]
     imp = _in_venv(py, *cli, "import-lerobot", str(lr_dir), "--out", str(back_dir))

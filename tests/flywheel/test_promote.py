@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from insight_cli.main import main
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.checkpoint import Threshold, load_checkpoint, save_checkpoint
-from insight_core.cli.main import main
 from insight_core.recordings import read_recording
 from insight_core.research.datasets import read_dataset, write_dataset
 from insight_core.scoring import Scorer

@@ -14,11 +14,11 @@ import pytest
 import torch
 from grpc_health.v1 import health_pb2
 
+from insight_cli.main import main
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.checkpoint import META_FILE
-from insight_core.cli.main import main
 from insight_core.models import pad_steps, pool_episode
 from insight_core.scoring import Scorer
 from insight_server.service import CoreConfig

@@ -10,11 +10,11 @@ import uuid
 import numpy as np
 import pytest
 
+from insight_cli.main import main
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request, top_k_only_request, top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.zenoh_client import ZenohHelpClient, unwrap
-from insight_core.cli.main import main
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
 

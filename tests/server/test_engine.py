@@ -190,7 +190,7 @@ def test_malformed_request_is_invalid_argument_and_counted(served):
 
 
 def _serve_cmd(model: Path, *flags: str) -> list[str]:
-    return [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(model), *flags]
+    return [sys.executable, "-m", "insight_cli.main", "serve", "--model", str(model), *flags]
 
 
 @pytest.mark.slow

@@ -218,8 +218,8 @@ def test_offline_score_cli_never_says_no_help_for_a_non_finite_score(tmp_path, c
     """`insight score` with a real checkpoint whose finite weights drive every logit to -inf."""
     import json
 
+    from insight_cli.main import main
     from insight_core.checkpoint import CheckpointMeta, save_checkpoint
-    from insight_core.cli.main import main
     from insight_core.models import ModelConfig, build_model
 
     torch.manual_seed(0)

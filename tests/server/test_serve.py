@@ -12,9 +12,9 @@ import time
 
 import pytest
 
+from insight_cli.main import main
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
-from insight_core.cli.main import main
 from insight_core.errors import InsightError
 from insight_server.config import ServeConfig, load_config
 
@@ -88,7 +88,7 @@ def test_serve_process_reload_and_graceful_exit(tmp_path):
     ckpt = write_checkpoint(tmp_path / "ck", seed=11)
     grpc_port, metrics_port = free_port(), free_port()
     env = {**os.environ, "INSIGHT_METRICS_ADDRESS": f"127.0.0.1:{metrics_port}"}
-    cmd = [sys.executable, "-m", "insight_core.cli.main", "serve", "--model", str(ckpt),
+    cmd = [sys.executable, "-m", "insight_cli.main", "serve", "--model", str(ckpt),
            "--grpc-address", f"127.0.0.1:{grpc_port}", "--zenoh-endpoint", "none",
            "--drain-s", "0.2", "--grace-s", "2"]
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)

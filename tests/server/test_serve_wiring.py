@@ -110,7 +110,7 @@ def test_tls_listener_refuses_plaintext_and_serves_a_trusted_client(tmp_path, ch
             assert d.reason == "model" and np.isfinite(d.probability)
 
         # the CLI takes the same credentials; without the token it is refused, in one line
-        info = [sys.executable, "-m", "insight_core.cli.main", "client", "info", "--address",
+        info = [sys.executable, "-m", "insight_cli.main", "client", "info", "--address",
                 sc.grpc_address, "--root-cert", str(pki.ca)]
         ok = subprocess.run([*info, "--token-file", str(tmp_path / "token")], capture_output=True,
                             text=True, timeout=120)

@@ -17,7 +17,7 @@ NO_SIM = "the sim extra is not installed (pip install 'insight-sidecar[sim]')"
 pytest.importorskip("metaworld", reason=NO_SIM)
 pytest.importorskip("tokenizers", reason=NO_SIM)
 
-from insight_core.cli.main import main  # noqa: E402
+from insight_cli.main import main  # noqa: E402
 from insight_core.contract import DEFAULT_CONTRACT  # noqa: E402
 from insight_core.features import features_from_topk  # noqa: E402
 from insight_core.research.datasets import read_dataset  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from insight_core.cli.main import main
+from insight_cli.main import main
 
 
 def fake_run(folder: Path, f1: float) -> Path:

@@ -99,9 +99,9 @@ def reply_json(step: int, key: str, r: object) -> str:
 def _score(args: argparse.Namespace) -> int:
     import grpc
 
+    from insight_cli.npz_input import read_feature_steps
     from insight_client.payload import features_request
     from insight_client.zenoh_client import ZenohCallError
-    from insight_core.cli.npz_input import read_feature_steps
 
     check_address(args.address, args.transport)
     if args.end and args.transport == "zenoh":

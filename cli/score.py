@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _score(args: argparse.Namespace) -> int:
-    from insight_core.cli.npz_input import read_feature_steps
+    from insight_cli.npz_input import read_feature_steps
     from insight_core.default_model import default_model_path
     from insight_core.scoring import Scorer
 

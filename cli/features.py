@@ -46,7 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _features(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from insight_core.cli.npz_input import check_out_path, read_npz
+    from insight_cli.npz_input import check_out_path, read_npz
     from insight_core.features import features_from_logits
 
     contract = contract_from_args(args)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from insight_core.cli.features import add_contract_args, contract_from_args
+from insight_cli.features import add_contract_args, contract_from_args
 from insight_core.errors import InsightError
 
 

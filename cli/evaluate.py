@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from insight_core.cli.train import add_train_args, train_config_from_args
+from insight_cli.train import add_train_args, train_config_from_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
