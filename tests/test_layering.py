@@ -1,7 +1,12 @@
-"""Imports point one way (docs/architecture.md): the runtime never needs the research pipeline.
+"""Imports point one way (docs/architecture.md, the package map):
 
-Checked on the source's import statements (ast), function-level imports included. The two lists
-are the proposed `insight_core` / `insight_core.research` split; a module in neither is not checked.
+    insight_cli  ->  insight_server, insight_sim, insight_client, insight_core.research, insight_core
+    insight_core.research  ->  insight_core (the runtime)        insight_sim  ->  insight_core.research
+    insight_server  ->  insight_core, insight_client (its fleet simulator also insight_core.research)
+    insight_client  ->  insight_core.contract, insight_core.errors   insight_sim.demo  ->  insight_client
+
+Checked on the source's import statements (ast), function-level imports included. Every module of
+insight_core is named in RUNTIME or RESEARCH, so a new module has to be placed on the map.
 """
 
 from __future__ import annotations
@@ -11,14 +16,17 @@ from pathlib import Path
 
 import pytest
 
-CORE = Path(__file__).resolve().parents[1] / "insight_core"
+ROOT = Path(__file__).resolve().parents[1]
+CORE = ROOT / "insight_core"
 RUNTIME = ("errors", "contract", "features", "features_torch", "model_config", "models", "checkpoint",
            "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
             "eval_config", "train", "conformal", "metrics", "evalstats", "evaluate", "pipeline", "report",
-            "plots", "synthetic",
-            "from_recordings", "lerobot_io", "promote")
-OTHER_PACKAGES = ("insight_server", "insight_client", "insight_sim")
+            "plots", "synthetic", "from_recordings", "lerobot_io", "promote")
+# The robot SDK may use these two runtime modules and nothing else of the project's.
+CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors")
+# The one server module that may use the research pipeline: the load generator replays datasets.
+SERVER_RESEARCH_USERS = ("fleet",)
 
 
 def imported(path: Path) -> set[str]:
@@ -32,14 +40,70 @@ def imported(path: Path) -> set[str]:
     return names
 
 
-@pytest.mark.parametrize("module", [m for m in RUNTIME if (CORE / f"{m}.py").exists()])
-def test_runtime_imports_no_research_module(module: str) -> None:
-    bad = {n for n in imported(CORE / f"{module}.py")
-           if n.removeprefix("insight_core.") in RESEARCH and n.startswith("insight_core.")}
-    assert not bad, f"insight_core.{module} imports research modules {sorted(bad)}"
+def project(names: set[str]) -> set[str]:
+    return {n for n in names if n.split(".")[0].startswith("insight_")}
 
 
-@pytest.mark.parametrize("path", sorted(CORE.glob("*.py")), ids=lambda p: p.stem)
-def test_core_library_imports_no_other_project_package(path: Path) -> None:
-    bad = {n for n in imported(path) if n.split(".")[0] in OTHER_PACKAGES}
-    assert not bad, f"insight_core.{path.stem} imports {sorted(bad)}"
+def under(name: str, *packages: str) -> bool:
+    return any(name == p or name.startswith(f"{p}.") for p in packages)
+
+
+def modules(folder: str) -> list[Path]:
+    return sorted(p for p in (ROOT / folder).rglob("*.py") if "proto" not in p.relative_to(ROOT).parts)
+
+
+def ids(path: Path) -> str:
+    return str(path.relative_to(ROOT))
+
+
+def test_every_core_module_is_on_the_map() -> None:
+    assert sorted(p.stem for p in CORE.glob("*.py") if p.stem != "__init__") == sorted(RUNTIME)
+    research = sorted(p.stem for p in (CORE / "research").glob("*.py") if p.stem != "__init__")
+    assert research == sorted(RESEARCH)
+
+
+@pytest.mark.parametrize("path", sorted(CORE.glob("*.py")), ids=ids)
+def test_runtime_imports_only_the_runtime(path: Path) -> None:
+    bad = {n for n in project(imported(path))
+           if not under(n, "insight_core") or under(n, "insight_core.research")}
+    assert not bad, f"{ids(path)} (runtime) imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", sorted((CORE / "research").glob("*.py")), ids=ids)
+def test_research_imports_only_insight_core(path: Path) -> None:
+    bad = {n for n in project(imported(path)) if not under(n, "insight_core")}
+    assert not bad, f"{ids(path)} (research) imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", modules("client"), ids=ids)
+def test_robot_sdk_imports_only_itself_and_the_contract(path: Path) -> None:
+    bad = {n for n in project(imported(path)) if not under(n, "insight_client", *CLIENT_MAY_USE)}
+    assert not bad, f"{ids(path)} (robot SDK) imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", modules("server"), ids=ids)
+def test_server_imports_no_research_on_the_service_path(path: Path) -> None:
+    names = project(imported(path))
+    assert not {n for n in names if under(n, "insight_cli", "insight_sim")}, sorted(names)
+    if path.stem not in SERVER_RESEARCH_USERS:
+        bad = {n for n in names if under(n, "insight_core.research")}
+        assert not bad, f"{ids(path)} (sidecar) imports research modules {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", modules("sim"), ids=ids)
+def test_sim_imports_no_server_or_cli_and_only_its_demo_uses_the_sdk(path: Path) -> None:
+    names = project(imported(path))
+    allowed = ("insight_core", "insight_sim", *(("insight_client",) if "demo" in path.parts else ()))
+    bad = {n for n in names if not under(n, *allowed)}
+    assert not bad, f"{ids(path)} imports {sorted(bad)}"
+
+
+def test_the_command_table_names_only_insight_cli_modules() -> None:
+    from insight_cli.main import COMMANDS
+
+    assert all(c.module.startswith("insight_cli.") and (ROOT / "cli" / f"{c.module[12:]}.py").exists()
+               for c in COMMANDS), [c.module for c in COMMANDS]
+    # and no command module is left outside the CLI package
+    strays = [ids(p) for folder in ("insight_core", "server", "client", "sim") for p in modules(folder)
+              if "def add_parser(" in p.read_text()]
+    assert not strays, strays
