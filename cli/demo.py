@@ -15,9 +15,14 @@ Needs a source checkout with the `sim`, `server` and `openpi` extras.
 from __future__ import annotations
 
 import argparse
+import atexit
+import functools
 import logging
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from insight_core.errors import InsightError
@@ -26,7 +31,8 @@ CACHE = Path.home() / ".cache" / "insight-demo"
 ROOT = Path(__file__).resolve().parents[1]  # the source checkout (cli/ is insight_cli)
 ROBOT_PACKAGES = ("openpi-client", "typing-extensions", "packaging", "numpy<2", "grpcio>=1.85.4",
                   "protobuf>=7.35.1,<8")
-PROBE = "import openpi_client.websocket_client_policy, metaworld, grpc, insight_sim.tasks, insight_client"
+PROBE = ("import openpi_client.websocket_client_policy, metaworld, grpc, insight_sim.demo.robot, "
+         "insight_client")
 log = logging.getLogger(__name__)
 
 
@@ -47,13 +53,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_demo)
 
 
+@functools.cache
+def robot_env() -> dict[str, str]:
+    """The robot's environment: this checkout's packages first on its path.
+
+    The robot venv is cached per user, and its editable install points at the checkout that
+    created it; with this PYTHONPATH the robot runs the code of the checkout that runs the demo.
+    """
+    links = Path(tempfile.mkdtemp(prefix="insight-demo-path-"))
+    atexit.register(shutil.rmtree, links, ignore_errors=True)
+    for name, folder in (("insight_core", "insight_core"), ("insight_client", "client"),
+                         ("insight_sim", "sim")):
+        (links / name).symlink_to(ROOT / folder)
+    path = [str(links), *filter(None, [os.environ.get("PYTHONPATH")])]
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+
+
 def robot_python(venv_dir: Path) -> Path:
     """The robot venv's python, created and filled from the package index on first use."""
     import importlib.metadata as md
     import venv
 
     py = venv_dir / "bin" / "python"
-    if py.exists() and subprocess.run([str(py), "-c", PROBE], capture_output=True).returncode == 0:
+    probe = [str(py), "-c", PROBE]
+    if py.exists() and subprocess.run(probe, capture_output=True, env=robot_env()).returncode == 0:
         return py
     log.info("creating the robot venv (openpi-client, metaworld, numpy < 2) in %s", venv_dir)
     venv.create(venv_dir, with_pip=True, clear=True)
@@ -104,7 +127,7 @@ def _run_robot(py: Path, port: int, sidecar: str, args: argparse.Namespace) -> i
     cmd = [str(py), "-m", "insight_sim.demo.robot", "--port", str(port), "--sidecar", sidecar,
            "--episodes", str(args.episodes), "--setting", args.setting, "--mode", args.mode,
            "--seed", str(args.seed)]
-    robot = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    robot = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=robot_env())
     for line in robot.stdout:
         sys.stdout.write(line)
         sys.stdout.flush()
