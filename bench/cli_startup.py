@@ -1,9 +1,11 @@
 """`insight --help` and every command's `--help`: wall time, before and after the lazy CLI.
 
 Both entry points run in the same invocation, interleaved, on the same machine: the current
-`cli/main.py` (insight_cli.main) and the one at `--baseline` (a git revision, default the commit before
-the lazy command table), taken from git into a temp folder and run with the same interpreter and
-the same installed packages. Each figure is the median of `--repeats` fresh processes.
+`cli/main.py` (insight_cli.main) and the one at `--baseline` (a git revision, default the commit
+before the lazy command table). The baseline's whole tree is taken from git into a temp folder
+(`git archive`) and its entry point runs there, on that tree's own packages (the package split
+moved every command module), with the same interpreter and the same installed third-party
+packages. Each figure is the median of `--repeats` fresh processes.
 
     python bench/cli_startup.py [--repeats 5] [--baseline d1b54d3]   # -> bench/results/cli_startup.json
 """
@@ -11,12 +13,14 @@ the same installed packages. Each figure is the median of `--repeats` fresh proc
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -33,15 +37,40 @@ PROBE = (
 )
 
 
-def run_once(main_py: Path, argv: list[str]) -> tuple[float, bool, bool]:
+def run_once(main_py: Path, argv: list[str], tree: Path = ROOT,
+             env: dict[str, str] | None = None) -> tuple[float, bool, bool]:
     """Seconds, whether torch was imported, and whether the help text was printed."""
     t0 = time.perf_counter()
     done = subprocess.run([sys.executable, "-c", PROBE, str(main_py), *argv], capture_output=True,
-                          text=True, cwd=ROOT, timeout=120)
+                          text=True, cwd=tree, env=env, timeout=120)
     seconds = time.perf_counter() - t0
     if "TORCH=" not in done.stderr:
         raise RuntimeError(f"{main_py} {argv}: {done.stderr.strip()[-500:]}")
     return seconds, "TORCH=1" in done.stderr, done.stdout.startswith("usage:")
+
+
+def baseline_tree(rev: str, dest: Path) -> tuple[Path, Path, dict[str, str]]:
+    """`rev`'s entry point, its tree (under `dest`), and an environment in which its packages import.
+
+    insight_core comes from the working directory (the tree); the folders whose import names
+    differ (server/, client/, sim/, and cli/ after the split) are linked under their names on
+    PYTHONPATH, ahead of this checkout's editable install.
+    """
+    tree, links = dest / "tree", dest / "links"
+    tree.mkdir()
+    links.mkdir()
+    archive = subprocess.run(["git", "archive", "--format=tar", rev], cwd=ROOT, capture_output=True,
+                             check=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(tree, filter="data")
+    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_sim", "sim"),
+                         ("insight_cli", "cli")):
+        if (tree / folder).is_dir():
+            (links / name).symlink_to(tree / folder)
+    main_py = tree / "cli" / "main.py"
+    if not main_py.exists():
+        main_py = tree / "insight_core" / "cli" / "main.py"
+    return main_py, tree, {**os.environ, "PYTHONPATH": str(links)}
 
 
 def main() -> None:
@@ -55,10 +84,9 @@ def main() -> None:
     from insight_cli.main import COMMANDS
 
     with tempfile.TemporaryDirectory() as tmp:
-        before = Path(tmp) / "main_before.py"
-        before.write_text(subprocess.run(["git", "show", f"{args.baseline}:insight_core/cli/main.py"],
-                                         cwd=ROOT, capture_output=True, text=True, check=True).stdout)
-        after = ROOT / "cli" / "main.py"
+        # label -> (entry point, the tree it runs in, its environment)
+        where = {"before": baseline_tree(args.baseline, Path(tmp)),
+                 "after": (ROOT / "cli" / "main.py", ROOT, None)}
         invocations = [["--help"]] + [[c.name, "--help"] for c in COMMANDS]
         rows = []
         for argv in invocations:
@@ -67,8 +95,8 @@ def main() -> None:
             row = {"argv": " ".join(["insight", *argv])}
             try:
                 for _ in range(args.repeats):  # interleaved, so load changes hit both alike
-                    for label, path in (("before", before), ("after", after)):
-                        seconds, torch_loaded[label], helped[label] = run_once(path, argv)
+                    for label, (path, tree, env) in where.items():
+                        seconds, torch_loaded[label], helped[label] = run_once(path, argv, tree, env)
                         times[label].append(seconds)
             except RuntimeError as e:  # the shared tree may hold a half-edited module: say so
                 rows.append({**row, "error": str(e)[-300:]})
