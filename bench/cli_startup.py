@@ -1,7 +1,7 @@
 """`insight --help` and every command's `--help`: wall time, before and after the lazy CLI.
 
 Both entry points run in the same invocation, interleaved, on the same machine: the current
-`cli/main.py` (insight_cli.main) and the one at `--baseline` (a git revision, default the commit
+`insight_cli/main.py` and the one at `--baseline` (a git revision, default the commit
 before the lazy command table). The baseline's whole tree is taken from git into a temp folder
 (`git archive`) and its entry point runs there, on that tree's own packages (the package split
 moved every command module), with the same interpreter and the same installed third-party
@@ -52,9 +52,9 @@ def run_once(main_py: Path, argv: list[str], tree: Path = ROOT,
 def baseline_tree(rev: str, dest: Path) -> tuple[Path, Path, dict[str, str]]:
     """`rev`'s entry point, its tree (under `dest`), and an environment in which its packages import.
 
-    insight_core comes from the working directory (the tree); the folders whose import names
-    differ (server/, client/, sim/, and cli/ after the split) are linked under their names on
-    PYTHONPATH, ahead of this checkout's editable install.
+    insight_core (and insight_cli, after the split) come from the working directory (the tree);
+    the folders whose import names differ (server/, client/, sim/) are linked under their names
+    on PYTHONPATH, ahead of this checkout's editable install.
     """
     tree, links = dest / "tree", dest / "links"
     tree.mkdir()
@@ -63,11 +63,10 @@ def baseline_tree(rev: str, dest: Path) -> tuple[Path, Path, dict[str, str]]:
                              check=True).stdout
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(tree, filter="data")
-    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_sim", "sim"),
-                         ("insight_cli", "cli")):
+    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_sim", "sim")):
         if (tree / folder).is_dir():
             (links / name).symlink_to(tree / folder)
-    main_py = tree / "cli" / "main.py"
+    main_py = tree / "insight_cli" / "main.py"
     if not main_py.exists():
         main_py = tree / "insight_core" / "cli" / "main.py"
     return main_py, tree, {**os.environ, "PYTHONPATH": str(links)}
@@ -86,7 +85,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         # label -> (entry point, the tree it runs in, its environment)
         where = {"before": baseline_tree(args.baseline, Path(tmp)),
-                 "after": (ROOT / "cli" / "main.py", ROOT, None)}
+                 "after": (ROOT / "insight_cli" / "main.py", ROOT, None)}
         invocations = [["--help"]] + [[c.name, "--help"] for c in COMMANDS]
         rows = []
         for argv in invocations:

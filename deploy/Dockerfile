@@ -13,7 +13,7 @@ COPY insight_core ./insight_core
 COPY server ./server
 COPY client ./client
 COPY sim ./sim
-COPY cli ./cli
+COPY insight_cli ./insight_cli
 COPY proto ./proto
 RUN pip wheel --no-cache-dir --wheel-dir /wheels --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}" \
  && pip wheel --no-cache-dir --wheel-dir /wheels ".[server]"

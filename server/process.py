@@ -4,7 +4,7 @@ The chosen ports are read from the sidecar's own JSON log line `sidecar serving`
 races for a port. The process is optionally pinned to one CPU and always stopped on exit.
 `v1_tree` runs another checkout's sidecar instead (benchmarks compare engines in one run): its
 folder must hold insight_core/, server/ and client/ (e.g. `git worktree add /tmp/v1 d1b54d3`), and
-cli/ if it is a checkout from after the package split (its entry point is then insight_cli.main).
+insight_cli/ if it is a checkout from after the package split (its entry point is then insight_cli.main).
 """
 
 from __future__ import annotations
@@ -110,16 +110,15 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
 
 
 def _v1_entry(tree: Path) -> str:
-    """`tree`'s entry point: insight_cli.main (cli/) since the package split, insight_core.cli.main before."""
-    return "insight_cli.main" if (tree / "cli" / "main.py").exists() else "insight_core.cli.main"
+    """`tree`'s entry point: insight_cli.main since the package split, insight_core.cli.main before."""
+    return "insight_cli.main" if (tree / "insight_cli" / "main.py").exists() else "insight_core.cli.main"
 
 
 def _v1_path(tree: Path) -> str:
-    """A PYTHONPATH under which `tree`'s server/, client/ (and cli/ where it has one) import as
-    insight_server, insight_client (and insight_cli); insight_core comes from the working
-    directory, `tree`."""
+    """A PYTHONPATH under which `tree`'s server/ and client/ import as insight_server and
+    insight_client (insight_core, and insight_cli where it has one, come from the working
+    directory, `tree`)."""
     links = Path(tempfile.mkdtemp(prefix="insight-v1-path-"))
-    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_cli", "cli")):
-        if (tree / folder).is_dir():
-            (links / name).symlink_to(tree / folder)
+    for name, folder in (("insight_server", "server"), ("insight_client", "client")):
+        (links / name).symlink_to(tree / folder)
     return str(links)

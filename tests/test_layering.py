@@ -101,7 +101,7 @@ def test_sim_imports_no_server_or_cli_and_only_its_demo_uses_the_sdk(path: Path)
 def test_the_command_table_names_only_insight_cli_modules() -> None:
     from insight_cli.main import COMMANDS
 
-    assert all(c.module.startswith("insight_cli.") and (ROOT / "cli" / f"{c.module[12:]}.py").exists()
+    assert all(c.module.startswith("insight_cli.") and (ROOT / "insight_cli" / f"{c.module[12:]}.py").exists()
                for c in COMMANDS), [c.module for c in COMMANDS]
     # and no command module is left outside the CLI package
     strays = [ids(p) for folder in ("insight_core", "server", "client", "sim") for p in modules(folder)

@@ -28,7 +28,7 @@ from pathlib import Path
 from insight_core.errors import InsightError
 
 CACHE = Path.home() / ".cache" / "insight-demo"
-ROOT = Path(__file__).resolve().parents[1]  # the source checkout (cli/ is insight_cli)
+ROOT = Path(__file__).resolve().parents[1]  # the source checkout
 ROBOT_PACKAGES = ("openpi-client", "typing-extensions", "packaging", "numpy<2", "grpcio>=1.85.4",
                   "protobuf>=7.35.1,<8")
 PROBE = ("import openpi_client.websocket_client_policy, metaworld, grpc, insight_sim.demo.robot, "
