@@ -22,7 +22,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from insight_core.config_io import to_dict
-from insight_core.datasets import read_dataset
+from insight_core.research.datasets import read_dataset
 from insight_core.errors import InsightError
 from insight_sim.bc import POLICY_JSON, BCConfig
 from insight_sim.collect import CollectConfig, collect

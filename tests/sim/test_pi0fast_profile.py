@@ -137,7 +137,7 @@ def test_the_default_profile_is_the_default_build() -> None:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     pytest.importorskip("metaworld", reason=NO_SIM)
-    from insight_core.cli.main import main
+    from insight_cli.main import main
 
     root = tmp_path_factory.mktemp("pi0fast")
     for name in ("a", "b"):
@@ -149,7 +149,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 @pytest.mark.slow
 def test_the_tiny_build_records_its_profile_and_carries_tens_of_tokens(tiny: tuple[Path, Path]) -> None:
-    from insight_core.datasets import read_dataset
+    from insight_core.research.datasets import read_dataset
     from insight_sim.tasks import SETTINGS
 
     record = json.loads((tiny[0] / "build.json").read_text())
@@ -172,7 +172,7 @@ def test_the_tiny_build_records_its_profile_and_carries_tens_of_tokens(tiny: tup
 
 @pytest.mark.slow
 def test_the_tiny_build_is_deterministic_under_its_seed(tiny: tuple[Path, Path]) -> None:
-    from insight_core.datasets import read_dataset
+    from insight_core.research.datasets import read_dataset
     from insight_sim.tasks import SETTINGS
 
     a, b = (json.loads((p / "build.json").read_text()) for p in tiny)
