@@ -24,14 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-NAMES = {
-    "insight-strong": "Strong Superv.",
-    "insight-weak": "Weak Superv.",
-    "cp-s-entropy": "CP-S (entropy)",
-    "cp-s-perplexity": "CP-S (perplex)",
-    "cp-w-entropy": "CP-W (entropy)",
-    "cp-w-perplexity": "CP-W (perplex)",
-}
+from insight_core.research.report import NAMES  # the methods' display names, as in tables.md
+
 # (setting, test labels) -> the paper's appendix table
 PAPER_TABLES = {
     ("in_distribution", "strong"): "tab:help_detection_test_strong_foldwise",

@@ -22,8 +22,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from insight_core.config_io import to_dict
-from insight_core.research.datasets import read_dataset
 from insight_core.errors import InsightError
+from insight_core.research.datasets import read_dataset
 from insight_sim.bc import POLICY_JSON, BCConfig
 from insight_sim.collect import CollectConfig, collect
 from insight_sim.signal import setting_figures

@@ -145,16 +145,21 @@ class ActionTokenPolicy(nn.Module):
         out_ids, out_logits = [], []
         for step in range(c.max_new_tokens):
             z = self(obs[None], task.reshape(1), tokens)[0, -1].clone()  # (V,)
-            z[c.bos_id] = float("-inf")
-            if step < MIN_NEW_TOKENS - 1:
-                z[c.eos_id] = float("-inf")
-            nxt = int(torch.argmax(z))
+            nxt = self._pick(z, step)
             out_ids.append(nxt)
             out_logits.append(z)
             if nxt == c.eos_id:
                 break
             tokens = torch.cat([tokens, torch.tensor([[nxt]])], dim=1)
         return out_ids, torch.stack(out_logits)
+
+    def _pick(self, z: torch.Tensor, step: int) -> int:
+        """The greedy token from step `step`'s logits `z (V,)`, masked in place: never BOS, and no
+        EOS before MIN_NEW_TOKENS."""
+        z[self.config.bos_id] = float("-inf")
+        if step < MIN_NEW_TOKENS - 1:
+            z[self.config.eos_id] = float("-inf")
+        return int(torch.argmax(z))
 
     # -- cached decoding (PolicyConfig.cached_decoding) --------------------------------------------
     def _attend(self, x: torch.Tensor, cache: list) -> torch.Tensor:
@@ -191,10 +196,7 @@ class ActionTokenPolicy(nn.Module):
         for step in range(c.max_new_tokens):
             h = self._attend(x, cache)[-1]  # (D,)
             z = self.lm_head(self.norm(h)).clone()  # (V,)
-            z[c.bos_id] = float("-inf")
-            if step < MIN_NEW_TOKENS - 1:
-                z[c.eos_id] = float("-inf")
-            nxt = int(torch.argmax(z))
+            nxt = self._pick(z, step)
             out_ids.append(nxt)
             out_logits.append(z)
             if nxt == c.eos_id:

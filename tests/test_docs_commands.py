@@ -66,18 +66,19 @@ def test_readme_setup_then_tour_in_a_fresh_venv(tmp_path: Path) -> None:
     """A venv with nothing in it, the README's set-up command, then the tour with its `insight`.
 
     The prerequisite (PyTorch's CPU build from PyTorch's index) is met from this machine's pip
-    sources with the pin CI uses. The venv is made once and reused (editable install: it follows
-    the tree); $INSIGHT_README_VENV moves it.
+    sources with the pin CI uses. The venv and its torch are made once and reused
+    ($INSIGHT_README_VENV moves it); the set-up command runs every time, so the editable install
+    is this tree's, with this tree's packages and entry point (a clone elsewhere, a moved module).
     """
     cache = Path.home() / ".cache" / "insight-tests" / "readme-venv"
     root = Path(os.environ.get("INSIGHT_README_VENV", cache))
     py = root / "bin" / "python"
-    if not (root / "bin" / "insight").exists():
+    pip = f"{py} -m pip install -q --disable-pip-version-check"
+    if not py.exists():
         venv.create(root, with_pip=True, clear=True)
-        pip = f"{py} -m pip install -q --disable-pip-version-check"
         subprocess.run(f"{pip} torch==2.13.0", shell=True, check=True, timeout=900)
-        command = setup_command().replace("pip install", pip, 1)
-        subprocess.run(command, shell=True, check=True, cwd=ROOT, timeout=900)
+    command = setup_command().replace("pip install", pip, 1)
+    subprocess.run(command, shell=True, check=True, cwd=ROOT, timeout=900)
     done = subprocess.run([str(py), str(ROOT / "tests" / "readme_tour.py"), str(tmp_path)],
                           capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
