@@ -6,12 +6,13 @@ One model thread runs every batched forward pass; one lock keeps the model to on
   queued and the model is idle, else queues the step and waits for its batch.
 - `score_async` (the gRPC event loop) runs a lone step inline too: when the model is idle,
   nothing is queued and the previous step arrived at least `inline_gap_s` before (a robot at its
-  cadence, a small fleet; 0 turns it off). Under load steps arrive closer than that, and each is handed to the
-  model thread, which batches across robots while the loop keeps answering health and other
-  calls. The hand-off costs two thread wake-ups and a GIL switch, measured at 1-2 ms per step
-  at 10 Hz on a loaded 2-core machine (docs/serving-engine.md): that is why a lone step skips
-  it. The price: while a lone step runs inline (one forward pass, about a millisecond) the loop
-  answers nothing else; a model slow enough for that to matter wants `inline_gap_s` = 0.
+  cadence, a small fleet; 0 turns it off). Under load steps arrive closer than that, and each is
+  handed to the model thread, which batches across robots while the loop keeps answering health
+  and other calls. The hand-off costs two thread wake-ups and a GIL switch, measured at 0.24 ms
+  per step at 10 Hz on a quiet 2-core machine and 1-2 ms on a loaded one (docs/serving-engine.md):
+  that is why a lone step skips it. The price: while a lone step runs inline (one forward pass,
+  about a millisecond) the loop answers nothing else; a model slow enough for that to matter
+  wants `inline_gap_s` = 0.
 
 Fairness: every robot has its own lane (at most `max_per_robot` waiting steps) and batches take
 one step per robot in turn, so one flooding robot fills its own lane, not the queue. Bucketing:
