@@ -35,7 +35,7 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.errors import DeadlineExceeded, Malformed
 from insight_server.models import ReloadResult
-from insight_server.routing import FORWARDED, Router
+from insight_server.routing import FORWARDED, RELAY_MARGIN_S, Router
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ class HelpServicer:
                      transport: str, reply_type: type) -> Any:
         """The owner's answer to the same bytes, or its status (counted there, not here)."""
         remaining = context.time_remaining()
-        budget = self.core.config.request_timeout_s + 1.0  # a stream's deadline covers the stream
+        budget = self.core.config.request_timeout_s + RELAY_MARGIN_S  # a stream's deadline covers the stream
         try:
             raw = await channel.unary_unary(method)(
                 data, timeout=budget if remaining is None else min(remaining, budget),

@@ -37,6 +37,7 @@ from insight_server.config import MAX_WORKERS
 
 FORWARDED = "x-insight-forwarded-transport"  # metadata: the transport the step first came in on
 BUCKETS = 4096  # robot-id buckets; two robots of one bucket share an owner
+RELAY_MARGIN_S = 1.0  # a relayed call may take the owner's request timeout plus this
 _DROP = ("user-agent", "content-type", "te", "grpc-")
 
 

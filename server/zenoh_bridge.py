@@ -34,7 +34,7 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.errors import Malformed, MessageTooLarge, Overloaded
 from insight_server.payload import check_id
-from insight_server.routing import Router
+from insight_server.routing import RELAY_MARGIN_S, Router
 from insight_server.service import ScoringCore
 
 RELAY_METHOD = "/insight.v1.HelpService/ScoreStep"  # what a relayed Zenoh step is, to its owner
@@ -172,7 +172,7 @@ class ZenohBridge:
         import grpc
 
         try:
-            budget = self.core.config.request_timeout_s + 1.0
+            budget = self.core.config.request_timeout_s + RELAY_MARGIN_S
             raw = self.router.call(owner, RELAY_METHOD, data, transport, budget)
         except grpc.RpcError as e:
             return pb.ZenohReply(error=pb.Error(code=e.code().name, message=e.details() or ""), **ids)
