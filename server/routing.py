@@ -74,14 +74,11 @@ class Claims:
         finally:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
 
-    def close(self) -> None:
-        self._map.close()
-        os.close(self._fd)
-
 
 class Router:
     """Worker `index` of `len(addresses)`; `addresses[i]` is worker i's private listener; `claims`
-    is the file made by `create_claims`."""
+    is the file made by `create_claims`. Its channels and the mapped file live as long as the
+    worker process (nothing closes them earlier)."""
 
     def __init__(self, index: int, addresses: Sequence[str], claims: str | Path, token: str):
         if not 0 <= index < len(addresses) <= MAX_WORKERS:
@@ -94,12 +91,9 @@ class Router:
         self._blocking: dict[int, grpc.Channel] = {}
         self._lock = threading.Lock()
 
-    def owner(self, robot_id: str) -> int:
-        return self._claims.owner(robot_id, self.index)
-
     def elsewhere(self, robot_id: str) -> int | None:
         """The other worker owning the robot; None when this one does (claiming it if nobody did)."""
-        i = self.owner(robot_id)
+        i = self._claims.owner(robot_id, self.index)
         return None if i == self.index else i
 
     def channel(self, robot_id: str) -> grpc.aio.Channel | None:
@@ -128,10 +122,3 @@ class Router:
         kept = tuple((k, v) for k, v in (context.invocation_metadata() or ())
                      if not k.startswith(":") and not k.startswith(_DROP) and k != FORWARDED)
         return (*kept, (FORWARDED, transport))
-
-    async def close(self) -> None:
-        for ch in self._channels.values():
-            await ch.close()
-        for blocking in self._blocking.values():
-            blocking.close()
-        self._claims.close()
