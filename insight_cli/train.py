@@ -33,6 +33,12 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold-value", type=float, default=c.threshold_value, help="fixed probability")
     p.add_argument("--augment", type=int, default=c.augment, help="extra bags per episode and epoch (weak)")
     p.add_argument(
+        "--class-weight",
+        choices=["none", "balanced"],
+        default=c.class_weight,
+        help="none (the release's BCE), or balanced: help examples weigh n_negative / n_positive",
+    )
+    p.add_argument(
         "--precision",
         choices=["fp32", "bf16"],
         default=c.precision,
@@ -72,6 +78,7 @@ def train_config_from_args(args: argparse.Namespace, supervision: str) -> TrainC
         threshold=args.threshold,
         threshold_value=args.threshold_value,
         augment=args.augment,
+        class_weight=args.class_weight,
         precision=args.precision,
         model=model,
     )
@@ -103,7 +110,8 @@ def _train(args: argparse.Namespace) -> int:
         config.model,
         ds.contract,
         result.threshold,
-        Provenance(source="train", data=",".join(args.data), seed=config.seed),
+        Provenance(source="train", data=",".join(args.data), seed=config.seed,
+                   token_range=result.token_range),
     )
     save_checkpoint(args.out, result.model, meta)
     last = result.history[result.best_epoch - 1] if result.history else {}

@@ -70,6 +70,29 @@ class Provenance:
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     # insight_core version that wrote it.
     code_version: str = insight_core.__version__
+    # Fewest and most scored tokens per step (feature rows, after the contract's trim) among the
+    # training steps, if known: the range the model has seen. The sidecar counts steps outside it
+    # (`insight_out_of_range_steps_total`); they are still scored.
+    token_range: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        r = self.token_range
+        if r is None:
+            return
+        ints = isinstance(r, list | tuple) and len(r) == 2 and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in r)
+        if not ints or not 0 <= r[0] <= r[1]:
+            raise InsightError("token_range", "[fewest, most] tokens per step, 0 <= fewest <= most", r)
+        object.__setattr__(self, "token_range", (r[0], r[1]))
+
+    def out_of_range(self, n_tokens: int) -> str | None:
+        """"fewer_tokens" or "more_tokens" when a step of `n_tokens` scored tokens lies outside
+        `token_range`, else None (also when the range is unknown)."""
+        if self.token_range is None:
+            return None
+        if n_tokens < self.token_range[0]:
+            return "fewer_tokens"
+        return "more_tokens" if n_tokens > self.token_range[1] else None
 
 
 @dataclass(frozen=True)

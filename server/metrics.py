@@ -55,6 +55,10 @@ class Metrics:
                                 ["reason"], **r)
         self.non_finite = Counter("insight_non_finite_scores", "Steps whose model score was NaN or inf "
                                   "(answered fail-safe help, or refused)", **r)
+        self.out_of_range = Counter("insight_out_of_range_steps",
+                                    "Scored steps with fewer or more tokens than the model's training steps "
+                                    "(its card's token_range), by reason (fewer_tokens, more_tokens)",
+                                    ["reason"], **r)
         # A gauge rather than an Info (which multiprocess mode does not carry): same series,
         # insight_model_info{version, kind} = 1.
         self.model_info = Gauge("insight_model_info", "The model serving now", ["version", "kind"],

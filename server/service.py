@@ -197,6 +197,9 @@ class ScoringCore:
         else:
             reason = "decode_failure" if step.decode_failed else "model"
             help_ = step.decode_failed or bool(scorer.meta.threshold.decide([logit])[0])
+        outside = scorer.meta.provenance.out_of_range(len(feats.values))
+        if outside is not None:  # still scored: the model has not seen steps of this length
+            self.metrics.out_of_range.labels(outside).inc()
         session.record(step.step_index, help_, None if math.isnan(logit) else logit,
                        pool_fn(scorer))
         self.metrics.active_episodes.set(len(self.sessions))

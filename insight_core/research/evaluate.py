@@ -118,7 +118,7 @@ def predict_fold(
                     tc.model,
                     contract,
                     result.threshold,
-                    Provenance(source=f"evaluate fold {fold}", seed=tc.seed),
+                    Provenance(source=f"evaluate fold {fold}", seed=tc.seed, token_range=result.token_range),
                 )
                 save_checkpoint(models_dir / f"fold_{fold}" / method, result.model, meta)
         else:

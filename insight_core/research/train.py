@@ -56,10 +56,22 @@ class TrainResult:
     # One dict per epoch: epoch, loss, val_loss, val_f1.
     history: tuple[dict[str, float], ...]
     best_epoch: int
+    # Fewest and most scored tokens per step among the training steps (the checkpoint card's range).
+    token_range: tuple[int, int]
 
 
-def _bce(logits: np.ndarray, y: np.ndarray) -> float:
-    return float(np.mean(np.logaddexp(0.0, logits) - y * logits))
+def _bce(logits: np.ndarray, y: np.ndarray, pos_weight: float = 1.0) -> float:
+    """Mean BCE with logits, positives weighted by `pos_weight` (as torch's `pos_weight`)."""
+    extra = (pos_weight - 1.0) * y * np.logaddexp(0.0, -logits)  # exactly 0 unweighted
+    return float(np.mean(np.logaddexp(0.0, logits) - y * logits + extra))
+
+
+def positive_weight(y: np.ndarray, mode: str) -> float:
+    """The loss weight of help examples: 1 ("none"), or n_negative / n_positive ("balanced";
+    1 when either class is missing)."""
+    pos = float(np.sum(y == 1))
+    neg = float(np.sum(y == 0))
+    return neg / pos if mode == "balanced" and pos > 0 and neg > 0 else 1.0
 
 
 class MaskDropout:
@@ -142,16 +154,17 @@ def episode_logits(model: EpisodeScorer, episodes: Sequence[EpisodeRecord]) -> t
     return pooled, np.where(step_mask, padded, -np.inf).max(axis=1)
 
 
-def _validation(model, episodes: Sequence[EpisodeRecord], kind: str) -> tuple[float, np.ndarray, np.ndarray]:
+def _validation(model, episodes: Sequence[EpisodeRecord], kind: str,
+                pos_weight: float = 1.0) -> tuple[float, np.ndarray, np.ndarray]:
     """(loss, probabilities, labels) on validation: steps (strong) or whole episodes (weak)."""
     if kind == "strong":
         feats, y = labelled_steps(episodes)
         logits = step_logits(model, feats)
-        return _bce(logits, y), expit(logits), y
+        return _bce(logits, y, pos_weight), expit(logits), y
     eps = [ep for ep in episodes if ep.outcome in (0, 1)]
     ep_logit, max_step = episode_logits(model, eps)
     y = np.array([float(ep.outcome) for ep in eps])
-    return _bce(ep_logit, y), expit(max_step), y
+    return _bce(ep_logit, y, pos_weight), expit(max_step), y
 
 
 def best_f1_threshold(prob: np.ndarray, y: np.ndarray) -> float:
@@ -177,21 +190,26 @@ def train_model(
         tr, va = stratified_split(outcomes, config.val_fraction, config.seed)
         val_episodes = [episodes[i] for i in va]
         episodes = [episodes[i] for i in tr]
+    lengths = [len(s.features) for ep in episodes for s in ep.steps]
+    token_range = (min(lengths), max(lengths)) if lengths else (0, 0)
     rng = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)
     model = build_model(config.model).train()
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     params = list(model.parameters())
-    loss_fn = torch.nn.BCEWithLogitsLoss()
     if kind == "strong":
         feats, labels = labelled_steps(episodes)
         if not feats:
             raise InsightError("data", "training steps with a known strong label (0 or 1)", "none")
         table = StepTable(feats)
+        targets = np.asarray(labels)
     else:
         if not any(ep.outcome in (0, 1) for ep in episodes):
             raise InsightError("data", "training episodes with a known outcome (0 or 1)", "none")
         bag_table = BagTable(episodes)
+        targets = np.array([ep.outcome for ep in episodes])
+    pos_weight = positive_weight(targets, config.class_weight)
+    loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(pos_weight) if pos_weight != 1.0 else None)
     has_val = (
         bool(labelled_steps(val_episodes)[0])
         if kind == "strong"
@@ -227,7 +245,7 @@ def train_model(
             n += len(y)
         row = {"epoch": epoch, "loss": float(total) / max(n, 1)}
         if has_val:
-            val_loss, prob, y_val = _validation(model, val_episodes, kind)
+            val_loss, prob, y_val = _validation(model, val_episodes, kind, pos_weight)
             row |= {"val_loss": val_loss, "val_f1": from_confusion(confusion(y_val, prob >= 0.5))["f1"]}
             if val_loss < best[0]:
                 best = (val_loss, epoch, copy.deepcopy(model.state_dict()))
@@ -243,4 +261,4 @@ def train_model(
     if config.threshold == "best_f1" and has_val:
         _, prob, y_val = _validation(model, val_episodes, kind)
         value = best_f1_threshold(prob, y_val)
-    return TrainResult(model.eval(), Threshold(value, "probability"), tuple(history), best_epoch)
+    return TrainResult(model.eval(), Threshold(value, "probability"), tuple(history), best_epoch, token_range)

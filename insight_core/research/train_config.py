@@ -12,6 +12,7 @@ from insight_core.model_config import ModelConfig
 
 THRESHOLD_MODES = ("fixed", "best_f1")
 PRECISIONS = ("fp32", "bf16")
+CLASS_WEIGHTS = ("none", "balanced")
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,9 @@ class TrainConfig:
     augment: int = 1
     # Training forward pass: "fp32", or "bf16" CPU autocast (opt-in; see bench/train_speed.py).
     precision: str = "fp32"
+    # "none" (the release's plain BCE) or "balanced": help examples (steps, or failed episodes for
+    # weak) weigh n_negative / n_positive of the fit set in the training and validation loss.
+    class_weight: str = "none"
     # Model hyperparameters (the kind is set from `supervision`).
     model: ModelConfig = field(default_factory=ModelConfig)
 
@@ -52,6 +56,8 @@ class TrainConfig:
             raise InsightError("supervision", "one of ['strong', 'weak']", self.supervision)
         if self.threshold not in THRESHOLD_MODES:
             raise InsightError("threshold", f"one of {list(THRESHOLD_MODES)}", self.threshold)
+        if self.class_weight not in CLASS_WEIGHTS:
+            raise InsightError("class_weight", f"one of {list(CLASS_WEIGHTS)}", self.class_weight)
         if self.precision not in PRECISIONS:
             raise InsightError("precision", f"one of {list(PRECISIONS)}", self.precision)
         for name in ("batch_steps", "batch_episodes", "max_epochs", "patience"):

@@ -110,6 +110,9 @@ def _corruptions():
     def bad_contract(p: Path) -> None:
         _edit_json(p, contract={"top_k": 0})
 
+    def bad_token_range(p: Path) -> None:
+        _edit_json(p, provenance={"token_range": [30, 6]})
+
     def unknown_model_field(p: Path) -> None:
         doc = json.loads((p / "insight.json").read_text())
         _edit_json(p, model={**doc["model"], "d_models": 64})
@@ -146,6 +149,7 @@ def _corruptions():
         (unknown_key, "extra"),
         (bad_threshold, "threshold.value"),
         (bad_contract, "contract.top_k"),
+        (bad_token_range, "provenance.token_range"),
         (unknown_model_field, "d_models"),
         (flipped_weight_byte, "SHA-256"),
         (missing_weights, "missing"),
@@ -189,3 +193,14 @@ def test_threshold_decisions(threshold: Threshold, logits: list[float], expected
 def test_read_meta_without_loading_weights(strong: Path) -> None:
     meta, sha = read_meta(strong)
     assert meta.model.kind == "strong" and len(sha) == 64
+
+
+def test_token_range_round_trips_and_names_the_side(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    meta = CheckpointMeta(ModelConfig(), provenance=Provenance(token_range=(6, 31)))
+    path = save_checkpoint(tmp_path / "c", build_model(ModelConfig()).eval(), meta)
+    assert json.loads((path / "insight.json").read_text())["provenance"]["token_range"] == [6, 31]
+    card = read_meta(path)[0].provenance
+    assert card.token_range == (6, 31)
+    assert [card.out_of_range(n) for n in (5, 6, 31, 32)] == ["fewer_tokens", None, None, "more_tokens"]
+    assert Provenance().out_of_range(1000) is None  # an old checkpoint: the range is unknown

@@ -155,9 +155,40 @@ def test_cli_train_writes_a_checkpoint(tmp_path, capsys):
     assert meta.model.kind == "weak" and meta.model.d_ff == 64
     assert meta.threshold.value == pytest.approx(summary["threshold"])
     assert meta.provenance.source == "train" and meta.provenance.seed == 1337
+    lengths = [len(s.features) for ep in _tiny().episodes for s in ep.steps]
+    lo, hi = meta.provenance.token_range  # the fit steps' range (validation episodes are held out)
+    assert min(lengths) <= lo <= hi <= max(lengths)
     scorer = Scorer.from_checkpoint(ckpt)
     assert scorer.score([_tiny().episodes[0].steps[0].features]).logits.shape == (1,)
     assert (
         main(["train", "--supervision", "strong", "--data", str(tmp_path / "missing"), "--out", str(ckpt)])
         == 2
     )
+
+
+def test_balanced_class_weight_matches_torch_and_moves_the_scores_toward_the_rare_class():
+    from insight_core.research.train import _bce, positive_weight
+
+    y = np.array([1.0, 0, 0, 0, 1, 0])
+    assert positive_weight(y, "none") == 1.0 and positive_weight(y, "balanced") == 2.0
+    assert positive_weight(np.zeros(4), "balanced") == 1.0  # one class only: no weighting
+    logits = np.array([0.3, -1.2, 2.0, 0.1, -0.4, 5.0])
+    weighted = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(2.0))
+    torch_loss = weighted(torch.tensor(logits), torch.tensor(y))
+    assert _bce(logits, y, 2.0) == pytest.approx(float(torch_loss), rel=1e-12)
+
+    eps = list(_tiny().episodes)
+    labels = np.array([s.label for ep in eps for s in ep.steps])
+    assert 0 < labels.mean() < 0.2  # help is the rare class here: balanced weighs it up ~9x
+    held_out = synthetic_dataset(12, seed=5, steps=(4, 8), tokens=(6, 12)).episodes
+    feats = [s.features for ep in held_out for s in ep.steps]
+    probs = {}
+    for mode in ("none", "balanced"):
+        cfg = TrainConfig(lr=1e-3, max_epochs=3, val_fraction=0.0, class_weight=mode, model=SMALL)
+        probs[mode] = 1 / (1 + np.exp(-step_logits(train_model(eps, cfg, progress=False).model, feats)))
+    # Same seed, same batches: only the loss weighting differs. Early in training, before the model
+    # separates the classes, the unweighted optimum is the base rate (~0.1) and the balanced one
+    # multiplies its odds by n_neg / n_pos (~0.5): a large rise on held-out steps.
+    assert probs["balanced"].mean() > probs["none"].mean() + 0.1, {k: v.mean() for k, v in probs.items()}
+    with pytest.raises(Exception, match="class_weight"):
+        TrainConfig(class_weight="inverse")

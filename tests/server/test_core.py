@@ -278,3 +278,26 @@ def test_per_robot_labels_are_capped():
     assert value("insight_robot_help_triggers_total", {"robot": OTHER_ROBOTS}) == 2
     off = Metrics(CollectorRegistry())
     assert off.robot_steps is None and off.robot_help is None  # off unless opted in
+
+
+def test_steps_outside_the_models_token_range_are_scored_and_counted(tmp_path):
+    """A model card's token_range is what the model has seen: a shorter or longer step is still
+    answered by the model, and counted by reason so an operator sees the mismatch."""
+    from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
+    from insight_core.models import ModelConfig, build_model
+
+    torch.manual_seed(0)
+    config = ModelConfig(kind="strong")
+    path = save_checkpoint(tmp_path / "ranged", build_model(config).eval(),
+                           CheckpointMeta(config, provenance=Provenance(token_range=(10, 20))))
+    s = serve(Scorer.from_checkpoint(path), path)
+    try:
+        with HelpClient(s.address, deadline_s=5.0) as c:
+            replies = [c.score(features_request(make_steps(1, seed=n, tokens=(n, n + 1))[0], "r", "e", i))
+                       for i, n in enumerate((4, 10, 15, 20, 21, 40))]
+        assert [r.reason for r in replies] == [pb.REASON_MODEL] * 6
+        assert s.counter("insight_out_of_range_steps_total", reason="fewer_tokens") == 1
+        assert s.counter("insight_out_of_range_steps_total", reason="more_tokens") == 2
+        assert s.counter("insight_steps_scored_total", transport="grpc") == 6
+    finally:
+        s.stop()
