@@ -59,6 +59,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--save-models", action="store_true", help="write each fold's checkpoints")
     p.add_argument(
+        "--models-from",
+        help="a --save-models run folder: score its fold models instead of training (same data, "
+        "splits and recipe; the threshold is chosen anew)",
+    )
+    p.add_argument(
         "--timeline-episode", help="episode id for timeline.png (default: first failure of fold 0)"
     )
     add_train_args(p)
@@ -93,6 +98,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         decode_failed_asks=not args.ignore_decode_failures,
         save_models=args.save_models,
+        models_from=args.models_from,
     )
     data = read_datasets(args.data)
     test = read_datasets(args.test) if args.test else None

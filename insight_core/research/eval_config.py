@@ -55,6 +55,11 @@ class EvalConfig:
     decode_failed_asks: bool = True
     # Write each fold's INSIGHT checkpoints under OUT/models/fold_<k>/<method>.
     save_models: bool = False
+    # An earlier save_models run's folder: its fold models are scored instead of training again
+    # (refused unless trained on the same episodes with the same recipe); thresholds are chosen
+    # anew per `train.threshold`. One training then serves several test sets (combined and
+    # transfer train the same fold models; so do in_distribution and shift).
+    models_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.splits not in SPLITS:

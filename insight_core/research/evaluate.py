@@ -43,7 +43,8 @@ from insight_core.research.conformal import calibrate, step_scores
 from insight_core.research.eval_config import EvalConfig, train_labels
 from insight_core.research.records import EpisodeRecord, RolloutDataset
 from insight_core.research.splits import episode_folds, release_folds, release_validation
-from insight_core.research.train import step_logits, train_model
+from insight_core.research.train import choose_threshold, split_validation, step_logits, train_model
+from insight_core.research.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -103,24 +104,24 @@ def predict_fold(
             tc = dataclasses.replace(
                 config.train, supervision=kind, model=dataclasses.replace(config.train.model, kind=kind)
             )
-            t0 = time.perf_counter()
-            result = train_model(fit, tc, val_episodes=val, progress=progress, desc=f"fold {fold} {kind}")
-            training[method] = {
-                "epochs": len(result.history),
-                "best_epoch": result.best_epoch,
-                "seconds": time.perf_counter() - t0,
-            }
-            logits = step_logits(result.model, test_feats)
-            flags = result.threshold.decide(logits)
-            score, thresholds[method] = expit(logits), result.threshold.value
-            if models_dir is not None:
-                meta = CheckpointMeta(
-                    tc.model,
-                    contract,
-                    result.threshold,
-                    Provenance(source=f"evaluate fold {fold}", seed=tc.seed, token_range=result.token_range),
-                )
-                save_checkpoint(models_dir / f"fold_{fold}" / method, result.model, meta)
+            fit_m, val_m = (fit, list(val)) if val is not None else split_validation(fit, tc)
+            key = training_key(method, tc, fit_m, val_m)
+            if config.models_from is not None:
+                model, training[method] = _trained_elsewhere(Path(config.models_from), fold, method, key)
+                threshold = choose_threshold(model, val_m, tc)
+            else:
+                t0 = time.perf_counter()
+                result = train_model(fit_m, tc, val_episodes=val_m, progress=progress,
+                                     desc=f"fold {fold} {kind}")
+                model, threshold = result.model, result.threshold
+                training[method] = {"epochs": len(result.history), "best_epoch": result.best_epoch,
+                                    "seconds": time.perf_counter() - t0}
+                if models_dir is not None:
+                    _save_fold_model(models_dir / f"fold_{fold}", method, result, tc, contract,
+                                     {"training_key": key, "training": training[method]})
+            logits = step_logits(model, test_feats)
+            flags = threshold.decide(logits)
+            score, thresholds[method] = expit(logits), threshold.value
         else:
             trigger = calibrate(config.conformal(method), _episode_inputs(train))
             score = step_scores(test_feats, trigger.config.score)
@@ -130,6 +131,48 @@ def predict_fold(
 
 
 FOLDS_DIR = "folds"
+
+
+def training_key(method: str, config: TrainConfig, fit: Sequence[EpisodeRecord],
+                 val: Sequence[EpisodeRecord]) -> str:
+    """Hash of what determines a fold's trained weights: the method, the training recipe (less
+    the threshold, which is chosen after training) and the fit and validation episodes."""
+    recipe = {k: v for k, v in to_dict(config).items() if k not in ("threshold", "threshold_value")}
+    doc = {
+        "method": method,
+        "train": recipe,
+        "fit": [(ep.episode_id, len(ep.steps)) for ep in fit],
+        "val": [(ep.episode_id, len(ep.steps)) for ep in val],
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _save_fold_model(folder: Path, method: str, result, config: TrainConfig, contract, record: dict) -> None:
+    """FOLDER/<method>/ (the checkpoint) and FOLDER/<method>.json (its training key and record)."""
+    provenance = Provenance(source=f"evaluate {folder.name}", seed=config.seed,
+                            token_range=result.token_range)
+    meta = CheckpointMeta(config.model, contract, result.threshold, provenance)
+    save_checkpoint(folder / method, result.model, meta)
+    (folder / f"{method}.json").write_text(json.dumps(record, indent=1) + "\n")
+
+
+def _trained_elsewhere(run: Path, fold: int, method: str, key: str):
+    """(model, training record) of `method` in fold `fold` of an earlier `--save-models` run,
+    refused unless it was trained on the same episodes with the same recipe."""
+    from insight_core.checkpoint import load_checkpoint
+
+    record_path = run / "models" / f"fold_{fold}" / f"{method}.json"
+    if not record_path.is_file():
+        raise InsightError("models_from", f"a --save-models run folder holding {record_path}", "no such file")
+    record = json.loads(record_path.read_text())
+    if record.get("training_key") != key:
+        raise InsightError(
+            str(record_path),
+            "a model trained on this fold's episodes with this recipe (same data, splits, folds, seed)",
+            "one trained on other episodes or with another recipe",
+        )
+    model, _ = load_checkpoint(run / "models" / f"fold_{fold}" / method)
+    return model, record["training"]
 
 
 def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None) -> str:

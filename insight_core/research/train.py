@@ -186,10 +186,7 @@ def train_model(
     """Train on `episodes` (validation split from them unless `val_episodes` is given)."""
     kind = config.supervision
     if val_episodes is None:
-        outcomes = np.array([ep.outcome for ep in episodes])
-        tr, va = stratified_split(outcomes, config.val_fraction, config.seed)
-        val_episodes = [episodes[i] for i in va]
-        episodes = [episodes[i] for i in tr]
+        episodes, val_episodes = split_validation(episodes, config)
     lengths = [len(s.features) for ep in episodes for s in ep.steps]
     token_range = (min(lengths), max(lengths)) if lengths else (0, 0)
     rng = np.random.default_rng(config.seed)
@@ -210,11 +207,7 @@ def train_model(
         targets = np.array([ep.outcome for ep in episodes])
     pos_weight = positive_weight(targets, config.class_weight)
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(pos_weight) if pos_weight != 1.0 else None)
-    has_val = (
-        bool(labelled_steps(val_episodes)[0])
-        if kind == "strong"
-        else any(ep.outcome in (0, 1) for ep in val_episodes)
-    )
+    has_val = has_labels(val_episodes, kind)
     bf16 = config.precision == "bf16"
     dropout = MaskDropout(config.seed)
     best = (float("inf"), 0, copy.deepcopy(model.state_dict()))
@@ -257,8 +250,34 @@ def train_model(
     if has_val:
         model.load_state_dict(best[2])
     best_epoch = best[1] if has_val else len(history)
+    threshold = choose_threshold(model, val_episodes, config)
+    return TrainResult(model.eval(), threshold, tuple(history), best_epoch, token_range)
+
+
+def has_labels(episodes: Sequence[EpisodeRecord], kind: str) -> bool:
+    """Whether `episodes` hold a label `kind` training can use: a step label (strong) or a known
+    outcome (weak)."""
+    if kind == "strong":
+        return bool(labelled_steps(episodes)[0])
+    return any(ep.outcome in (0, 1) for ep in episodes)
+
+
+def split_validation(
+    episodes: Sequence[EpisodeRecord], config: TrainConfig
+) -> tuple[list[EpisodeRecord], list[EpisodeRecord]]:
+    """(fit, validation) episodes: a `val_fraction` share stratified by outcome, seeded."""
+    outcomes = np.array([ep.outcome for ep in episodes])
+    tr, va = stratified_split(outcomes, config.val_fraction, config.seed)
+    return [episodes[i] for i in tr], [episodes[i] for i in va]
+
+
+def choose_threshold(
+    model: StepScorer | EpisodeScorer, val_episodes: Sequence[EpisodeRecord], config: TrainConfig
+) -> Threshold:
+    """The decision threshold of a trained model: `threshold_value`, or ("best_f1") the best F1
+    on the validation episodes (the fixed value when there are none)."""
     value = config.threshold_value
-    if config.threshold == "best_f1" and has_val:
-        _, prob, y_val = _validation(model, val_episodes, kind)
+    if config.threshold == "best_f1" and has_labels(val_episodes, config.supervision):
+        _, prob, y_val = _validation(model, val_episodes, config.supervision)
         value = best_f1_threshold(prob, y_val)
-    return TrainResult(model.eval(), Threshold(value, "probability"), tuple(history), best_epoch, token_range)
+    return Threshold(value, "probability")

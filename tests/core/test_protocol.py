@@ -153,3 +153,41 @@ def test_cli_evaluate_release_splits_in_parallel_then_resumes(data, tmp_path, ca
     assert "resuming: folds [0, 1, 2]" in caplog.text
     second = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert _rows(second) == _rows(first)
+
+
+@pytest.mark.parametrize("splits", ["release", "project"])
+def test_saved_fold_models_serve_another_test_set_without_training(data, tmp_path, splits):
+    """Combined and transfer (like in_distribution and shift) train the same fold models: a
+    --save-models run's models score a second test set and give what training again would."""
+    insight = ("insight-strong", "insight-weak")
+    saved = EvalConfig(folds=3, train=TINY, splits=splits, methods=insight, save_models=True)
+    run_folds(data, saved, out=tmp_path / "cv", progress=False)
+    other = synthetic_dataset(5, seed=9, steps=(4, 7), tokens=(5, 12), prefix="o")
+    base = EvalConfig(folds=3, train=TINY, splits=splits, methods=insight)
+    trained = run_folds(data, base, test=other, progress=False)
+    reused = run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "cv")), test=other,
+                       progress=False)
+    for a, b in zip(trained, reused, strict=True):
+        assert a.thresholds == b.thresholds
+        for m in insight:
+            record = json.loads((tmp_path / "cv" / "models" / f"fold_{a.fold}" / f"{m}.json").read_text())
+            assert b.training[m] == record["training"]  # the run that trained it
+            assert b.training[m]["epochs"] == a.training[m]["epochs"]
+            for (sa, fa), (sb, fb) in zip(a.outputs[m], b.outputs[m], strict=True):
+                np.testing.assert_allclose(sb, sa, rtol=0, atol=1e-6)
+                assert np.array_equal(fa, fb)
+    # the threshold is chosen anew: best validation F1 from the same models
+    best_f1 = dataclasses.replace(TINY, threshold="best_f1")
+    best = run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "cv"), train=best_f1),
+                     test=other, progress=False)
+    retrained = run_folds(data, dataclasses.replace(base, train=best_f1), test=other, progress=False)
+    assert [p.thresholds for p in best] == [p.thresholds for p in retrained]
+    assert [p.thresholds for p in best] != [p.thresholds for p in trained]  # not the fixed 0.5
+    # another recipe's fold models are refused, naming the file
+    with pytest.raises(InsightError, match="insight-strong.json"):
+        run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "cv"),
+                                            train=dataclasses.replace(TINY, seed=7)), test=other,
+                  progress=False)
+    with pytest.raises(InsightError, match="models_from"):
+        run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "none")), test=other,
+                  progress=False)
