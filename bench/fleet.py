@@ -12,6 +12,9 @@ ScoreStep timed beside them. During the throughput run it also reads the sidecar
 steps/s two free cores could carry is given as a projection beside the measured rate. The
 in-process baselines of this run: the eager model's batch-1
 forward (p50/p99 at 10 Hz and back to back) and a single-threaded batch-1 scoring loop (steps/s).
+The floor of this run: the same closed loop against a HelpService that only parses each request
+and builds a reply (grpc.aio + protobuf, no scoring), with its CPU per step: what any engine on
+Python gRPC pays before it scores anything.
 
 v1 runs from a checkout of the previous engine: `git worktree add /tmp/v1 d1b54d3`. Sidecar and
 fleet share the machine's cores (nothing pinned): numbers taken while other work runs are noisy.
@@ -142,6 +145,58 @@ def _cpu_seconds(pids: list[int]) -> float:
     return total / tick
 
 
+def _floor_server(port_q) -> None:
+    """FLOOR PROBE, not a help trigger: the HelpService over grpc.aio whose handlers only parse
+    each request and build a reply (no features, no model, no sessions). Its CPU per step is what
+    Python gRPC and protobuf alone cost at this load: the ceiling on any engine built on them."""
+    from insight_client.proto.insight.v1 import help_pb2 as pb
+
+    class Floor(pb_grpc.HelpServiceServicer):
+        async def StartEpisode(self, request, context):  # noqa: N802 (the generated names)
+            return pb.StartEpisodeReply(model_version="floor")
+
+        async def EndEpisode(self, request, context):  # noqa: N802
+            return pb.EpisodeSummary(robot_id=request.robot_id, episode_id=request.episode_id)
+
+        async def StreamSteps(self, requests, context):  # noqa: N802
+            async for r in requests:
+                yield pb.StepReply(robot_id=r.robot_id, episode_id=r.episode_id, step_index=r.step_index,
+                                   probability=1.0, help=True, reason=pb.REASON_MODEL, model_version="floor")
+
+    async def serve() -> None:
+        server = grpc.aio.server()
+        pb_grpc.add_HelpServiceServicer_to_server(Floor(), server)
+        port_q.put(server.add_insecure_port("127.0.0.1:0"))
+        await server.start()
+        await server.wait_for_termination()
+
+    asyncio.run(serve())
+
+
+def transport_floor(args, data: str, tmp: Path) -> dict:
+    """The closed-loop throughput run against `_floor_server`, with its CPU per step."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked gRPC or torch state
+    port_q = ctx.Queue()
+    proc = ctx.Process(target=_floor_server, args=(port_q,), daemon=True)
+    proc.start()
+    try:
+        address = f"127.0.0.1:{port_q.get(timeout=60)}"
+        cpu0 = _cpu_seconds([proc.pid])
+        r = run_fleet(address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
+        cpu = _cpu_seconds([proc.pid]) - cpu0
+    finally:
+        proc.terminate()
+        proc.join()
+    steps = r["completed_steps"]
+    out = {"robots": args.throughput_robots, "transport": "stream", "steps_per_s": r["achieved_rate_hz"],
+           "error_count": r["error_count"], "server_cpu_ms_per_step": 1e3 * cpu / steps,
+           "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu}
+    print(json.dumps({"grpc_floor": out}))
+    return out
+
+
 ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"]}  # v2 with the reduced-precision model (docs/runtime.md)
 
 
@@ -211,6 +266,7 @@ def main() -> int:
     data = args.data or str(write_dataset(tmp / "data", synthetic_replay_dataset(
         24, seed=0, steps=(20, 40), action_tokens=(64, 65), vocab=2048)))
     engines = [measure_engine(e, args, model, data, tmp) for e in args.engines.split(",")]
+    floor = transport_floor(args, data, tmp)
     baseline = in_process(model, 5.0 if args.quick else 15.0)
     print(json.dumps({"in_process": baseline}))
     result = {
@@ -224,6 +280,7 @@ def main() -> int:
         "model": str(model),
         "in_process_eager": baseline,
         "engines": engines,
+        "grpc_floor": floor,
     }
     for e in engines:
         t = e["throughput"]

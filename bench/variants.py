@@ -1,0 +1,149 @@
+"""Beyond-the-paper variants against the release's recipe, fold by fold (issue 12, item 4).
+
+Reads each finished run `VARIANTS/<setting>_<variant>/results.json` and the release-recipe run
+of the same setting, `BASELINE/<setting>/results.json`, checks that the two differ only in the
+variant's training options (class weighting, the threshold rule) and were tested on the same
+folds (the same test episodes in every fold file), and writes, per INSIGHT method, test-label
+regime and decode-failure rule: the mean F1 of both, the paired difference and the two-sided
+Wilcoxon p over the 10 folds (10 folds can reach p = 0.002). A variant ships the release's model
+architecture, so its serving cost per step is the baseline's (checked: the model configs are equal).
+
+    python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
+                             [--out docs/results/variants/variants.md]
+
+Every figure is computed here from `rows[*].per_fold` (and `other_decode_rule.rows`). Not a
+timing benchmark: it reads JSON and fold files and needs neither torch nor the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from insight_core.research.evalstats import paired_wilcoxon
+from insight_core.research.report import NAMES
+
+# Training options a variant may change; everything else must equal the baseline's.
+VARIANT_OPTIONS = ("class_weight", "threshold", "threshold_value")
+RULES = ((True, "decode failures ask (as deployed)"), (False, "model only (the paper's setting)"))
+METRICS = ("f1", "accuracy", "recall")
+
+
+class VariantError(ValueError):
+    """Bad input: names the field, what was expected and what arrived (the project's rule)."""
+
+    def __init__(self, field: str, expected: str, got: object):
+        super().__init__(f"{field}: expected {expected}, got {got}")
+
+
+def _recipe(config: dict) -> dict:
+    train = {k: v for k, v in config["train"].items() if k not in VARIANT_OPTIONS}
+    rest = {k: v for k, v in config.items() if k not in ("train", "methods", "save_models", "models_from")}
+    return {"train": train, **rest}
+
+
+def options(config: dict) -> dict:
+    """The variant options of a run's config (a run older than an option has its default)."""
+    defaults = {"class_weight": "none", "threshold": "fixed", "threshold_value": 0.5}
+    return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS}
+
+
+def _test_ids(run: Path) -> list[list[str]]:
+    files = sorted((run / "folds").glob("fold_*.json"), key=lambda p: int(p.stem.split("_")[1]))
+    return [json.loads(p.read_text())["test_episode_ids"] for p in files]
+
+
+def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
+    if _recipe(base["config"]) != _recipe(var["config"]):
+        raise VariantError(f"{var_dir}/results.json.config",
+                           f"the recipe of {base_dir} except {list(VARIANT_OPTIONS)}", "another recipe")
+    if base["data"]["sources"] != var["data"]["sources"]:
+        raise VariantError(f"{var_dir}/results.json.data.sources", str(base["data"]["sources"]),
+                           var["data"]["sources"])
+    if _test_ids(base_dir) != _test_ids(var_dir):
+        raise VariantError(f"{var_dir}/folds", f"the test episodes of {base_dir}/folds", "others")
+
+
+def _rows(results: dict, asks: bool) -> dict[tuple[str, str], dict]:
+    doc = results if results["config"]["decode_failed_asks"] == asks else results["other_decode_rule"]
+    return {(r["method"], r["test_labels"]): r for r in doc["rows"]}
+
+
+def compare(base: dict, var: dict) -> list[dict]:
+    out = []
+    for asks, _ in RULES:
+        b_rows, v_rows = _rows(base, asks), _rows(var, asks)
+        for (method, labels), vr in v_rows.items():
+            br = b_rows[(method, labels)]
+            for metric in METRICS:
+                a = np.asarray(vr["per_fold"][metric], dtype=float)
+                b = np.asarray(br["per_fold"][metric], dtype=float)
+                _, p, n = paired_wilcoxon(a, b)
+                out.append({"decode_failed_asks": asks, "method": method, "test_labels": labels,
+                            "metric": metric, "baseline": float(np.nanmean(b)),
+                            "variant": float(np.nanmean(a)), "delta": float(np.nanmean(a - b)),
+                            "p_value": p, "n_folds": n})
+    return out
+
+
+def discover(baseline: Path, variants: Path) -> dict[str, dict]:
+    found = {}
+    for var_dir in sorted(p for p in variants.iterdir() if (p / "results.json").is_file()):
+        setting = next((s for s in sorted((q.name for q in baseline.iterdir()), key=len, reverse=True)
+                        if var_dir.name.startswith(s + "_")), None)
+        if setting is None:
+            raise VariantError(str(var_dir), f"a folder <setting>_<variant> with <setting> in {baseline}",
+                               var_dir.name)
+        base_dir = baseline / setting
+        base = json.loads((base_dir / "results.json").read_text())
+        var = json.loads((var_dir / "results.json").read_text())
+        check_pair(base_dir, base, var_dir, var)
+        found[var_dir.name] = {"setting": setting, "variant": var_dir.name[len(setting) + 1:],
+                               "options": options(var["config"]), "seconds": var["seconds"],
+                               "rows": compare(base, var)}
+    return found
+
+
+def markdown(found: dict[str, dict]) -> str:
+    lines = ["# Variants against the release's recipe (10 release folds, paired two-sided Wilcoxon)", "",
+             "Generated by `python bench/variants.py`. Baseline: the release's recipe, same folds, same "
+             "seed. delta = mean over folds of (variant - baseline).", ""]
+    for run in found.values():
+        opts = ", ".join(f"{k}={v}" for k, v in run["options"].items())
+        lines += [f"## {run['setting']}: {run['variant']} ({opts})", "",
+                  f"Wall time {run['seconds']:.0f} s.", ""]
+        for asks, rule in RULES:
+            lines += [f"{rule}:", "", "| method | test labels | metric | baseline | variant | delta | p |",
+                      "|---|---|---|---|---|---|---|"]
+            for r in run["rows"]:
+                if r["decode_failed_asks"] == asks:
+                    lines.append(f"| {NAMES[r['method']]} | {r['test_labels']} | {r['metric']} | "
+                                 f"{r['baseline']:.3f} | {r['variant']:.3f} | {r['delta']:+.3f} | "
+                                 f"{r['p_value']:.3f} |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--baseline", type=Path, default=Path("docs/results/full"))
+    ap.add_argument("--variants", type=Path, default=Path("docs/results/variants"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results/variants/variants.md"))
+    args = ap.parse_args(argv)
+    try:
+        found = discover(args.baseline, args.variants)
+    except (VariantError, OSError, KeyError, json.JSONDecodeError) as exc:
+        print(f"variants: {exc}", file=sys.stderr)
+        return 2
+    args.out.write_text(markdown(found) + "\n")
+    args.out.with_suffix(".json").write_text(json.dumps(found, indent=1) + "\n")
+    print(f"wrote {args.out} and {args.out.with_suffix('.json')} ({len(found)} variant runs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+"""bench/variants.py: variants against the release's recipe, paired fold by fold, from real
+(tiny) `insight evaluate` runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from insight_cli.main import main as insight
+from insight_core.research.datasets import write_dataset
+from insight_core.research.synthetic import synthetic_dataset
+
+_SPEC = importlib.util.spec_from_file_location(
+    "variants", Path(__file__).resolve().parents[1] / "bench" / "variants.py"
+)
+variants = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(variants)
+
+TINY = ["--folds", "3", "--splits", "release", "--epochs", "2", "--patience", "2", "--d-ff", "64"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    before = torch.get_num_threads()
+    root = tmp_path_factory.mktemp("variants")
+    write_dataset(root / "ds", synthetic_dataset(15, seed=3, steps=(4, 7), tokens=(5, 12), prefix="v"))
+    base, var = root / "full", root / "variants"
+    data = ["evaluate", "--data", str(root / "ds"), *TINY, "--jobs", "1"]
+    insight([*data, "--out", str(base / "in_distribution")])
+    insight([*data, "--out", str(var / "in_distribution_balanced"), "--class-weight", "balanced",
+             "--methods", "insight-strong", "insight-weak"])
+    torch.set_num_threads(before)
+    return root, base, var
+
+
+def test_variant_rows_are_paired_fold_differences_with_wilcoxon(runs):
+    root, base, var = runs
+    assert variants.main(["--baseline", str(base), "--variants", str(var), "--out", str(root / "v.md")]) == 0
+    found = json.loads((root / "v.json").read_text())["in_distribution_balanced"]
+    assert found["setting"] == "in_distribution" and found["options"]["class_weight"] == "balanced"
+    b = json.loads((base / "in_distribution" / "results.json").read_text())
+    v = json.loads((var / "in_distribution_balanced" / "results.json").read_text())
+    key = ("insight-strong", "strong", "f1", True)
+    row = next(r for r in found["rows"]
+               if (r["method"], r["test_labels"], r["metric"], r["decode_failed_asks"]) == key)
+
+    def f1(results: dict) -> np.ndarray:
+        return np.array(next(r for r in results["rows"] if (r["method"], r["test_labels"]) == key[:2])
+                        ["per_fold"]["f1"])
+
+    fb, fv = f1(b), f1(v)
+    assert row["delta"] == pytest.approx(float(np.nanmean(fv - fb)))
+    assert row["n_folds"] == 3 and 0 < row["p_value"] <= 1
+    assert {r["decode_failed_asks"] for r in found["rows"]} == {True, False}
+    assert "in_distribution: balanced" in (root / "v.md").read_text()
+
+
+def test_a_variant_with_another_recipe_is_refused(runs, tmp_path, capsys):
+    root, base, _ = runs
+    other = tmp_path / "variants"
+    insight(["evaluate", "--data", str(root / "ds"), "--out", str(other / "in_distribution_lr"), *TINY,
+             "--jobs", "1", "--lr", "1e-3", "--methods", "insight-strong"])
+    argv = ["--baseline", str(base), "--variants", str(other), "--out", str(tmp_path / "v.md")]
+    assert variants.main(argv) == 2
+    assert "config: expected the recipe of" in capsys.readouterr().err
