@@ -85,3 +85,20 @@ groups:
           runbook: >-
             Run `insight checkpoint info` on the new checkpoint to see which field is wrong, fix
             it and reload again (SIGHUP).
+      - alert: InsightStepsOutsideModelRange
+        # More than 10% of scored steps carry fewer or more tokens than the model was trained on.
+        expr: >-
+          sum by (instance) (rate(insight_out_of_range_steps_total[15m]))
+            / sum by (instance) (rate(insight_steps_scored_total[15m])) > 0.1
+        for: 15m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of steps on {{ $labels.instance }} lie outside the model's token range"
+          description: >-
+            The policy sends steps with fewer or more action tokens than the serving model saw in
+            training (its card's token_range); its help decisions on them are extrapolation.
+          runbook: >-
+            insight_out_of_range_steps_total by reason and `insight checkpoint info` (provenance
+            token_range) tell which side; serve a model trained on this policy's steps (record
+            with --record, label, train and promote: docs/flywheel.md).

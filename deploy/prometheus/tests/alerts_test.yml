@@ -155,3 +155,38 @@ tests:
       - eval_time: 24m
         alertname: InsightModelReloadFailed
         exp_alerts: []
+
+  # Half the steps carry more tokens than the model saw, from minute 10 on.
+  - interval: 1m
+    input_series:
+      - series: 'insight_steps_scored_total{transport="grpc", instance="a"}'
+        values: '0+1000x60'
+      - series: 'insight_out_of_range_steps_total{reason="more_tokens", instance="a"}'
+        values: '0x10 0+500x50'
+    alert_rule_test:
+      - eval_time: 20m
+        alertname: InsightStepsOutsideModelRange
+        exp_alerts: []
+      - eval_time: 45m
+        alertname: InsightStepsOutsideModelRange
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              instance: a
+            exp_annotations:
+              summary: "50% of steps on a lie outside the model's token range"
+              description: "The policy sends steps with fewer or more action tokens than the serving model saw in training (its card's token_range); its help decisions on them are extrapolation."
+              runbook: "insight_out_of_range_steps_total by reason and `insight checkpoint info` (provenance token_range) tell which side; serve a model trained on this policy's steps (record with --record, label, train and promote: docs/flywheel.md)."
+
+  # The same fleet with every step inside the range: no alert.
+  - interval: 1m
+    input_series:
+      - series: 'insight_steps_scored_total{transport="grpc", instance="a"}'
+        values: '0+1000x60'
+      - series: 'insight_out_of_range_steps_total{reason="more_tokens", instance="a"}'
+        values: '0x60'
+    alert_rule_test:
+      - eval_time: 45m
+        alertname: InsightStepsOutsideModelRange
+        exp_alerts: []
+
