@@ -5,8 +5,10 @@ of the same setting, `BASELINE/<setting>/results.json`, checks that the two diff
 variant's training options (class weighting, the threshold rule) and were tested on the same
 folds (the same test episodes in every fold file), and writes, per INSIGHT method, test-label
 regime and decode-failure rule: the mean F1 of both, the paired difference and the two-sided
-Wilcoxon p over the 10 folds (10 folds can reach p = 0.002). A variant ships the release's model
-architecture, so its serving cost per step is the baseline's (checked: the model configs are equal).
+Wilcoxon p over the 10 folds (10 folds can reach p = 0.002), and beside them the baseline run's
+best CP method on that metric with the variant's paired p against it. A variant ships the
+release's model architecture, so its serving cost per step is the baseline's (checked: the recipe
+check includes the model config).
 
     python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
                              [--out docs/results/variants/variants.md]
@@ -74,6 +76,8 @@ def _rows(results: dict, asks: bool) -> dict[tuple[str, str], dict]:
 
 
 def compare(base: dict, var: dict) -> list[dict]:
+    """Per variant row and metric: both means, the paired delta and p, and the baseline run's best
+    CP method on that metric (context: does the variant close a gap to CP?)."""
     out = []
     for asks, _ in RULES:
         b_rows, v_rows = _rows(base, asks), _rows(var, asks)
@@ -83,10 +87,16 @@ def compare(base: dict, var: dict) -> list[dict]:
                 a = np.asarray(vr["per_fold"][metric], dtype=float)
                 b = np.asarray(br["per_fold"][metric], dtype=float)
                 _, p, n = paired_wilcoxon(a, b)
-                out.append({"decode_failed_asks": asks, "method": method, "test_labels": labels,
-                            "metric": metric, "baseline": float(np.nanmean(b)),
-                            "variant": float(np.nanmean(a)), "delta": float(np.nanmean(a - b)),
-                            "p_value": p, "n_folds": n})
+                cp = {m: np.asarray(r["per_fold"][metric], dtype=float) for (m, t), r in b_rows.items()
+                      if m.startswith("cp-") and t == labels}
+                best_cp = max(cp, key=lambda m: np.nanmean(cp[m])) if cp else None
+                row = {"decode_failed_asks": asks, "method": method, "test_labels": labels,
+                       "metric": metric, "baseline": float(np.nanmean(b)), "variant": float(np.nanmean(a)),
+                       "delta": float(np.nanmean(a - b)), "p_value": p, "n_folds": n, "best_cp": best_cp}
+                if best_cp is not None:
+                    row |= {"best_cp_mean": float(np.nanmean(cp[best_cp])),
+                            "p_vs_best_cp": paired_wilcoxon(a, cp[best_cp])[1]}
+                out.append(row)
     return out
 
 
@@ -104,6 +114,7 @@ def discover(baseline: Path, variants: Path) -> dict[str, dict]:
         check_pair(base_dir, base, var_dir, var)
         found[var_dir.name] = {"setting": setting, "variant": var_dir.name[len(setting) + 1:],
                                "options": options(var["config"]), "seconds": var["seconds"],
+                               "models_from": var["config"].get("models_from"),
                                "rows": compare(base, var)}
     return found
 
@@ -114,16 +125,20 @@ def markdown(found: dict[str, dict]) -> str:
              "seed. delta = mean over folds of (variant - baseline).", ""]
     for run in found.values():
         opts = ", ".join(f"{k}={v}" for k, v in run["options"].items())
+        reused = f" (the fold models of `{run['models_from']}`: no training)" if run["models_from"] else ""
         lines += [f"## {run['setting']}: {run['variant']} ({opts})", "",
-                  f"Wall time {run['seconds']:.0f} s.", ""]
+                  f"Wall time {run['seconds']:.0f} s{reused}.", ""]
         for asks, rule in RULES:
-            lines += [f"{rule}:", "", "| method | test labels | metric | baseline | variant | delta | p |",
-                      "|---|---|---|---|---|---|---|"]
+            lines += [f"{rule}:", "",
+                      "| method | test labels | metric | baseline | variant | delta | p "
+                      "| best CP (baseline run) | p, variant vs that CP |", "|---" * 9 + "|"]
             for r in run["rows"]:
                 if r["decode_failed_asks"] == asks:
+                    cp = (f"{NAMES[r['best_cp']]} {r['best_cp_mean']:.3f} | {r['p_vs_best_cp']:.3f}"
+                          if r["best_cp"] else "- | -")
                     lines.append(f"| {NAMES[r['method']]} | {r['test_labels']} | {r['metric']} | "
                                  f"{r['baseline']:.3f} | {r['variant']:.3f} | {r['delta']:+.3f} | "
-                                 f"{r['p_value']:.3f} |")
+                                 f"{r['p_value']:.3f} | {cp} |")
             lines.append("")
     return "\n".join(lines)
 
