@@ -1,12 +1,14 @@
 """Beyond-the-paper variants against the release's recipe, fold by fold (issue 12, item 4).
 
 Reads each finished run `VARIANTS/<setting>_<variant>/results.json` and the release-recipe run
-of the same setting, `BASELINE/<setting>/results.json`, checks that the two differ only in the
-variant's training options (class weighting, the threshold rule) and were tested on the same
-folds (the same test episodes in every fold file), and writes, per INSIGHT method, test-label
-regime and decode-failure rule: the mean F1 of both, the paired difference and the two-sided
-Wilcoxon p over the 10 folds (10 folds can reach p = 0.002), and beside them the baseline run's
-best CP method on that metric with the variant's paired p against it. A variant ships the
+of the same setting: `VARIANTS/<setting>_release` (the release recipe retrained on the variants'
+machine) where it exists, else `BASELINE/<setting>/results.json`; CP rows always come from the
+latter. Checks that the runs differ only in the variant's training options (class weighting, the
+threshold rule) and were tested on the same folds (the same test episodes in every fold file),
+and writes, per INSIGHT method, test-label regime and decode-failure rule: the means of both,
+the paired difference and the two-sided Wilcoxon p over the 10 folds (10 folds can reach
+p = 0.002), and beside them the best CP method on that metric with the variant's paired p
+against it. A variant ships the
 release's model architecture, so its serving cost per step is the baseline's (checked: the recipe
 check includes the model config).
 
@@ -75,19 +77,19 @@ def _rows(results: dict, asks: bool) -> dict[tuple[str, str], dict]:
     return {(r["method"], r["test_labels"]): r for r in doc["rows"]}
 
 
-def compare(base: dict, var: dict) -> list[dict]:
-    """Per variant row and metric: both means, the paired delta and p, and the baseline run's best
-    CP method on that metric (context: does the variant close a gap to CP?)."""
+def compare(base: dict, var: dict, cp_run: dict) -> list[dict]:
+    """Per variant row and metric: both means, the paired delta and p, and `cp_run`'s best CP
+    method on that metric (context: does the variant close a gap to CP?)."""
     out = []
     for asks, _ in RULES:
-        b_rows, v_rows = _rows(base, asks), _rows(var, asks)
+        b_rows, v_rows, cp_rows = _rows(base, asks), _rows(var, asks), _rows(cp_run, asks)
         for (method, labels), vr in v_rows.items():
             br = b_rows[(method, labels)]
             for metric in METRICS:
                 a = np.asarray(vr["per_fold"][metric], dtype=float)
                 b = np.asarray(br["per_fold"][metric], dtype=float)
                 _, p, n = paired_wilcoxon(a, b)
-                cp = {m: np.asarray(r["per_fold"][metric], dtype=float) for (m, t), r in b_rows.items()
+                cp = {m: np.asarray(r["per_fold"][metric], dtype=float) for (m, t), r in cp_rows.items()
                       if m.startswith("cp-") and t == labels}
                 best_cp = max(cp, key=lambda m: np.nanmean(cp[m])) if cp else None
                 row = {"decode_failed_asks": asks, "method": method, "test_labels": labels,
@@ -108,26 +110,38 @@ def discover(baseline: Path, variants: Path) -> dict[str, dict]:
         if setting is None:
             raise VariantError(str(var_dir), f"a folder <setting>_<variant> with <setting> in {baseline}",
                                var_dir.name)
-        base_dir = baseline / setting
+        variant = var_dir.name[len(setting) + 1:]
+        full_dir = baseline / setting
+        # The release recipe retrained beside the variants (same machine) is their baseline when
+        # present: training is not bit-reproducible across CPUs. It is itself compared with the
+        # committed run (the cross-machine spread); CP comes from the committed run either way.
+        release_dir = variants / f"{setting}_release"
+        same_machine = variant != "release" and (release_dir / "results.json").is_file()
+        base_dir = release_dir if same_machine else full_dir
+        full = json.loads((full_dir / "results.json").read_text())
         base = json.loads((base_dir / "results.json").read_text())
         var = json.loads((var_dir / "results.json").read_text())
+        check_pair(full_dir, full, var_dir, var)
         check_pair(base_dir, base, var_dir, var)
-        found[var_dir.name] = {"setting": setting, "variant": var_dir.name[len(setting) + 1:],
+        found[var_dir.name] = {"setting": setting, "variant": variant, "baseline": str(base_dir),
                                "options": options(var["config"]), "seconds": var["seconds"],
                                "models_from": var["config"].get("models_from"),
-                               "rows": compare(base, var)}
+                               "rows": compare(base, var, full)}
     return found
 
 
 def markdown(found: dict[str, dict]) -> str:
     lines = ["# Variants against the release's recipe (10 release folds, paired two-sided Wilcoxon)", "",
              "Generated by `python bench/variants.py`. Baseline: the release's recipe, same folds, same "
-             "seed. delta = mean over folds of (variant - baseline).", ""]
+             "seed, retrained on the variants' machine (`<setting>_release`) where that run exists; "
+             "`<setting>_release` itself is compared with the committed run of `docs/results/full` "
+             "(trained on another CPU: training is not bit-reproducible across CPUs, so that row is "
+             "the machine's spread). delta = mean over folds of (variant - baseline).", ""]
     for run in found.values():
         opts = ", ".join(f"{k}={v}" for k, v in run["options"].items())
         reused = f" (the fold models of `{run['models_from']}`: no training)" if run["models_from"] else ""
         lines += [f"## {run['setting']}: {run['variant']} ({opts})", "",
-                  f"Wall time {run['seconds']:.0f} s{reused}.", ""]
+                  f"Baseline `{run['baseline']}`. Wall time {run['seconds']:.0f} s{reused}.", ""]
         for asks, rule in RULES:
             lines += [f"{rule}:", "",
                       "| method | test labels | metric | baseline | variant | delta | p "

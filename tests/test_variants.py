@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +69,19 @@ def test_a_variant_with_another_recipe_is_refused(runs, tmp_path, capsys):
     argv = ["--baseline", str(base), "--variants", str(other), "--out", str(tmp_path / "v.md")]
     assert variants.main(argv) == 2
     assert "config: expected the recipe of" in capsys.readouterr().err
+
+
+def test_a_release_rerun_beside_the_variants_is_their_baseline(runs, tmp_path):
+    root, base, var = runs
+    both = tmp_path / "variants"
+    shutil.copytree(var / "in_distribution_balanced", both / "in_distribution_balanced")
+    insight(["evaluate", "--data", str(root / "ds"), *TINY, "--jobs", "1", "--out",
+             str(both / "in_distribution_release"), "--methods", "insight-strong", "insight-weak"])
+    argv = ["--baseline", str(base), "--variants", str(both), "--out", str(tmp_path / "v.md")]
+    assert variants.main(argv) == 0
+    found = json.loads((tmp_path / "v.json").read_text())
+    assert found["in_distribution_balanced"]["baseline"] == str(both / "in_distribution_release")
+    rerun = found["in_distribution_release"]
+    assert rerun["baseline"] == str(base / "in_distribution")
+    # the same recipe retrained on the same machine: every fold equal, so every delta is 0
+    assert {r["delta"] for r in rerun["rows"]} == {0.0}
