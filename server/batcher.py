@@ -5,10 +5,14 @@ One model thread runs every batched forward pass; one lock keeps the model to on
 - `score` (a thread: Zenoh's workers) runs the model in the caller's thread when nothing is
   queued and the model is idle, else queues the step and waits for its batch.
 - `score_async` (the gRPC event loop) runs a lone step inline too: when the model is idle,
-  nothing is queued and the previous step arrived at least `inline_gap_s` before (a robot at its
-  cadence, a small fleet; 0 turns it off). Under load steps arrive closer than that, and each is
-  handed to the model thread, which batches across robots while the loop keeps answering health
-  and other calls. The hand-off costs two thread wake-ups and a GIL switch, measured at 0.24 ms
+  nothing is queued and the previous step arrived, or the last inline pass ended, at least
+  `inline_gap_s` before (a robot at its cadence, a small fleet; 0 turns it off). Under load
+  steps arrive closer than that, and each is handed to the model thread, which batches across
+  robots while the loop keeps answering health and other calls. (Counting from the end of an
+  inline pass matters on a slow CPU: a 64-token pass took 1.3-2 ms on a 2-core AMD EPYC without
+  AVX-512, longer than the gap, and counted from arrivals alone every step of a busy fleet ran
+  inline, one at a time, on the loop.)
+  The hand-off costs two thread wake-ups and a GIL switch, measured at 0.24 ms
   per step at 10 Hz on a quiet 2-core machine and 1-2 ms on a loaded one (docs/serving-engine.md):
   that is why a lone step skips it. The price: while a lone step runs inline (one forward pass,
   about a millisecond) the loop answers nothing else; a model slow enough for that to matter
@@ -137,6 +141,10 @@ class MicroBatcher:
                 if self._waiting == 0:  # still nothing waiting: score inline, on the loop
                     return float(self._forward(scorer, [features])[0])
             finally:
+                # The gap counts from here: steps that arrived during the pass could not be seen,
+                # so the next one is not lone (else, when a pass outlasts the gap, every step of a
+                # busy fleet would run inline, one by one, and none would be batched).
+                self._arrived_at = time.monotonic()
                 self._model_lock.release()
         cf = self.submit(scorer, features, deadline, robot)
         fut = asyncio.wrap_future(cf)

@@ -3,6 +3,7 @@ deadlines, fail-safe, hot reload, graceful shutdown; and the session table's boo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -49,8 +50,10 @@ class GatedScorer(Scorer):
 
 
 # The gated tests hold a step in the model thread and watch the server meanwhile; a lone step
-# would otherwise be scored inline, holding the event loop itself at the gate.
-MODEL_THREAD = CoreConfig(inline_gap_s=0.0)
+# would otherwise be scored inline, holding the event loop itself at the gate, and keep-warm
+# passes (which re-run the model on the latest step while it is idle) would pass the gate too
+# and count as batches whenever the machine's timing lets one in.
+MODEL_THREAD = CoreConfig(inline_gap_s=0.0, keep_warm_s=0.0)
 
 
 class BrokenScorer(Scorer):
@@ -88,7 +91,7 @@ def test_batching_overload_and_identical_logits(checkpoint):
     gated = GatedScorer(inner)
     # One token-count bucket (one batch); au within its bound of log(top_k).
     steps = [x for x in make_steps(40, seed=5, tokens=(20, 30)) if x[:, 0].max() < 3.0][:6]
-    s = serve(gated, config=CoreConfig(max_queue=3, max_batch=16, inline_gap_s=0.0))
+    s = serve(gated, config=dataclasses.replace(MODEL_THREAD, max_queue=3, max_batch=16))
     gated.armed = True
     try:
         with HelpClient(s.address, deadline_s=1.0) as c:

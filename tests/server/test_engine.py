@@ -134,6 +134,38 @@ def test_a_lone_step_runs_on_the_loop_and_a_crowd_on_the_model_thread(checkpoint
     assert scorer.threads[1:] and set(scorer.threads[1:]) == {"insight-batcher"}
 
 
+class _Slow(_Watched):
+    """The real model behind a 50 ms pause: a model, or a CPU, slower than the inline gap."""
+
+    def step_logits(self, steps):
+        time.sleep(0.05)
+        return super().step_logits(steps)
+
+
+def test_steps_that_waited_behind_an_inline_pass_are_batched_not_inline(checkpoint):
+    """An inline pass longer than the gap must not make the steps queued behind it look lone:
+    they go to the model thread; after a real pause, a step runs inline again."""
+    from prometheus_client import CollectorRegistry
+
+    scorer = _Slow(Scorer.from_checkpoint(checkpoint))
+    b = MicroBatcher(Metrics(CollectorRegistry()), inline_gap_s=0.01)
+
+    async def run() -> str:
+        far = time.monotonic() + 30
+        await asyncio.gather(*(b.score_async(scorer, _step(i), far, f"r{i}") for i in range(3)))
+        await asyncio.sleep(0.2)  # a pause longer than the gap: the next step is lone again
+        await b.score_async(scorer, _step(3), far, "r3")
+        return threading.current_thread().name
+
+    try:
+        loop_thread = asyncio.run(run())
+    finally:
+        b.stop()
+    # the first step inline; the two that waited behind it on the model thread; then inline again
+    assert scorer.threads[0] == loop_thread and scorer.threads[-1] == loop_thread, scorer.threads
+    assert set(scorer.threads[1:-1]) == {"insight-batcher"}, scorer.threads
+
+
 def test_keep_warm_reruns_the_idle_model_uncounted_and_stops(checkpoint):
     from prometheus_client import CollectorRegistry
 
