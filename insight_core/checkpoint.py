@@ -28,6 +28,8 @@ FORMAT_VERSION = 1
 META_FILE = "insight.json"
 WEIGHTS_FILE = "model.safetensors"
 THRESHOLD_SPACES = ("probability", "logit")
+# Why a step lies outside a model card's token_range (`Provenance.out_of_range`).
+OUT_OF_RANGE_REASONS = ("fewer_tokens", "more_tokens")
 
 
 @dataclass(frozen=True)
@@ -90,9 +92,10 @@ class Provenance:
         `token_range`, else None (also when the range is unknown)."""
         if self.token_range is None:
             return None
+        fewer, more = OUT_OF_RANGE_REASONS
         if n_tokens < self.token_range[0]:
-            return "fewer_tokens"
-        return "more_tokens" if n_tokens > self.token_range[1] else None
+            return fewer
+        return more if n_tokens > self.token_range[1] else None
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from insight_core.checkpoint import OUT_OF_RANGE_REASONS
 from insight_core.errors import InsightError
 from insight_core.models import pool_episode
 from insight_core.scoring import Scorer
@@ -121,6 +122,8 @@ class ScoringCore:
                                      self._closed, max_bytes=config.session_memory_bytes)
         self.draining = False
         self.recorder = None  # an insight_server.recorder.Recorder when recording (--record DIR)
+        for reason in OUT_OF_RANGE_REASONS:  # every series exists from the start, at 0
+            metrics.out_of_range.labels(reason)
         metrics.serving.set(1)  # built around a loaded model
 
     def score_step(self, step: StepInput, transport: str, received: float,
