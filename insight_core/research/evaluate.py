@@ -164,8 +164,11 @@ def _trained_elsewhere(run: Path, fold: int, method: str, key: str):
     record_path = run / "models" / f"fold_{fold}" / f"{method}.json"
     if not record_path.is_file():
         raise InsightError("models_from", f"a --save-models run folder holding {record_path}", "no such file")
-    record = json.loads(record_path.read_text())
-    if record.get("training_key") != key:
+    try:
+        record = json.loads(record_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InsightError(str(record_path), "a JSON training record", f"invalid JSON ({exc.msg})") from None
+    if not isinstance(record, dict) or record.get("training_key") != key:
         raise InsightError(
             str(record_path),
             "a model trained on this fold's episodes with this recipe (same data, splits, folds, seed)",
