@@ -173,7 +173,7 @@ def _floor_server(port_q) -> None:
     asyncio.run(serve())
 
 
-def transport_floor(args, data: str, tmp: Path) -> dict:
+def grpc_floor(args, data: str, tmp: Path) -> dict:
     """The closed-loop throughput run against `_floor_server`, with its CPU per step."""
     import multiprocessing
 
@@ -266,7 +266,7 @@ def main() -> int:
     data = args.data or str(write_dataset(tmp / "data", synthetic_replay_dataset(
         24, seed=0, steps=(20, 40), action_tokens=(64, 65), vocab=2048)))
     engines = [measure_engine(e, args, model, data, tmp) for e in args.engines.split(",")]
-    floor = transport_floor(args, data, tmp)
+    floor = grpc_floor(args, data, tmp)
     baseline = in_process(model, 5.0 if args.quick else 15.0)
     print(json.dumps({"in_process": baseline}))
     result = {

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from insight_core.research.report import NAMES  # the methods' display names, as in tables.md
+from insight_core.research.report import NAMES, rows_under_rule  # display names as in tables.md
 
 METRICS = (
     ("f1", "F1"),
@@ -115,17 +115,6 @@ def check_comparable(setting: str, by_seed: dict[int, dict]) -> None:
             raise SpreadError(f"{setting}_seed{seed}.folds", f"{len(ref['folds'])} folds", len(run["folds"]))
 
 
-def _rows(results: dict, decode_failed_asks: bool) -> dict[tuple[str, str], dict]:
-    if results["config"].get("decode_failed_asks", True) == decode_failed_asks:
-        rows = results["rows"]
-    else:
-        other = results.get("other_decode_rule")
-        if not other or other.get("decode_failed_asks") != decode_failed_asks:
-            return {}
-        rows = other["rows"]
-    return {(r["method"], r["test_labels"]): r for r in rows}
-
-
 def _per_fold(row: dict, metric: str) -> np.ndarray:
     values = [math.nan if v is None else float(v) for v in row["per_fold"][metric]]
     return np.asarray(values, dtype=np.float64)
@@ -134,7 +123,7 @@ def _per_fold(row: dict, metric: str) -> np.ndarray:
 def spread(by_seed: dict[int, dict], decode_failed_asks: bool) -> list[dict]:
     """One entry per (method, test labels, metric): per-seed means and the three spreads."""
     seeds = sorted(by_seed)
-    views = [_rows(by_seed[s], decode_failed_asks) for s in seeds]
+    views = [rows_under_rule(by_seed[s], decode_failed_asks) for s in seeds]
     if not all(views):
         return []
     out = []

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from insight_core.research.evalstats import paired_wilcoxon
-from insight_core.research.report import NAMES
+from insight_core.research.report import NAMES, rows_under_rule
 
 # Training options a variant may change; everything else must equal the baseline's.
 VARIANT_OPTIONS = ("class_weight", "threshold", "threshold_value")
@@ -72,17 +72,12 @@ def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
         raise VariantError(f"{var_dir}/folds", f"the test episodes of {base_dir}/folds", "others")
 
 
-def _rows(results: dict, asks: bool) -> dict[tuple[str, str], dict]:
-    doc = results if results["config"]["decode_failed_asks"] == asks else results["other_decode_rule"]
-    return {(r["method"], r["test_labels"]): r for r in doc["rows"]}
-
-
 def compare(base: dict, var: dict, cp_run: dict) -> list[dict]:
     """Per variant row and metric: both means, the paired delta and p, and `cp_run`'s best CP
     method on that metric (context: does the variant close a gap to CP?)."""
     out = []
     for asks, _ in RULES:
-        b_rows, v_rows, cp_rows = _rows(base, asks), _rows(var, asks), _rows(cp_run, asks)
+        b_rows, v_rows, cp_rows = (rows_under_rule(r, asks) for r in (base, var, cp_run))
         for (method, labels), vr in v_rows.items():
             br = b_rows[(method, labels)]
             for metric in METRICS:

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.checkpoint import CheckpointMeta, Provenance, save_checkpoint
+from insight_core.checkpoint import CheckpointMeta, Provenance, load_checkpoint, save_checkpoint
 from insight_core.config_io import to_dict
 from insight_core.errors import InsightError
 from insight_core.research.conformal import calibrate, step_scores
@@ -159,8 +159,6 @@ def _save_fold_model(folder: Path, method: str, result, config: TrainConfig, con
 def _trained_elsewhere(run: Path, fold: int, method: str, key: str):
     """(model, training record) of `method` in fold `fold` of an earlier `--save-models` run,
     refused unless it was trained on the same episodes with the same recipe."""
-    from insight_core.checkpoint import load_checkpoint
-
     record_path = run / "models" / f"fold_{fold}" / f"{method}.json"
     if not record_path.is_file():
         raise InsightError("models_from", f"a --save-models run folder holding {record_path}", "no such file")

@@ -92,6 +92,19 @@ def _table(rows: list[dict], columns, caption: str, latex: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
+def rows_under_rule(results: dict, decode_failed_asks: bool) -> dict[tuple[str, str], dict]:
+    """A results document's rows under one decode-failure rule, by (method, test labels); empty
+    when the document holds no rows under that rule (older runs kept only the configured one)."""
+    if results["config"].get("decode_failed_asks", True) == decode_failed_asks:
+        rows = results["rows"]
+    else:
+        other = results.get("other_decode_rule")
+        if not other or other.get("decode_failed_asks") != decode_failed_asks:
+            return {}
+        rows = other["rows"]
+    return {(r["method"], r["test_labels"]): r for r in rows}
+
+
 def decode_rule_table(results: dict) -> str:
     """Markdown: F1 and accuracy of every method and test labels under both decode-failure rules
     (as deployed: decode failures ask for help; as in the paper: the method's own flags)."""

@@ -199,7 +199,7 @@ def train_model(
         if not feats:
             raise InsightError("data", "training steps with a known strong label (0 or 1)", "none")
         table = StepTable(feats)
-        targets = np.asarray(labels)
+        targets = labels
     else:
         if not any(ep.outcome in (0, 1) for ep in episodes):
             raise InsightError("data", "training episodes with a known outcome (0 or 1)", "none")
