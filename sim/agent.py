@@ -20,6 +20,7 @@ class StepOutput:
     chunk: np.ndarray  # (H, 4) float32 actions to execute (the first `execute_steps` when set); zeros when
     # decode_failed
     decode_failed: bool  # the generated text was not `prefix FAST... BAR EOS` or FAST decoding failed
+    repaired: bool  # relaxed FAST decoding padded or cut the coefficients (`FastConfig.relaxed_decoding`)
 
 
 class Agent:
@@ -47,4 +48,4 @@ class Agent:
         decoded = self.parse(ids)
         execute = self.model.config.execute_steps
         actions = decoded.actions[:execute] if execute else decoded.actions
-        return StepOutput(ids, logits.numpy().astype(np.float32), actions, decoded.failed)
+        return StepOutput(ids, logits.numpy().astype(np.float32), actions, decoded.failed, decoded.repaired)

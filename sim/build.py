@@ -71,6 +71,9 @@ class BuildConfig:
     fast_max_token: int = 64
     fast_alphabet: str = "byte"
     fast_vocab: int = 1024
+    # A wrong number of coefficients: strict (zeros, a decode failure) or relaxed as LeRobot's
+    # pi0-FAST (padded or cut, a repaired step) (`insight_sim.fast.FastConfig.relaxed_decoding`).
+    fast_relaxed_decoding: bool = False
     # Actions of each chunk executed before the policy is queried again (0: the whole chunk).
     execute_steps: int = 0
     # Key/value-cached greedy decoding in the rollouts (`PolicyConfig.cached_decoding`).
@@ -96,7 +99,7 @@ class BuildConfig:
 
         return FastConfig(horizon=self.horizon, scale=self.fast_scale, min_token=self.fast_min_token,
                           max_token=self.fast_max_token, vocab_size=self.fast_vocab,
-                          alphabet=self.fast_alphabet)
+                          alphabet=self.fast_alphabet, relaxed_decoding=self.fast_relaxed_decoding)
 
 
 PROFILE_NAMES = ("default", "pi0fast-like")
@@ -109,10 +112,12 @@ SMALL = BuildConfig(demos_per_task=3, bc_steps=60, d_model=64, n_layers=2, d_ff=
 # pi0-FAST-like: 30-step chunks (the horizon of the release's pi0-FAST fine-tune) of which the first
 # 10 execute before the policy is queried again (openpi's replan), four times finer quantisation
 # (scale 40, FAST's characters over a 513-value range), a 1024-token BPE (FAST's default for a
-# trained tokenizer) and up to 128 FAST tokens per step (pi0-FAST's own budget is 180-256 tokens).
+# trained tokenizer), up to 128 FAST tokens per step (pi0-FAST's own budget is 180-256 tokens) and
+# LeRobot's relaxed decoding (a wrong number of coefficients is padded or cut, not zeroed).
 PI0FAST_LIKE = BuildConfig(profile="pi0fast-like", horizon=30, fast_scale=40.0, fast_min_token=-256,
                            fast_max_token=256, fast_alphabet="unicode", fast_vocab=1024, max_fast_tokens=128,
-                           execute_steps=10, cached_decoding=True, bucketed_bc=True)
+                           fast_relaxed_decoding=True, execute_steps=10, cached_decoding=True,
+                           bucketed_bc=True)
 PROFILES = {"default": BuildConfig(), "pi0fast-like": PI0FAST_LIKE}
 # The tiny build of each profile (tests): the default's is SMALL; the others keep their tokenizer.
 SMALL_PROFILES = {

@@ -149,4 +149,6 @@ def summarize_setting(setting: str, summaries: list[dict]) -> dict:
         "help_share": sum(s["help_steps"] for s in summaries) / steps if steps else float("nan"),
         "decode_failed_steps": sum(s["decode_failures"] for s in summaries),
         "episodes_with_decode_failure": sum(s["decode_failures"] > 0 for s in summaries),
+        # Shards written before relaxed decoding existed were strict: none repaired.
+        "repaired_steps": sum(s.get("repaired_steps", 0) for s in summaries),
     }

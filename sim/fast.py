@@ -6,7 +6,9 @@ frequency-major (all dimensions of frequency 0 first), shifted by the smallest c
 training so that every value is >= 0, written as one character per value and compressed by a
 byte-level BPE trained with the Hugging Face `tokenizers` library. Decoding inverts every stage;
 a malformed token sequence (unknown id, wrong number of coefficients, a character outside the
-alphabet) decodes to a chunk of zeros and is reported as such.
+alphabet) decodes to a chunk of zeros and is reported as such. With `relaxed_decoding` (LeRobot's
+pi0-FAST, `decode_actions_with_fast(relaxed_decoding=True)`), a wrong number of coefficients is
+repaired instead: missing high-frequency coefficients are zeros, extra ones are cut.
 """
 
 from __future__ import annotations
@@ -51,6 +53,11 @@ class FastConfig:
     # "unicode" (FAST's own mapping, one character per value for any range up to MAX_UNICODE_RANGE,
     # the byte-level BPE then seeing UTF-8 bytes), for finer quantisation.
     alphabet: str = "byte"
+    # What a wrong number of coefficients does: False, strict as FAST's own `decode` and openpi's
+    # (a chunk of zeros, `failed`); True, relaxed as LeRobot's pi0-FAST (pad with zero coefficients
+    # or cut to `horizon * action_dim`, `repaired`). Unknown ids and characters outside the
+    # alphabet fail either way.
+    relaxed_decoding: bool = False
 
     def __post_init__(self) -> None:
         for name in ("horizon", "action_dim", "vocab_size", "min_frequency"):
@@ -61,6 +68,8 @@ class FastConfig:
             raise InsightError("scale", "a number > 0", self.scale)
         if self.alphabet not in ALPHABETS:
             raise InsightError("alphabet", f"one of {list(ALPHABETS)}", self.alphabet)
+        if not isinstance(self.relaxed_decoding, bool):
+            raise InsightError("relaxed_decoding", "true or false", self.relaxed_decoding)
         # "byte": values become characters 0..255; "unicode": any character below the surrogates.
         span = ALPHABETS[self.alphabet]
         if not self.min_token < self.max_token or self.max_token - self.min_token > span:
@@ -74,6 +83,7 @@ class Decoded:
 
     actions: np.ndarray  # (H, D) float32; zeros when `failed`
     failed: bool  # True when the sequence was malformed
+    repaired: bool = False  # relaxed decoding padded or cut the coefficients (never with `failed`)
 
 
 class FastTokenizer:
@@ -107,7 +117,8 @@ class FastTokenizer:
         return list(self.bpe.encode(self._text(chunk)).ids)
 
     def decode(self, ids: Iterable[int]) -> Decoded:
-        """Invert `encode`; malformed sequences give zeros and `failed=True`."""
+        """Invert `encode`; malformed sequences give zeros and `failed=True` (or, relaxed, a wrong
+        number of coefficients is padded or cut and the result is `repaired`)."""
         c = self.config
         zeros = np.zeros((c.horizon, c.action_dim), dtype=np.float32)
         ids = [int(i) for i in ids]
@@ -115,10 +126,16 @@ class FastTokenizer:
             return Decoded(zeros, True)
         text = self.bpe.decode(ids, skip_special_tokens=False)
         values = np.array([ord(ch) for ch in text], dtype=np.int64)
-        if values.size != c.horizon * c.action_dim or (values > c.max_token - c.min_token).any():
+        n = c.horizon * c.action_dim
+        if not values.size or (values > c.max_token - c.min_token).any():
             return Decoded(zeros, True)
+        repaired = values.size != n
+        if repaired and not c.relaxed_decoding:
+            return Decoded(zeros, True)
+        if repaired:  # shifted value -min_token is the coefficient 0
+            values = np.pad(values[:n], (0, max(0, n - values.size)), constant_values=-c.min_token)
         coeff = (values + c.min_token).reshape(c.horizon, c.action_dim) / c.scale  # (H, D)
-        return Decoded(idct(coeff, type=2, axis=0, norm="ortho").astype(np.float32), False)
+        return Decoded(idct(coeff, type=2, axis=0, norm="ortho").astype(np.float32), False, repaired)
 
     # -- training and files ------------------------------------------------------------------
     @classmethod

@@ -52,18 +52,20 @@ def run_episode(agent: Agent, env, spec: EpisodeSpec, episode_id: str, split: st
     obs = reset(env, spec)
     annotator = ProgressAnnotator(potential(env))
     steps: list[StepRecord] = []
-    t, success, failures = 0, False, 0
+    t, success, failures, repaired = 0, False, 0, 0
     while t < config.budget and not success:
         out = agent.act(obs, spec.task_id)
         obs, t, potentials, success = run_chunk(env, obs, out.chunk, t, config.budget)
         label = annotator.label(potentials, success)
         failures += out.decode_failed
+        repaired += out.repaired
         steps.append(record_step(len(steps), out.ids, out.logits, label, out.decode_failed, contract))
     record = EpisodeRecord(
         episode_id=episode_id, robot_id="sim-0", task=spec.env_name, split=split,
         outcome=0 if success else 1, policy_id=policy_id, steps=tuple(steps),
     )
     summary = {"env_steps": t, "steps": len(steps), "success": success, "decode_failures": failures,
+               "repaired_steps": repaired,
                "help_steps": int(sum(s.label for s in steps)),
                "instruction": TRAIN_TASKS[spec.task_id]}
     return record, summary

@@ -96,3 +96,46 @@ def test_bad_config_and_bad_chunk_are_refused(tok: FastTokenizer) -> None:
         FastConfig(min_token=-200, max_token=200)
     with pytest.raises(ValueError, match="chunk"):
         tok.encode(np.zeros((9, 4)))
+
+
+def _values(tok: FastTokenizer, ids: list[int]) -> np.ndarray:
+    """The rounded coefficients a token sequence spells (any length)."""
+    return np.array([ord(ch) for ch in tok.bpe.decode(ids)], dtype=np.int64) + tok.config.min_token
+
+
+def _oracle(values: np.ndarray, cfg: FastConfig) -> np.ndarray:
+    """LeRobot's relaxed rule written out: pad with zero coefficients or cut to H * D, then invert."""
+    n = cfg.horizon * cfg.action_dim
+    fixed = np.concatenate([values[:n], np.zeros(max(0, n - values.size))])
+    return idct(fixed.reshape(cfg.horizon, cfg.action_dim) / cfg.scale, axis=0, norm="ortho")
+
+
+@pytest.mark.parametrize("mangle", [lambda ids: ids[:-1], lambda ids: ids[: len(ids) // 2],
+                                    lambda ids: ids + ids[-2:]])
+def test_relaxed_decoding_pads_or_cuts_the_coefficients_and_says_so(tok: FastTokenizer, mangle) -> None:
+    relaxed = FastTokenizer(FastConfig(vocab_size=512, relaxed_decoding=True), tok.bpe)
+    ids = mangle(tok.encode(smooth_chunks(1, 6)[0]))
+    assert tok.decode(ids).failed  # strict, as before
+    decoded = relaxed.decode(ids)
+    assert not decoded.failed and decoded.repaired
+    np.testing.assert_allclose(decoded.actions, _oracle(_values(tok, ids), relaxed.config), atol=1e-6)
+
+
+def test_relaxed_decoding_leaves_a_good_sequence_alone_and_still_refuses_garbage(tok: FastTokenizer) -> None:
+    relaxed = FastTokenizer(FastConfig(vocab_size=512, relaxed_decoding=True), tok.bpe)
+    ids = tok.encode(smooth_chunks(1, 7)[0])
+    same, strict = relaxed.decode(ids), tok.decode(ids)
+    assert not same.failed and not same.repaired and not strict.repaired
+    np.testing.assert_array_equal(same.actions, strict.actions)
+    for bad in ([], ids[:1] + [10**6], [-1, *ids[1:]]):
+        decoded = relaxed.decode(bad)
+        assert decoded.failed and not decoded.repaired and not decoded.actions.any()
+    with pytest.raises(ValueError, match="relaxed_decoding"):
+        FastConfig(relaxed_decoding="yes")
+
+
+def test_relaxed_decoding_still_refuses_a_character_outside_the_alphabet() -> None:
+    cfg = FastConfig(min_token=-4, max_token=4, vocab_size=300, relaxed_decoding=True)
+    tok = FastTokenizer.train([np.zeros((10, 4))] * 5, cfg)
+    bad = tok.bpe.encode(tok.bpe.decode(tok.encode(np.zeros((10, 4))))[:-3] + chr(20)).ids
+    assert tok.decode(bad).failed

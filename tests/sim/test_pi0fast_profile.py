@@ -58,11 +58,15 @@ def test_the_profile_quantises_finer_into_tens_of_tokens_and_round_trips(profile
         assert np.abs(decoded.actions - chunk).max() <= 0.5 / cfg.scale * np.sqrt(cfg.horizon) + 1e-6
 
 
-def test_a_malformed_wide_alphabet_sequence_decodes_to_zeros(profile_tok: FastTokenizer) -> None:
+def test_a_malformed_wide_alphabet_sequence_decodes_to_zeros_when_strict(profile_tok: FastTokenizer) -> None:
+    strict = FastTokenizer(dataclasses.replace(profile_tok.config, relaxed_decoding=False), profile_tok.bpe)
     ids = profile_tok.encode(smooth_chunks(1, 2)[0])
     for bad in (ids[:-1], ids + ids[-1:], ids[1:]):
-        decoded = profile_tok.decode(bad)
+        decoded = strict.decode(bad)
         assert decoded.failed and not decoded.actions.any() and decoded.actions.shape == (30, 4)
+    for bad in (ids[:-1], ids + ids[-1:]):  # the profile's relaxed rule repairs a wrong count
+        decoded = profile_tok.decode(bad)
+        assert decoded.repaired and not decoded.failed and decoded.actions.shape == (30, 4)
 
 
 def test_the_byte_alphabet_still_refuses_a_wide_range_and_an_unknown_alphabet_is_named() -> None:
@@ -130,7 +134,21 @@ def test_bucketed_behaviour_cloning_trims_padding_and_is_deterministic() -> None
 def test_the_default_profile_is_the_default_build() -> None:
     assert PROFILES["default"] == BuildConfig()
     assert BuildConfig().fast_config() == FastConfig()
+    assert not FastConfig().relaxed_decoding and PI0FAST_LIKE.fast_config().relaxed_decoding
     assert SMALL_PROFILES["pi0fast-like"].fast_config() == PI0FAST_LIKE.fast_config()
+
+
+def test_a_step_with_too_few_action_tokens_is_repaired_not_zeroed(profile_tok: FastTokenizer) -> None:
+    shape = PolicyConfig(fast_vocab=profile_tok.vocab_size, d_model=32, n_layers=1, d_ff=64)
+    model = ActionTokenPolicy(shape)
+    agent, c = Agent(model, profile_tok), model.config
+    fast = profile_tok.encode(smooth_chunks(1, 5)[0])
+    whole = agent.parse([*c.prefix_ids, *fast, c.bar_id, c.eos_id])
+    short = agent.parse([*c.prefix_ids, *fast[:-3], c.bar_id, c.eos_id])
+    assert not whole.failed and not whole.repaired
+    assert not short.failed and short.repaired and short.actions.any()
+    # Not an action chunk at all: still a decode failure, relaxed or not.
+    assert agent.parse([*c.prefix_ids, c.eos_id, c.bar_id, c.eos_id]).failed
 
 
 # -- a tiny build of the profile, end to end ------------------------------------------------------
@@ -161,6 +179,8 @@ def test_the_tiny_build_records_its_profile_and_carries_tens_of_tokens(tiny: tup
     for setting in SETTINGS:
         figures = record["figures"][setting]
         assert 0 <= figures["decode_failed_share"] <= 1
+        summary = record["settings"][setting]
+        assert 0 <= summary["repaired_steps"] <= summary["steps"] - summary["decode_failed_steps"]
         assert set(figures["signal"]["features"]) == set(DEFAULT_CONTRACT.feature_names)
         ds = read_dataset(tiny[0] / "datasets" / setting)
         steps = [s for ep in ds.episodes for s in ep.steps]
