@@ -1,39 +1,42 @@
 """Writes `examples/data/steps.npz`: four steps' trimmed features, the README tour's input.
 
-    python examples/make_sample_steps.py    # regenerates the committed file (seeded: same arrays)
+    python examples/make_sample_steps.py --data runs/bench-pi0fast/datasets/in_distribution
 
-Each step stands in for one control step of a pi0-FAST-style policy: 5 + 20..40 generated tokens'
-full-vocabulary logits (V = 2048), reduced to INSIGHT's four features by the core
-(`features_from_logits`, default contract: the first 3 and last 2 tokens trimmed). Two steps
-decode confidently (one logit well above the rest), two hesitate (flat logits). These are made-up
-logits, not robot data: they show the file format and the round trip, not the model's accuracy.
+The steps are real: four decoded steps of 15-60 FAST tokens from a held-out set of the benchmark
+(`insight sim build --profile pi0fast-like`; the shipped model never trained on it). The first two
+are steps its strong labels call fine and the shipped model lets proceed; the last two are help
+steps it asks on. They are picked where the model is right (the first such steps in episode
+order): they show the file format and the round trip, not the model's accuracy
+(docs/results/default_model/).
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 
-from insight_core.contract import DEFAULT_CONTRACT
-from insight_core.features import features_from_logits
+from insight_core.default_model import DEFAULT_CHECKPOINT
+from insight_core.research.datasets import read_dataset
+from insight_core.scoring import Scorer
 
 OUT = Path(__file__).resolve().parent / "data" / "steps.npz"
-VOCAB = 2048
-
-
-def step_logits(rng: np.random.Generator, tokens: int, margin: float) -> np.ndarray:
-    """(T, V) logits whose generated token leads the rest by about `margin`."""
-    logits = rng.normal(0.0, 1.0, (tokens, VOCAB))
-    logits[np.arange(tokens), rng.integers(0, VOCAB, tokens)] += margin
-    return logits
 
 
 def main() -> None:
-    rng = np.random.default_rng(2026)
-    plan = {"step_000": (25, 12.0), "step_001": (30, 12.0), "step_002": (45, 1.0), "step_003": (40, 0.5)}
-    steps = {key: features_from_logits(step_logits(rng, t, m), DEFAULT_CONTRACT).values.astype(np.float32)
-             for key, (t, m) in plan.items()}
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, help="held-out dataset folder")
+    args = p.parse_args()
+    scorer = Scorer.from_checkpoint(DEFAULT_CHECKPOINT)
+    wanted = {0: [], 1: []}  # label -> features of steps the model gets right
+    for ep in read_dataset(args.data).episodes:
+        for s in ep.steps:
+            if s.decode_failed or not 15 <= len(s.features) <= 60 or len(wanted[s.label]) == 2:
+                continue
+            if bool(scorer.score([s.features]).help[0]) == bool(s.label):
+                wanted[s.label].append(s.features.astype(np.float32))
+    steps = dict(zip(("step_000", "step_001", "step_002", "step_003"), wanted[0] + wanted[1], strict=True))
     OUT.parent.mkdir(parents=True, exist_ok=True)
     np.savez(OUT, **steps)
     print(f"wrote {OUT}: " + ", ".join(f"{k} {v.shape}" for k, v in steps.items()))
