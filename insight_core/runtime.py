@@ -20,13 +20,16 @@ back to eager, logged, with the reason in `Runtime.note`.
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import hashlib
 import json
 import logging
 import math
 import os
+import tempfile
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -148,18 +151,72 @@ def _eager_forward(model: StepScorer | EpisodeScorer) -> Forward:
 
 
 def _compiled_forward(path: Path, eager: Forward, max_tokens: int) -> Forward:
-    # The package's C++ loader, called directly: torch._inductor.aoti_load_package would import
-    # Inductor (seconds) and probe the CPU's vector ISA by compiling test programs (seconds more),
-    # which the cache key (CPU flags) already covers, and parse the call spec on every call.
-    # RUNNERS model instances share the weights; the package's container hands each call a free
-    # one (thread-safe, the GIL released), so threads score in parallel as they do with eager.
-    loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, RUNNERS, -1)
+    # The package's shared library, called through AOTInductor's C ABI with ctypes, which drops
+    # the GIL for the call. torch's own loader (AOTIModelPackageLoader.run / boxed_run) holds the
+    # GIL for the whole forward pass: the event loop then stood still while the model thread
+    # scored, nothing queued behind a pass, and every batch held one step (docs/runtime.md).
+    # torch._inductor.aoti_load_package would also import Inductor (seconds) and probe the CPU's
+    # vector ISA by compiling test programs (seconds more), which the cache key already covers.
+    container = _Container(path)
 
     def forward(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if x.shape[0] > MAX_BATCH or x.shape[1] > max_tokens:
             return eager(x, mask)  # outside the exported shape range
-        return loader.boxed_run([x, mask])[0]
+        return container.run(x.contiguous(), mask.contiguous())
     return forward
+
+
+class _Container:
+    """One AOTInductor model container: RUNNERS model instances sharing the weights; each call
+    takes a free one (the container is thread-safe), so threads score in parallel as with eager."""
+
+    def __init__(self, package: Path):
+        with zipfile.ZipFile(package) as z, tempfile.TemporaryDirectory(prefix="insight-aoti-") as tmp:
+            names = [n for n in z.namelist() if n.endswith(".wrapper.so")]
+            if len(names) != 1:
+                raise RuntimeError(f"{package.name}: expected one compiled model library, got {len(names)}")
+            # Loaded, the library no longer needs its file: the folder goes, the mapping stays.
+            self._lib = ctypes.CDLL(z.extract(names[0], tmp))
+        handle = ctypes.c_void_p()
+        self._check(self._lib.AOTInductorModelContainerCreateWithDevice(
+            ctypes.byref(handle), ctypes.c_size_t(RUNNERS), b"cpu", None), "create")
+        self._handle = handle
+        outputs = ctypes.c_size_t()
+        self._check(self._lib.AOTInductorModelContainerGetNumOutputs(handle, ctypes.byref(outputs)),
+                    "outputs")
+        if outputs.value != 1:
+            raise RuntimeError(f"{package.name}: expected one output (step logits), got {outputs.value}")
+        self._run = self._lib.AOTInductorModelContainerRun
+        self._run.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p), ctypes.c_size_t,
+                              ctypes.POINTER(ctypes.c_void_p), ctypes.c_size_t, ctypes.c_void_p,
+                              ctypes.c_void_p]
+
+    @staticmethod
+    def _check(code: int, what: str) -> None:
+        if code != 0:
+            raise RuntimeError(f"AOTInductor model container {what} failed (error {code})")
+
+    def run(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        # New tensor handles the call takes over; the output handle is ours, and becomes a tensor.
+        inputs = (ctypes.c_void_p * 2)(*(_capsule_pointer(c, None) for c in
+                                         torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors([x, mask])))
+        output = (ctypes.c_void_p * 1)()
+        self._check(self._run(self._handle, inputs, 2, output, 1, None, None), "run")
+        logits = _new_capsule(output[0], None, None)
+        return torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs([logits])[0]
+
+    def __del__(self) -> None:
+        if getattr(self, "_handle", None):
+            self._lib.AOTInductorModelContainerDelete(self._handle)
+
+
+# torch hands tensor handles over as unnamed PyCapsules; the C ABI wants the raw pointers.
+_capsule_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+_capsule_pointer.restype = ctypes.c_void_p
+_capsule_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+_new_capsule = ctypes.pythonapi.PyCapsule_New
+_new_capsule.restype = ctypes.py_object
+_new_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
 
 
 class _StepLogits(torch.nn.Module):

@@ -5,21 +5,27 @@ The float32 package is compiled once for the module (tens of seconds) into a tem
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from prometheus_client import CollectorRegistry
 
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.errors import InsightError
+from insight_core.features import features_from_topk
 from insight_core.research.synthetic import synthetic_features
 from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key, parity_delta
 from insight_core.scoring import Scorer
+from insight_server.batcher import MicroBatcher
+from insight_server.metrics import Metrics
 
 pytestmark = pytest.mark.slow
 
@@ -77,6 +83,36 @@ def test_threads_scoring_at_once_get_their_own_logits(eager: Scorer, compiled: S
     for t in threads:
         t.join()
     assert len(worst) == 480 and max(worst) <= 1e-4
+
+
+def test_a_busy_fleet_is_batched_on_the_compiled_model(compiled: Scorer) -> None:
+    # The serving loop computes the next steps' features while the model thread scores a batch.
+    # A compiled forward that held the GIL (torch's own package loader does) froze the loop for
+    # the pass: the model thread took each step as it came, and every batch held one step.
+    sizes: list[int] = []
+
+    class Recording:  # the compiled scorer, recording the size of each forward pass
+        def step_logits(self, steps: list[np.ndarray]) -> np.ndarray:
+            sizes.append(len(steps))
+            return compiled.step_logits(steps)
+
+    rng = np.random.default_rng(3)
+    top_k = -np.sort(-rng.normal(0.0, 3.0, (64, 30)), axis=1)  # one robot's 64-token payload
+    batcher = MicroBatcher(Metrics(CollectorRegistry()), max_batch=16, max_queue=64, inline_gap_s=0.0)
+    scorer = Recording()
+
+    async def robot(name: str) -> None:
+        for _ in range(15):
+            features = features_from_topk(top_k, compiled.contract).values  # as the servicer does
+            await batcher.score_async(scorer, features, time.monotonic() + 60.0, name)
+
+    async def fleet() -> None:
+        await asyncio.gather(*(robot(f"r{i}") for i in range(32)))
+
+    asyncio.run(fleet())
+    batcher.stop()
+    assert sum(sizes) == 32 * 15
+    assert sum(sizes) / len(sizes) > 4, sizes
 
 
 def test_compiled_matches_eager_on_meta_world_steps(tmp_path: Path, eager: Scorer, compiled: Scorer) -> None:
