@@ -69,6 +69,8 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
 
     `model` None serves the shipped default model (what `insight serve` alone does).
     """
+    if v1_tree is not None and model is not None:
+        model = _v1_model(Path(model))
     model_flag = [] if model is None else ["--model", str(model)]
     entry = "insight_cli.main" if v1_tree is None else _v1_entry(Path(v1_tree))
     cmd = [sys.executable, "-m", entry, "serve", *model_flag,
@@ -112,6 +114,17 @@ def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
 def _v1_entry(tree: Path) -> str:
     """`tree`'s entry point: insight_cli.main since the package split, insight_core.cli.main before."""
     return "insight_cli.main" if (tree / "insight_cli" / "main.py").exists() else "insight_core.cli.main"
+
+
+def _v1_model(model: Path) -> Path:
+    """A copy of checkpoint `model` that the previous engine reads: the same weights, without the
+    provenance keys added since (`token_range`), which its strict loader refuses."""
+    meta = json.loads((model / "insight.json").read_text())
+    meta["provenance"].pop("token_range", None)
+    copy = Path(tempfile.mkdtemp(prefix="insight-v1-model-"))
+    (copy / "model.safetensors").symlink_to((model / "model.safetensors").resolve())
+    (copy / "insight.json").write_text(json.dumps(meta, indent=2))
+    return copy
 
 
 def _v1_path(tree: Path) -> str:
