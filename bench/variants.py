@@ -8,9 +8,10 @@ threshold rule) and were tested on the same folds (the same test episodes in eve
 and writes, per INSIGHT method, test-label regime and decode-failure rule: the means of both,
 the paired difference and the two-sided Wilcoxon p over the 10 folds (10 folds can reach
 p = 0.002), and beside them the best CP method on that metric with the variant's paired p
-against it. A variant ships the
-release's model architecture, so its serving cost per step is the baseline's (checked: the recipe
-check includes the model config).
+against it. A variant keeps the
+release's model architecture (checked: the recipe check includes the model config), except the
+feed-forward width (`--d-ff`), the one model option a variant may change: it sets the serving
+cost per step (`python bench/runtime.py` measures a width against the shipped one).
 
     python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
                              [--out docs/results/variants/variants.md]
@@ -33,6 +34,7 @@ from insight_core.research.report import NAMES, rows_under_rule
 
 # Training options a variant may change; everything else must equal the baseline's.
 VARIANT_OPTIONS = ("class_weight", "threshold", "threshold_value")
+MODEL_OPTIONS = ("d_ff",)  # the model's options a variant may change (the serving cost follows them)
 RULES = ((True, "decode failures ask (as deployed)"), (False, "model only (the paper's setting)"))
 METRICS = ("f1", "accuracy", "recall")
 
@@ -46,6 +48,7 @@ class VariantError(ValueError):
 
 def _recipe(config: dict) -> dict:
     train = {k: v for k, v in config["train"].items() if k not in VARIANT_OPTIONS}
+    train["model"] = {k: v for k, v in train["model"].items() if k not in MODEL_OPTIONS}
     rest = {k: v for k, v in config.items() if k not in ("train", "methods", "save_models", "models_from")}
     return {"train": train, **rest}
 
@@ -53,7 +56,8 @@ def _recipe(config: dict) -> dict:
 def options(config: dict) -> dict:
     """The variant options of a run's config (a run older than an option has its default)."""
     defaults = {"class_weight": "none", "threshold": "fixed", "threshold_value": 0.5}
-    return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS}
+    model = {k: config["train"]["model"][k] for k in MODEL_OPTIONS}
+    return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS} | model
 
 
 def _test_ids(run: Path) -> list[list[str]]:
@@ -64,7 +68,8 @@ def _test_ids(run: Path) -> list[list[str]]:
 def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
     if _recipe(base["config"]) != _recipe(var["config"]):
         raise VariantError(f"{var_dir}/results.json.config",
-                           f"the recipe of {base_dir} except {list(VARIANT_OPTIONS)}", "another recipe")
+                           f"the recipe of {base_dir} except {list(VARIANT_OPTIONS + MODEL_OPTIONS)}",
+                           "another recipe")
     if base["data"]["sources"] != var["data"]["sources"]:
         raise VariantError(f"{var_dir}/results.json.data.sources", str(base["data"]["sources"]),
                            var["data"]["sources"])

@@ -71,6 +71,23 @@ def test_a_variant_with_another_recipe_is_refused(runs, tmp_path, capsys):
     assert "config: expected the recipe of" in capsys.readouterr().err
 
 
+def test_a_feed_forward_width_is_a_variant_and_another_model_change_is_not(runs, tmp_path, capsys):
+    root, base, _ = runs
+    wide, deep = tmp_path / "wide", tmp_path / "deep"
+    common = ["evaluate", "--data", str(root / "ds"), *TINY, "--jobs", "1", "--methods", "insight-strong"]
+    insight([*common, "--d-ff", "32", "--out", str(wide / "in_distribution_dff32")])
+    insight([*common, "--layers", "2", "--out", str(deep / "in_distribution_layers2")])
+
+    def run(folder: Path, out: str) -> int:
+        argv = ["--baseline", str(base), "--variants", str(folder), "--out", str(tmp_path / out)]
+        return variants.main(argv)
+
+    assert run(wide, "w.md") == 0  # TINY's --d-ff 64 is the baseline's width; 32 is the variant's
+    assert json.loads((tmp_path / "w.json").read_text())["in_distribution_dff32"]["options"]["d_ff"] == 32
+    assert run(deep, "d.md") == 2
+    assert "config: expected the recipe of" in capsys.readouterr().err
+
+
 def test_a_release_rerun_beside_the_variants_is_their_baseline(runs, tmp_path):
     root, base, var = runs
     both = tmp_path / "variants"
