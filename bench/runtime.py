@@ -1,6 +1,7 @@
 """Model runtimes side by side (insight_core.runtime): eager, compiled (AOTInductor fp32), bf16.
 
-    python bench/runtime.py [--quick] [--data BENCH_DIR] [--out bench/results/runtime.json]
+    python bench/runtime.py [--quick] [--data BENCH_DIR] [--width-model CKPT]
+                            [--out bench/results/runtime.json]
 
 All in one run, so that the ratios hold on a shared machine (absolute figures do not):
 - startup: `Scorer.from_checkpoint` in a fresh process, with an empty package cache (export +
@@ -8,7 +9,9 @@ All in one run, so that the ratios hold on a shared machine (absolute figures do
 - latency of `Scorer.step_logits` (pad, forward, to numpy) at 64 tokens, batch 1: back to back,
   and at a robot's cadence (one step every 100 ms on a fixed schedule), p50 / p99 / p99.9; the
   runtimes take turns in blocks, so the machine's load falls on all of them alike; eager with 2
-  intra-op threads and int8 dynamic quantization (fbgemm, not offered) are measured as candidates;
+  intra-op threads and int8 dynamic quantization (fbgemm, not offered) are measured as candidates,
+  and so is `--width-model` (compiled): a checkpoint of another feed-forward width, such as a
+  saved fold model of a `--d-ff` variant (its accuracy is the protocol's, `bench/variants.py`);
 - throughput at batch 1, 8 and 16 (64 tokens), steps/s, one thread;
 - the cold cost: a step after a 100 ms sleep or 100 ms of busy-waiting, the same step again
   right after it, and the input padding alone;
@@ -208,6 +211,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="an `insight sim build` folder")
     ap.add_argument("--out", type=Path, default=Path("bench/results/runtime.json"))
     ap.add_argument("--accuracy-only", action="store_true", help="only the accuracy section (with --data)")
+    ap.add_argument("--width-model", type=Path, default=None,
+                    help="a checkpoint of another feed-forward width, timed compiled beside the rest")
     args = ap.parse_args()
     n_b2b, n_cad, tp_s = (300, 100, 0.5) if args.quick else (2000, 600, 2.0)
     runtimes = ["eager", "compiled"] + (["bf16"] if has_bf16() else [])
@@ -226,18 +231,27 @@ def main() -> None:
             print("startup", json.dumps(result["startup_s"]), flush=True)
         scorers = {rt: Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime=rt, cache_dir=cache)
                    for rt in runtimes}
+        width = (Scorer.from_checkpoint(args.width_model, runtime="compiled", cache_dir=cache)
+                 if args.width_model else None)
     for rt, s in scorers.items():
         assert s.runtime.name == rt, f"{rt}: {s.runtime.note}"
     fns = {rt: s.step_logits for rt, s in scorers.items()}
     threads = dict.fromkeys(fns, 1)
     candidates = {**fns, "eager_2_threads": fns["eager"], "int8_dynamic": int8_candidate(scorers["eager"])}
     cand_threads = {**threads, "eager_2_threads": 2, "int8_dynamic": 1}
+    if width is not None:
+        assert width.runtime.name == "compiled", width.runtime.note
+        name = f"compiled_d_ff_{width.meta.model.d_ff}"
+        candidates[name], cand_threads[name] = width.step_logits, 1
+        result["width_model"] = {"path": str(args.width_model), "d_ff": width.meta.model.d_ff,
+                                 "shipped_d_ff": scorers["eager"].meta.model.d_ff}
 
     rng = np.random.default_rng(0)
     steps = [synthetic_features(rng, TOKENS, float(rng.uniform(0, 1.5))) for _ in range(100)]
     if not args.accuracy_only:
         timings(result, candidates, cand_threads, steps, n_b2b, n_cad, tp_s)
-    one_thread = {rt: fn for rt, fn in candidates.items() if rt != "eager_2_threads"}
+    one_thread = {rt: fn for rt, fn in candidates.items()  # another model's logits: not comparable
+                  if rt != "eager_2_threads" and not rt.startswith("compiled_d_ff_")}
     decide = scorers["eager"].meta.threshold.decide
     result["accuracy"] = {"data": str(args.data) if args.data else "synthetic fixture steps (no --data)",
                           "settings": accuracy(one_thread, args.data, decide)}
