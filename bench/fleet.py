@@ -2,6 +2,7 @@
 in one run, against the same model and data.
 
     python bench/fleet.py [--quick] [--engines v1,v2] [--v1-tree /tmp/v1] [--out bench/results/fleet.json]
+    python bench/fleet.py --quick --engines v2,v2-width --width-model CKPT   # another model, same run
 
 For each engine: startup time (process start to "sidecar serving"), resident memory (parent and
 workers) after warm-up and after the runs, the fleet simulator (control-loop robots, 10 Hz, unary
@@ -203,8 +204,9 @@ ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"]}  # v2 with the reduced-precisi
 def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
     flags = [] if engine == "v1" else ["--workers", str(args.workers), *ENGINE_FLAGS.get(engine, [])]
     tree = args.v1_tree if engine == "v1" else None
-    out: dict = {"engine": engine}
-    with spawn_sidecar(model, *flags, v1_tree=tree) as sc:
+    served = Path(args.width_model) if engine == "v2-width" else model
+    out: dict = {"engine": engine, "model": str(served)}
+    with spawn_sidecar(served, *flags, v1_tree=tree) as sc:
         out["startup_s"] = sc.started_s
         time.sleep(1.0)
         rss = lambda: {"total_mib": sc.total_rss_bytes() / 2**20,  # noqa: E731
@@ -249,13 +251,18 @@ def main() -> int:
     ap.add_argument("--throughput-robots", type=int, default=64)
     ap.add_argument("--workers", type=int, default=0, help="v2 worker processes (0: one per core)")
     ap.add_argument("--engines", default="v1,v2,v2-bf16", help="v1: the previous engine (--v1-tree); "
-                    "v2: this one; v2-bf16: this one with --runtime bf16")
+                    "v2: this one; v2-bf16: this one with --runtime bf16; v2-width: this one serving "
+                    "--width-model")
+    ap.add_argument("--width-model", help="the checkpoint v2-width serves: another feed-forward width, "
+                    "such as a saved fold model of a --d-ff variant (the in-process loop stays --model's)")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
     ap.add_argument("--quick", action="store_true", help="10 s runs at 1,10,200 robots (a few minutes)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "fleet.json"))
     args = ap.parse_args()
     if args.quick:
         args.duration, args.robots = 10.0, "1,10,200"
+    if ("v2-width" in args.engines.split(",")) != (args.width_model is not None):
+        ap.error("--engines v2-width and --width-model CKPT go together")
     load_before = os.getloadavg()[0]
     tmp = Path(tempfile.mkdtemp(prefix="insight-bench-"))
     model = Path(args.model) if args.model else default_model_path()
