@@ -30,12 +30,14 @@ def main() -> None:
     args = p.parse_args()
     scorer = Scorer.from_checkpoint(DEFAULT_CHECKPOINT)
     wanted = {0: [], 1: []}  # label -> features of steps the model gets right
-    for ep in read_dataset(args.data).episodes:
-        for s in ep.steps:
-            if s.decode_failed or not 15 <= len(s.features) <= 60 or len(wanted[s.label]) == 2:
-                continue
-            if bool(scorer.score([s.features]).help[0]) == bool(s.label):
-                wanted[s.label].append(s.features.astype(np.float32))
+    candidates = (s for ep in read_dataset(args.data).episodes for s in ep.steps)
+    for s in candidates:
+        if s.decode_failed or s.label not in wanted or not 15 <= len(s.features) <= 60:
+            continue  # unlabelled, decode-failed or outside the tour's token range
+        if len(wanted[s.label]) < 2 and bool(scorer.score([s.features]).help[0]) == bool(s.label):
+            wanted[s.label].append(s.features.astype(np.float32))
+        if all(len(w) == 2 for w in wanted.values()):
+            break
     steps = dict(zip(("step_000", "step_001", "step_002", "step_003"), wanted[0] + wanted[1], strict=True))
     OUT.parent.mkdir(parents=True, exist_ok=True)
     np.savez(OUT, **steps)
