@@ -11,7 +11,8 @@ p = 0.002), and beside them the best CP method on that metric with the variant's
 against it. A variant keeps the
 release's model architecture (checked: the recipe check includes the model config), except the
 feed-forward width (`--d-ff`), the one model option a variant may change: it sets the serving
-cost per step (`python bench/runtime.py` measures a width against the shipped one).
+cost per step (`python bench/runtime.py` measures a width against the shipped one), and the
+evaluation's `ensemble` option (all fold models at once, `insight evaluate --ensemble`).
 
     python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
                              [--out docs/results/variants/variants.md]
@@ -35,6 +36,7 @@ from insight_core.research.report import NAMES, rows_under_rule
 # Training options a variant may change; everything else must equal the baseline's.
 VARIANT_OPTIONS = ("class_weight", "threshold", "threshold_value")
 MODEL_OPTIONS = ("d_ff",)  # the model's options a variant may change (the serving cost follows them)
+RUN_OPTIONS = ("ensemble",)  # evaluation options a variant may change: score all fold models at once
 RULES = ((True, "decode failures ask (as deployed)"), (False, "model only (the paper's setting)"))
 METRICS = ("f1", "accuracy", "recall")
 
@@ -49,7 +51,8 @@ class VariantError(ValueError):
 def _recipe(config: dict) -> dict:
     train = {k: v for k, v in config["train"].items() if k not in VARIANT_OPTIONS}
     train["model"] = {k: v for k, v in train["model"].items() if k not in MODEL_OPTIONS}
-    rest = {k: v for k, v in config.items() if k not in ("train", "methods", "save_models", "models_from")}
+    rest = {k: v for k, v in config.items() if k not in ("train", "methods", "save_models", "models_from")
+            and k not in RUN_OPTIONS}
     return {"train": train, **rest}
 
 
@@ -57,7 +60,8 @@ def options(config: dict) -> dict:
     """The variant options of a run's config (a run older than an option has its default)."""
     defaults = {"class_weight": "none", "threshold": "fixed", "threshold_value": 0.5}
     model = {k: config["train"]["model"][k] for k in MODEL_OPTIONS}
-    return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS} | model
+    run = {k: config.get(k, False) for k in RUN_OPTIONS}
+    return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS} | model | run
 
 
 def _test_ids(run: Path) -> list[list[str]]:

@@ -64,6 +64,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "splits and recipe; the threshold is chosen anew)",
     )
     p.add_argument(
+        "--ensemble",
+        action="store_true",
+        help="with --models-from and --test: score with the mean logit of all the run's fold models "
+        "(the release's deployment), at the fixed threshold",
+    )
+    p.add_argument(
         "--timeline-episode", help="episode id for timeline.png (default: first failure of fold 0)"
     )
     add_train_args(p)
@@ -99,6 +105,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         decode_failed_asks=not args.ignore_decode_failures,
         save_models=args.save_models,
         models_from=args.models_from,
+        ensemble=args.ensemble,
     )
     data = read_datasets(args.data)
     test = read_datasets(args.test) if args.test else None

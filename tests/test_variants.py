@@ -102,3 +102,21 @@ def test_a_release_rerun_beside_the_variants_is_their_baseline(runs, tmp_path):
     assert rerun["baseline"] == str(base / "in_distribution")
     # the same recipe retrained on the same machine: every fold equal, so every delta is 0
     assert {r["delta"] for r in rerun["rows"]} == {0.0}
+
+
+def test_the_fold_model_ensemble_is_a_variant_of_the_same_fold_models(runs, tmp_path):
+    """`insight evaluate --ensemble` on a test set, against the same fold models one by one."""
+    root, _, _ = runs
+    write_dataset(tmp_path / "other", synthetic_dataset(6, seed=8, steps=(4, 7), tokens=(5, 12), prefix="o"))
+    common = ["evaluate", "--data", str(root / "ds"), *TINY, "--jobs", "1", "--methods", "insight-strong"]
+    saved, base, var = tmp_path / "saved", tmp_path / "full", tmp_path / "variants"
+    assert insight([*common, "--save-models", "--out", str(saved)]) == 0
+    test = ["--test", str(tmp_path / "other"), "--models-from", str(saved)]
+    assert insight([*common, *test, "--out", str(base / "shift")]) == 0
+    assert insight([*common, *test, "--ensemble", "--out", str(var / "shift_ensemble")]) == 0
+    argv = ["--baseline", str(base), "--variants", str(var), "--out", str(tmp_path / "v.md")]
+    assert variants.main(argv) == 0
+    found = json.loads((tmp_path / "v.json").read_text())["shift_ensemble"]
+    assert found["options"]["ensemble"] is True and found["baseline"] == str(base / "shift")
+    per_fold = json.loads((var / "shift_ensemble" / "results.json").read_text())["rows"][0]["per_fold"]["f1"]
+    assert len(set(per_fold)) == 1  # one ensemble, the same in every fold

@@ -60,10 +60,24 @@ class EvalConfig:
     # anew per `train.threshold`. One training then serves several test sets (combined and
     # transfer train the same fold models; so do in_distribution and shift).
     models_from: str | None = None
+    # With models_from and a test dataset: every fold scores the test set with the mean logit of
+    # all of the run's fold models (the release deploys its 10 fold checkpoints so), at the fixed
+    # threshold. Each fold's result is the same ensemble, so a paired test against the single
+    # fold models asks whether deploying all of them beats deploying one.
+    ensemble: bool = False
 
     def __post_init__(self) -> None:
         if self.splits not in SPLITS:
             raise InsightError("splits", f"one of {list(SPLITS)}", self.splits)
+        if self.ensemble and self.models_from is None:
+            raise InsightError("ensemble", "a --models-from run whose fold models to average",
+                               "no --models-from")
+        if self.ensemble and self.train.threshold != "fixed":
+            raise InsightError(
+                "ensemble",
+                "the fixed threshold (a fold's validation episodes trained the other folds' models)",
+                f"threshold {self.train.threshold!r}",
+            )
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise InsightError("methods", f"a non-empty subset of {list(METHODS)}", list(self.methods))

@@ -15,6 +15,8 @@ With an output folder each fold's predictions are written as the fold finishes
 (`OUT/folds/fold_<k>.npz` arrays + `fold_<k>.json`, no pickle) and a rerun with the same config
 and data loads finished folds instead of training them again; `jobs` > 1 runs folds in parallel
 worker processes (forked; each writes its fold files, the parent reads them back).
+`models_from` scores an earlier `save_models` run's fold models instead of training; with
+`ensemble` every fold scores the test set with all of them (their mean logit).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import numpy as np
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.checkpoint import CheckpointMeta, Provenance, load_checkpoint, save_checkpoint
+from insight_core.checkpoint import CheckpointMeta, Provenance, Threshold, load_checkpoint, save_checkpoint
 from insight_core.config_io import to_dict
 from insight_core.errors import InsightError
 from insight_core.research.conformal import calibrate, step_scores
@@ -90,23 +92,27 @@ def predict_fold(
     models_dir: Path | None = None,
     progress: bool = True,
     val: Sequence[EpisodeRecord] | None = None,
+    all_folds: Sequence[tuple[Sequence[EpisodeRecord], Sequence[EpisodeRecord] | None]] = (),
 ) -> FoldPredictions:
     """Train/calibrate every method on `train` (INSIGHT validation: `val` when given, else split
-    from `train`) and score every step of `test`."""
+    from `train`) and score every step of `test`. With `config.ensemble`, INSIGHT scores are the
+    mean logit of the `models_from` run's fold models, one per (train, val) of `all_folds`."""
     start = time.perf_counter()
     test_feats = [s.features for ep in test for s in ep.steps]
     outputs, thresholds, training = {}, {}, {}
-    val_ids = {id(ep) for ep in val or ()}
-    fit = [ep for ep in train if id(ep) not in val_ids]
     for method in config.methods:
         if method.startswith("insight-"):
             kind = method.split("-")[1]
             tc = dataclasses.replace(
                 config.train, supervision=kind, model=dataclasses.replace(config.train.model, kind=kind)
             )
-            fit_m, val_m = (fit, list(val)) if val is not None else split_validation(fit, tc)
+            fit_m, val_m = _fit_and_validation(train, val, tc)
             key = training_key(method, tc, fit_m, val_m)
-            if config.models_from is not None:
+            if config.ensemble:
+                logits, training[method] = _ensemble_logits(Path(config.models_from), method, tc, all_folds,
+                                                            test, test_feats)
+                threshold = Threshold(tc.threshold_value, "probability")
+            elif config.models_from is not None:
                 model, training[method] = _trained_elsewhere(Path(config.models_from), fold, method, key)
                 threshold = choose_threshold(model, val_m, tc)
             else:
@@ -119,7 +125,8 @@ def predict_fold(
                 if models_dir is not None:
                     _save_fold_model(models_dir / f"fold_{fold}", method, result, tc, contract,
                                      {"training_key": key, "training": training[method]})
-            logits = step_logits(model, test_feats)
+            if not config.ensemble:
+                logits = step_logits(model, test_feats)
             flags = threshold.decide(logits)
             score, thresholds[method] = expit(logits), threshold.value
         else:
@@ -128,6 +135,39 @@ def predict_fold(
             flags, thresholds[method] = trigger.decide(score), trigger.tau
         outputs[method] = list(zip(_split_by_episode(score, test), _split_by_episode(flags, test)))
     return FoldPredictions(fold, tuple(test), outputs, thresholds, time.perf_counter() - start, training)
+
+
+def _fit_and_validation(train: Sequence[EpisodeRecord], val: Sequence[EpisodeRecord] | None,
+                        config: TrainConfig) -> tuple[list[EpisodeRecord], list[EpisodeRecord]]:
+    """A fold's (fit, validation) episodes: `val` and the rest of `train`, or split from `train`."""
+    if val is None:
+        return split_validation(list(train), config)
+    val_ids = {id(ep) for ep in val}
+    return [ep for ep in train if id(ep) not in val_ids], list(val)
+
+
+# (models_from, method, the test episode ids) -> (mean logits, record): the ensemble is the same
+# in every fold, so a process scores it once.
+_ENSEMBLES: dict[tuple, tuple[np.ndarray, dict[str, float]]] = {}
+
+
+def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, test, test_feats):
+    """(mean over the run's fold models of their step logits on `test`, a training record:
+    the number of models and their mean epochs and best epoch, their summed seconds)."""
+    cache_key = (str(run), method, tuple(ep.episode_id for ep in test))
+    if cache_key not in _ENSEMBLES:
+        logits, records = [], []
+        for j, (train_j, val_j) in enumerate(all_folds):
+            key = training_key(method, config, *_fit_and_validation(train_j, val_j, config))
+            model, record = _trained_elsewhere(run, j, method, key)
+            logits.append(step_logits(model, test_feats))
+            records.append(record)
+        summary = {"models": float(len(records)),
+                   "epochs": float(np.mean([r["epochs"] for r in records])),
+                   "best_epoch": float(np.mean([r["best_epoch"] for r in records])),
+                   "seconds": float(sum(r["seconds"] for r in records))}
+        _ENSEMBLES[cache_key] = (np.mean(logits, axis=0), summary)
+    return _ENSEMBLES[cache_key]
 
 
 FOLDS_DIR = "folds"
@@ -274,8 +314,12 @@ def _fold_job(k: int) -> float:
     train_eps = [data.episodes[i] for i in plan["train"]]
     val_eps = [data.episodes[i] for i in plan["val"]] if plan["val"] is not None else None
     test_eps = list(test.episodes) if test is not None else [data.episodes[i] for i in plan["test"]]
+    all_folds = ()
+    if j["config"].ensemble:
+        all_folds = [([data.episodes[i] for i in p["train"]],
+                      None if p["val"] is None else [data.episodes[i] for i in p["val"]]) for p in j["plan"]]
     pred = predict_fold(
-        k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps
+        k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps, all_folds
     )
     _write_fold(j["folder"], pred, j["fingerprint"])
     return pred.seconds
@@ -307,6 +351,9 @@ def run_folds(
 
     if test is not None:
         data.contract.check_matches(test.contract, "--data", "--test")
+    elif config.ensemble:
+        raise InsightError("ensemble", "a --test dataset (every fold model trained on the other folds' "
+                           "test episodes)", "cross-validation without --test")
     strong = [m for m in config.methods if train_labels(m) == "strong"]
     if strong and not any(s.label >= 0 for ep in data.episodes for s in ep.steps):
         raise InsightError(
@@ -357,5 +404,6 @@ def run_folds(
         return [done[k] for k in wanted]
     finally:
         _JOB.clear()
+        _ENSEMBLES.clear()
         if scratch is not None:
             scratch.cleanup()

@@ -191,3 +191,43 @@ def test_saved_fold_models_serve_another_test_set_without_training(data, tmp_pat
     with pytest.raises(InsightError, match="models_from"):
         run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "none")), test=other,
                   progress=False)
+
+
+def test_ensemble_scores_every_fold_with_the_mean_logit_of_all_fold_models(data, tmp_path):
+    """--ensemble (the release's deployment): each fold's INSIGHT scores are the sigmoid of the
+    mean logit of all the saved fold models, at the fixed threshold; CP is unchanged."""
+    from scipy.special import expit
+
+    from insight_core.checkpoint import load_checkpoint
+    from insight_core.research.train import step_logits
+
+    methods = ("insight-strong", "insight-weak", "cp-s-entropy")
+    saved = EvalConfig(folds=3, train=TINY, splits="release", methods=methods, save_models=True)
+    run_folds(data, saved, out=tmp_path / "cv", progress=False)
+    other = synthetic_dataset(5, seed=9, steps=(4, 7), tokens=(5, 12), prefix="o")
+    base = EvalConfig(folds=3, train=TINY, splits="release", methods=methods)
+    single = run_folds(data, dataclasses.replace(base, models_from=str(tmp_path / "cv")), test=other,
+                       progress=False)
+    ens_config = dataclasses.replace(base, models_from=str(tmp_path / "cv"), ensemble=True)
+    ensemble = run_folds(data, ens_config, test=other, progress=False, jobs=2)
+    feats = [s.features for ep in other.episodes for s in ep.steps]
+    for m in ("insight-strong", "insight-weak"):
+        models = [load_checkpoint(tmp_path / "cv" / "models" / f"fold_{k}" / m)[0] for k in range(3)]
+        want = expit(np.mean([step_logits(model, feats) for model in models], axis=0))
+        for pred in ensemble:
+            got = np.concatenate([s for s, _ in pred.outputs[m]])
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+            assert np.array_equal(np.concatenate([f for _, f in pred.outputs[m]]), want >= 0.5)
+            assert pred.training[m]["models"] == 3
+        # not any single fold model's scores
+        assert all(not np.allclose(np.concatenate([s for s, _ in p.outputs[m]]), want) for p in single)
+    for a, b in zip(single, ensemble, strict=True):
+        for (sa, _), (sb, _) in zip(a.outputs["cp-s-entropy"], b.outputs["cp-s-entropy"], strict=True):
+            assert np.array_equal(sa, sb)
+    # refused: without --models-from, with a validation-chosen threshold, without a test set
+    with pytest.raises(InsightError, match="ensemble: expected a --models-from run"):
+        dataclasses.replace(base, ensemble=True)
+    with pytest.raises(InsightError, match="ensemble: expected the fixed threshold"):
+        dataclasses.replace(ens_config, train=dataclasses.replace(TINY, threshold="best_f1"))
+    with pytest.raises(InsightError, match="ensemble: expected a --test dataset"):
+        run_folds(data, ens_config, progress=False)
