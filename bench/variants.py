@@ -8,11 +8,11 @@ threshold rule) and were tested on the same folds (the same test episodes in eve
 and writes, per INSIGHT method, test-label regime and decode-failure rule: the means of both,
 the paired difference and the two-sided Wilcoxon p over the 10 folds (10 folds can reach
 p = 0.002), and beside them the best CP method on that metric with the variant's paired p
-against it. A variant keeps the
-release's model architecture (checked: the recipe check includes the model config), except the
-feed-forward width (`--d-ff`), the one model option a variant may change: it sets the serving
-cost per step (`python bench/runtime.py` measures a width against the shipped one), and the
-evaluation's `ensemble` option (all fold models at once, `insight evaluate --ensemble`).
+against it. A variant keeps the release's model architecture (checked: the recipe check
+includes the model config), except the feed-forward width (`--d-ff`: it sets the serving cost
+per step, `python bench/runtime.py` measures a width against the shipped one) and context across
+steps (`--context previous`), and the evaluation's `ensemble` option (all fold models at once,
+`insight evaluate --ensemble`).
 
     python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
                              [--out docs/results/variants/variants.md]
@@ -35,7 +35,9 @@ from insight_core.research.report import NAMES, rows_under_rule
 
 # Training options a variant may change; everything else must equal the baseline's.
 VARIANT_OPTIONS = ("class_weight", "threshold", "threshold_value")
-MODEL_OPTIONS = ("d_ff",)  # the model's options a variant may change (the serving cost follows them)
+# The model's options a variant may change, with the value of a run older than the option: the
+# feed-forward width (the serving cost follows it) and context across steps.
+MODEL_OPTIONS = {"d_ff": 2048, "context": "none"}
 RUN_OPTIONS = ("ensemble",)  # evaluation options a variant may change: score all fold models at once
 RULES = ((True, "decode failures ask (as deployed)"), (False, "model only (the paper's setting)"))
 METRICS = ("f1", "accuracy", "recall")
@@ -59,7 +61,7 @@ def _recipe(config: dict) -> dict:
 def options(config: dict) -> dict:
     """The variant options of a run's config (a run older than an option has its default)."""
     defaults = {"class_weight": "none", "threshold": "fixed", "threshold_value": 0.5}
-    model = {k: config["train"]["model"][k] for k in MODEL_OPTIONS}
+    model = {k: config["train"]["model"].get(k, default) for k, default in MODEL_OPTIONS.items()}
     run = {k: config.get(k, False) for k in RUN_OPTIONS}
     return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS} | model | run
 
@@ -72,7 +74,8 @@ def _test_ids(run: Path) -> list[list[str]]:
 def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
     if _recipe(base["config"]) != _recipe(var["config"]):
         raise VariantError(f"{var_dir}/results.json.config",
-                           f"the recipe of {base_dir} except {list(VARIANT_OPTIONS + MODEL_OPTIONS)}",
+                           f"the recipe of {base_dir} except "
+                           f"{[*VARIANT_OPTIONS, *MODEL_OPTIONS, *RUN_OPTIONS]}",
                            "another recipe")
     if base["data"]["sources"] != var["data"]["sources"]:
         raise VariantError(f"{var_dir}/results.json.data.sources", str(base["data"]["sources"]),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from insight_core.context import CONTEXTS
 from insight_core.model_config import ModelConfig
 from insight_core.research.train_config import TrainConfig
 
@@ -53,6 +54,13 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
         help="weak model's episode pooling",
     )
     p.add_argument("--lse-lambda", type=float, default=m.lse_lambda, help="log-sum-exp temperature")
+    p.add_argument(
+        "--context",
+        choices=list(CONTEXTS),
+        default=m.context,
+        help="none (the paper's), or previous: also read the earlier steps' mean features "
+        "(not served by the sidecar)",
+    )
     # One thread by default: on a busy 2-core machine two torch threads ran 20x slower.
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
 
@@ -64,6 +72,7 @@ def train_config_from_args(args: argparse.Namespace, supervision: str) -> TrainC
         d_ff=args.d_ff,
         pooling=args.pooling,
         lse_lambda=args.lse_lambda,
+        context=args.context,
     )
     return TrainConfig(
         supervision=supervision,

@@ -130,7 +130,7 @@ MAX_MODEL_BYTES = 1 << 30
 
 def model_bytes(config: ModelConfig) -> int:
     """The float32 bytes of the state dict `build_model(config)` allocates (both kinds)."""
-    d, f, ff, p = config.d_model, config.n_features, config.d_ff, config.max_positions
+    d, f, ff, p = config.d_model, config.input_width, config.d_ff, config.max_positions
     layer = (3 * d * d + 3 * d) + (d * d + d) + (d * ff + ff) + (ff * d + d) + 4 * d
     encoder = (f * d + d) + p * d + config.n_layers * layer + (d * config.pool_hidden + config.pool_hidden)
     encoder += config.pool_hidden
@@ -150,11 +150,23 @@ def check_model_size(config: ModelConfig, where: str) -> None:
                               f"{n} bytes")
 
 
+# Model options added after format_version 1, with the value every earlier checkpoint has: written
+# (and hashed into the model version) only when they differ, so an earlier model's insight.json
+# and version stay what they were.
+LATER_MODEL_OPTIONS = {"context": "none"}
+
+
+def model_doc(config: ModelConfig) -> dict:
+    """The model config as insight.json holds it."""
+    doc = to_dict(config)
+    return {k: v for k, v in doc.items() if LATER_MODEL_OPTIONS.get(k, object()) != v}
+
+
 def model_version(meta: CheckpointMeta, weights_sha256: str, variant: str = "") -> str:
     """`<kind>-<12 hex>[+variant]`: a hash of everything that changes decisions: the weights, the
     model config, the feature contract and the threshold (not provenance). `variant` names a
     runtime that scores differently from the float32 reference (e.g. "bf16"), appended as `+bf16`."""
-    doc = {"weights_sha256": weights_sha256, "model": to_dict(meta.model),
+    doc = {"weights_sha256": weights_sha256, "model": model_doc(meta.model),
            "contract": to_dict(meta.contract), "threshold": to_dict(meta.threshold)}
     digest = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
     return f"{meta.model.kind}-{digest}" + (f"+{variant}" if variant else "")
@@ -178,7 +190,7 @@ def save_checkpoint(path: str | Path, model: StepScorer | EpisodeScorer, meta: C
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "weights_sha256": _sha256(weights),
-        "model": to_dict(meta.model),
+        "model": model_doc(meta.model),
         "contract": to_dict(meta.contract),
         "threshold": to_dict(meta.threshold),
         "provenance": to_dict(meta.provenance),

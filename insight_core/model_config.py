@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from insight_core.context import CONTEXTS, input_width
 from insight_core.errors import InsightError
 
 MODEL_KINDS = ("strong", "weak")
@@ -40,12 +41,22 @@ class ModelConfig:
     pooling: str = "lse"
     # Weak model only: temperature of log-sum-exp pooling, logsumexp(lambda * l) / lambda.
     lse_lambda: float = 6.0
+    # "none" (the paper's: a step's own tokens) or "previous" (also the earlier steps' mean
+    # features, `insight_core.context`; not the release's, and not served by the sidecar).
+    context: str = "none"
+
+    @property
+    def input_width(self) -> int:
+        """Input channels per token: the features, plus the context's."""
+        return input_width(self.context, self.n_features)
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
             raise InsightError("kind", f"one of {list(MODEL_KINDS)}", self.kind)
         if self.pooling not in POOLINGS:
             raise InsightError("pooling", f"one of {list(POOLINGS)}", self.pooling)
+        if self.context not in CONTEXTS:
+            raise InsightError("context", f"one of {list(CONTEXTS)}", self.context)
         for name in (
             "n_features",
             "d_model",

@@ -47,7 +47,7 @@ class TokenEncoder(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        self.proj = nn.Linear(config.n_features, config.d_model)
+        self.proj = nn.Linear(config.input_width, config.d_model)
         self.pos = SinusoidalPositions(config.d_model, config.max_positions)
         layer = nn.TransformerEncoderLayer(
             config.d_model, config.n_heads, config.d_ff, config.dropout, batch_first=True

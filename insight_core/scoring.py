@@ -14,6 +14,7 @@ import torch
 
 from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta
 from insight_core.contract import FeatureContract
+from insight_core.errors import InsightError
 from insight_core.features import validate_features
 from insight_core.models import EpisodeScorer, StepScorer, pad_steps
 from insight_core.runtime import Runtime, load_runtime
@@ -28,11 +29,19 @@ class StepScores:
     help: np.ndarray  # (N,) bool: the threshold was reached
 
 
+def check_servable(meta: CheckpointMeta) -> None:
+    """Refuse a model that cannot score a step on its own: one with context across steps."""
+    if meta.model.context != "none":
+        raise InsightError("model.context", "'none': the sidecar scores each step on its own (a context "
+                           "model is an `insight evaluate` variant)", repr(meta.model.context))
+
+
 class Scorer:
     """A model in eval mode with its contract, threshold and runtime (insight_core.runtime)."""
 
     def __init__(self, model: StepScorer | EpisodeScorer, meta: CheckpointMeta, version: str,
                  runtime: Runtime | None = None):
+        check_servable(meta)
         self.model = model.eval()
         self.meta = meta
         self.version = version

@@ -18,8 +18,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "insight_core"
-RUNTIME = ("errors", "contract", "features", "features_torch", "model_config", "models", "checkpoint",
-           "config_io", "scoring", "runtime", "official", "default_model", "recordings")
+RUNTIME = ("errors", "contract", "context", "features", "features_torch", "model_config", "models",
+           "checkpoint", "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
             "eval_config", "train", "conformal", "metrics", "evalstats", "evaluate", "pipeline", "report",
             "plots", "synthetic", "from_recordings", "lerobot_io", "promote")

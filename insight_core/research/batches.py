@@ -19,6 +19,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import torch
 
+from insight_core.context import with_step_context
 from insight_core.errors import InsightError
 from insight_core.models import pad_steps
 from insight_core.research.records import EpisodeRecord
@@ -29,11 +30,11 @@ Bag = tuple[EpisodeRecord, np.ndarray]  # an episode and the indices of the step
 class StepTable:
     """Steps [(T_i, F)] padded once: x (N, T_max, F) float32, lengths (N,), mask (N, T_max)."""
 
-    def __init__(self, steps: Sequence[np.ndarray], n_features: int = 4):
+    def __init__(self, steps: Sequence[np.ndarray]):
         if not steps:
             raise InsightError("steps", "at least one step", "none")
         self.lengths = np.array([s.shape[0] for s in steps], dtype=np.int64)
-        self.x, self.mask = pad_steps(steps, n_features)
+        self.x, self.mask = pad_steps(steps, steps[0].shape[1])
 
     def __len__(self) -> int:
         return self.lengths.size
@@ -45,10 +46,25 @@ class StepTable:
         return self.x[ti, :t], self.mask[ti, :t]
 
 
-def labelled_steps(episodes: Sequence[EpisodeRecord]) -> tuple[list[np.ndarray], np.ndarray]:
-    """Features of the steps with a known strong label, and those labels (N,) float32."""
-    steps = [s for ep in episodes for s in ep.steps if s.label in (0, 1)]
-    return [s.features for s in steps], np.array([s.label for s in steps], dtype=np.float32)
+def episode_inputs(ep: EpisodeRecord, context: str = "none") -> list[np.ndarray]:
+    """A model's inputs for each step of `ep`: its features [(T, F)], with a context model's
+    channels appended (`insight_core.context`, from the episode's earlier steps)."""
+    feats = [s.features for s in ep.steps]
+    return feats if context == "none" else with_step_context(feats)
+
+
+def labelled_steps(
+    episodes: Sequence[EpisodeRecord], context: str = "none"
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Model inputs (`episode_inputs`) of the steps with a known strong label, and those labels (N,)
+    float32."""
+    feats, labels = [], []
+    for ep in episodes:
+        for s, x in zip(ep.steps, episode_inputs(ep, context)):
+            if s.label in (0, 1):
+                feats.append(x)
+                labels.append(s.label)
+    return feats, np.array(labels, dtype=np.float32)
 
 
 def step_batches(
@@ -97,8 +113,8 @@ def augmented_bags(episodes: Sequence[EpisodeRecord], augment: int, rng: np.rand
 class BagTable:
     """The steps of a fold's episodes in one `StepTable`, and the episodes' outcomes."""
 
-    def __init__(self, episodes: Sequence[EpisodeRecord]):
-        self.steps = StepTable([s.features for ep in episodes for s in ep.steps])
+    def __init__(self, episodes: Sequence[EpisodeRecord], context: str = "none"):
+        self.steps = StepTable([x for ep in episodes for x in episode_inputs(ep, context)])
         self.offsets = np.cumsum([0] + [len(ep.steps) for ep in episodes])
         self.outcomes = np.array([float(ep.outcome) for ep in episodes], dtype=np.float32)
 

@@ -41,6 +41,7 @@ from tqdm import tqdm
 from insight_core.checkpoint import CheckpointMeta, Provenance, Threshold, load_checkpoint, save_checkpoint
 from insight_core.config_io import to_dict
 from insight_core.errors import InsightError
+from insight_core.research.batches import episode_inputs
 from insight_core.research.conformal import calibrate, step_scores
 from insight_core.research.eval_config import EvalConfig, train_labels
 from insight_core.research.records import EpisodeRecord, RolloutDataset
@@ -74,7 +75,7 @@ class FoldPredictions:
         return [f | np.array([s.decode_failed for s in ep.steps], bool) for f, ep in zip(out, self.test)]
 
 
-def _episode_inputs(episodes: Sequence[EpisodeRecord]) -> list[tuple[list[np.ndarray], np.ndarray, int]]:
+def _cp_inputs(episodes: Sequence[EpisodeRecord]) -> list[tuple[list[np.ndarray], np.ndarray, int]]:
     return [([s.features for s in ep.steps], ep.labels, ep.outcome) for ep in episodes]
 
 
@@ -108,9 +109,10 @@ def predict_fold(
             )
             fit_m, val_m = _fit_and_validation(train, val, tc)
             key = training_key(method, tc, fit_m, val_m)
+            inputs = [x for ep in test for x in episode_inputs(ep, tc.model.context)]
             if config.ensemble:
                 logits, training[method] = _ensemble_logits(Path(config.models_from), method, tc, all_folds,
-                                                            test, test_feats)
+                                                            test, inputs)
                 threshold = Threshold(tc.threshold_value, "probability")
             elif config.models_from is not None:
                 model, training[method] = _trained_elsewhere(Path(config.models_from), fold, method, key)
@@ -126,11 +128,11 @@ def predict_fold(
                     _save_fold_model(models_dir / f"fold_{fold}", method, result, tc, contract,
                                      {"training_key": key, "training": training[method]})
             if not config.ensemble:
-                logits = step_logits(model, test_feats)
+                logits = step_logits(model, inputs)
             flags = threshold.decide(logits)
             score, thresholds[method] = expit(logits), threshold.value
         else:
-            trigger = calibrate(config.conformal(method), _episode_inputs(train))
+            trigger = calibrate(config.conformal(method), _cp_inputs(train))
             score = step_scores(test_feats, trigger.config.score)
             flags, thresholds[method] = trigger.decide(score), trigger.tau
         outputs[method] = list(zip(_split_by_episode(score, test), _split_by_episode(flags, test)))
@@ -151,7 +153,7 @@ def _fit_and_validation(train: Sequence[EpisodeRecord], val: Sequence[EpisodeRec
 _ENSEMBLES: dict[tuple, tuple[np.ndarray, dict[str, float]]] = {}
 
 
-def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, test, test_feats):
+def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, test, inputs):
     """(mean over the run's fold models of their step logits on `test`, a training record:
     the number of models and their mean epochs and best epoch, their summed seconds)."""
     cache_key = (str(run), method, tuple(ep.episode_id for ep in test))
@@ -160,7 +162,7 @@ def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, tes
         for j, (train_j, val_j) in enumerate(all_folds):
             key = training_key(method, config, *_fit_and_validation(train_j, val_j, config))
             model, record = _trained_elsewhere(run, j, method, key)
-            logits.append(step_logits(model, test_feats))
+            logits.append(step_logits(model, inputs))
             records.append(record)
         summary = {"models": float(len(records)),
                    "epochs": float(np.mean([r["epochs"] for r in records])),

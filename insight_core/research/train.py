@@ -36,6 +36,7 @@ from insight_core.research.batches import (
     bag_batches,
     bag_indices,
     chunked_logits,
+    episode_inputs,
     labelled_steps,
     step_batches,
 )
@@ -137,7 +138,8 @@ def step_logits(model: StepScorer | EpisodeScorer, steps: Sequence[np.ndarray]) 
     was_training = model.training
     model.eval()
     with torch.inference_mode():
-        out = chunked_logits(lambda s: model.step_logits(*pad_steps(s)).double().numpy(), steps)
+        width = model.config.input_width
+        out = chunked_logits(lambda s: model.step_logits(*pad_steps(s, width)).double().numpy(), steps)
     model.train(was_training)
     return out
 
@@ -145,7 +147,7 @@ def step_logits(model: StepScorer | EpisodeScorer, steps: Sequence[np.ndarray]) 
 def episode_logits(model: EpisodeScorer, episodes: Sequence[EpisodeRecord]) -> tuple[np.ndarray, np.ndarray]:
     """(episode logits (E,), max step logit (E,)) of whole episodes, from one chunked pass over
     their steps (eval mode)."""
-    logits = step_logits(model, [s.features for ep in episodes for s in ep.steps])
+    logits = step_logits(model, [x for ep in episodes for x in episode_inputs(ep, model.config.context)])
     sizes = np.array([len(ep.steps) for ep in episodes])
     step_mask = np.arange(sizes.max())[None, :] < sizes[:, None]  # (E, S)
     padded = np.zeros(step_mask.shape)
@@ -158,7 +160,7 @@ def _validation(model, episodes: Sequence[EpisodeRecord], kind: str,
                 pos_weight: float = 1.0) -> tuple[float, np.ndarray, np.ndarray]:
     """(loss, probabilities, labels) on validation: steps (strong) or whole episodes (weak)."""
     if kind == "strong":
-        feats, y = labelled_steps(episodes)
+        feats, y = labelled_steps(episodes, model.config.context)
         logits = step_logits(model, feats)
         return _bce(logits, y, pos_weight), expit(logits), y
     eps = [ep for ep in episodes if ep.outcome in (0, 1)]
@@ -195,7 +197,7 @@ def train_model(
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     params = list(model.parameters())
     if kind == "strong":
-        feats, labels = labelled_steps(episodes)
+        feats, labels = labelled_steps(episodes, config.model.context)
         if not feats:
             raise InsightError("data", "training steps with a known strong label (0 or 1)", "none")
         table = StepTable(feats)
@@ -203,7 +205,7 @@ def train_model(
     else:
         if not any(ep.outcome in (0, 1) for ep in episodes):
             raise InsightError("data", "training episodes with a known outcome (0 or 1)", "none")
-        bag_table = BagTable(episodes)
+        bag_table = BagTable(episodes, config.model.context)
         targets = np.array([ep.outcome for ep in episodes])
     pos_weight = positive_weight(targets, config.class_weight)
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(pos_weight) if pos_weight != 1.0 else None)
