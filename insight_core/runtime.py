@@ -106,7 +106,7 @@ def load_runtime(model: StepScorer | EpisodeScorer, weights_sha: str, runtime: s
     try:
         path, cached = _package(model, weights_sha, variant, Path(cache_dir or default_cache_dir()))
         forward = _compiled_forward(path, eager, model.config.max_positions)
-        delta = parity_delta(forward, eager, model.config.n_features)
+        delta = parity_delta(forward, eager, model.config.input_width)
     except Exception as e:  # no compiler, export or load failure: the eager model still serves
         return _fallback(runtime, eager, f"{variant} runtime failed: {type(e).__name__}: {e}",
                          time.perf_counter() - t0)
@@ -261,7 +261,7 @@ def _compile(model: StepScorer | EpisodeScorer, variant: str, out: Path) -> None
 
     dtype = torch.bfloat16 if variant == "bf16" else torch.float32
     wrapper = _StepLogits(copy.deepcopy(model).to(dtype).eval(), dtype)
-    x, mask = pad_steps(parity_steps(model.config.n_features)[2:4], model.config.n_features)  # (2, 64, F)
+    x, mask = pad_steps(parity_steps(model.config.input_width)[2:4], model.config.input_width)  # (2, 64, F)
     n = torch.export.Dim("batch", min=1, max=MAX_BATCH)
     t = torch.export.Dim("tokens", min=1, max=model.config.max_positions)
     with torch.inference_mode():

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta
+from insight_core.context import StepContext
 from insight_core.contract import FeatureContract
-from insight_core.errors import InsightError
 from insight_core.features import validate_features
 from insight_core.models import EpisodeScorer, StepScorer, pad_steps
 from insight_core.runtime import Runtime, load_runtime
@@ -29,19 +29,11 @@ class StepScores:
     help: np.ndarray  # (N,) bool: the threshold was reached
 
 
-def check_servable(meta: CheckpointMeta) -> None:
-    """Refuse a model that cannot score a step on its own: one with context across steps."""
-    if meta.model.context != "none":
-        raise InsightError("model.context", "'none': the sidecar scores each step on its own (a context "
-                           "model is an `insight evaluate` variant)", repr(meta.model.context))
-
-
 class Scorer:
     """A model in eval mode with its contract, threshold and runtime (insight_core.runtime)."""
 
     def __init__(self, model: StepScorer | EpisodeScorer, meta: CheckpointMeta, version: str,
                  runtime: Runtime | None = None):
-        check_servable(meta)
         self.model = model.eval()
         self.meta = meta
         self.version = version
@@ -65,14 +57,26 @@ class Scorer:
     def kind(self) -> str:
         return self.meta.model.kind
 
+    def model_input(self, features: np.ndarray, context: StepContext) -> np.ndarray:
+        """What the model reads for a validated step (T, F): the features, or (a model with
+        context across steps) the features and `context`, the episode's steps before it."""
+        return features if self.meta.model.context == "none" else context.inputs(features)
+
     @torch.inference_mode()
     def step_logits(self, steps: Sequence[np.ndarray]) -> np.ndarray:
-        """Logits (N,) of already-validated steps [(T_i, 4) float32], scored in one padded batch."""
-        x, mask = pad_steps(steps, self.contract.n_features)
+        """Logits (N,) of model inputs [(T_i, model.input_width) float32] (`model_input`), scored
+        in one padded batch."""
+        x, mask = pad_steps(steps, self.meta.model.input_width)
         return self.runtime.forward(x, mask).double().numpy()
 
     def score(self, steps: Sequence[object]) -> StepScores:
-        """Validate raw feature arrays, score them, and apply the checkpoint's threshold."""
+        """Validate raw feature arrays, score them, and apply the checkpoint's threshold. The
+        steps are one episode's, in order: a context model reads each step's predecessors."""
         checked = [validate_features(s, self.contract, f"steps[{i}]") for i, s in enumerate(steps)]
-        logits = self.step_logits(checked)
+        context = StepContext()
+        inputs = []
+        for x in checked:
+            inputs.append(self.model_input(x, context))
+            context.observe(x)
+        logits = self.step_logits(inputs)
         return StepScores(logits, 1.0 / (1.0 + np.exp(-logits)), self.meta.threshold.decide(logits))

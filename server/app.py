@@ -228,14 +228,12 @@ def _preflight(config: ServeConfig, model_path: str | Path) -> None:
     checkpoint folder, and the metrics and Zenoh ports (gRPC's is checked by `run`)."""
     from insight_core.checkpoint import read_meta
     from insight_core.errors import CheckpointError
-    from insight_core.scoring import check_servable
 
     try:
-        meta, _ = read_meta(model_path)
+        read_meta(model_path)
     except CheckpointError as e:
         raise InsightError("model", "a checkpoint folder holding insight.json and model.safetensors",
                            f"{model_path} ({e})") from None
-    check_servable(meta)
     if config.metrics_address != DISABLED and _host_port(config.metrics_address)[1] != 0:
         check_port_free(config.metrics_address, "metrics_address")
     if config.zenoh_endpoint.startswith(("tcp/", "tls/")):

@@ -58,7 +58,7 @@ _LATE = "deadline: expected a reply within the request's deadline, got none in t
 @dataclass
 class _Item:
     scorer: Scorer  # the model the features were computed for (its contract)
-    features: np.ndarray  # (T, 4) float32, validated
+    features: np.ndarray  # (T, model input width) float32: `Scorer.model_input` of a validated step
     deadline: float  # time.monotonic() after which nobody waits for the answer
     robot: str  # the lane it waits in
     future: Future = field(default_factory=Future)  # -> float logit

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from insight_core.context import StepContext
 from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
 
@@ -42,8 +43,9 @@ def warm_up(scorer: Scorer) -> None:
     t0 = time.perf_counter()
     token = np.array([[0.5, 0.5, 1.0, -0.5]], np.float32)  # (1, 4)
     for n_tokens in (8, 16, 64, 256):
+        step = scorer.model_input(np.tile(token, (n_tokens, 1)), StepContext())  # (T, input width)
         for batch in (1, 8, 16):
-            scorer.step_logits([np.tile(token, (n_tokens, 1))] * batch)  # batch x (T, 4)
+            scorer.step_logits([step] * batch)
     log.info("model warmed up", extra={"version": scorer.version, "runtime": scorer.runtime.name,
                                        "runtime_requested": scorer.runtime.requested,
                                        "runtime_note": scorer.runtime.note,

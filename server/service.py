@@ -134,8 +134,9 @@ class ScoringCore:
             stored = self._replay(session, step, digest, received)
             if stored is not None:
                 return stored
+            inputs = scorer.model_input(feats.values, session.context)
             try:
-                logit = self.batcher.score(scorer, feats.values, deadline, step.robot_id)
+                logit = self.batcher.score(scorer, inputs, deadline, step.robot_id)
             except ModelFailure:  # fail-safe help follows, or the failure is the answer
                 if not self.config.fail_safe:
                     raise
@@ -154,8 +155,9 @@ class ScoringCore:
             stored = self._replay(session, step, digest, received)
             if stored is not None:
                 return stored
+            inputs = scorer.model_input(feats.values, session.context)
             try:
-                logit = await self.batcher.score_async(scorer, feats.values, deadline, step.robot_id)
+                logit = await self.batcher.score_async(scorer, inputs, deadline, step.robot_id)
             except ModelFailure:  # fail-safe help follows, or the failure is the answer
                 if not self.config.fail_safe:
                     raise
@@ -205,6 +207,7 @@ class ScoringCore:
             self.metrics.out_of_range.labels(outside).inc()
         session.record(step.step_index, help_, None if math.isnan(logit) else logit,
                        pool_fn(scorer))
+        session.context.observe(feats.values)  # what a context model reads at the next step
         self.metrics.active_episodes.set(len(self.sessions))
         result = StepResult(
             step.robot_id, step.episode_id, step.step_index, _sigmoid(logit), logit, help_, reason,

@@ -1,7 +1,8 @@
 """Episode sessions: bounded in number, expired when idle, with per-episode bookkeeping.
 
 A session counts scored steps and flags, remembers the first flagged step, the weak model's
-running pooled episode logit, and the last `retry_window` replies so that a retried step index
+running pooled episode logit, the running means a context model reads (`insight_core.context`),
+and the last `retry_window` replies so that a retried step index
 gets the same answer. The table is bounded twice: by count (the least recently used session is
 evicted beyond) and by an estimate of the bytes its sessions hold (`session_bytes`: a fixed cost
 per session and per kept reply, measured with tracemalloc, plus the ids and the task), evicting the
@@ -18,14 +19,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from insight_core.context import StepContext
 from insight_server.errors import DuplicateStep, OutOfOrderStep, SessionTooLarge, UnknownEpisode
 
 # pool(running, new) -> new running value.
 PoolFn = Callable[[float, float], float]
 
-# Measured with tracemalloc (about 680 B per empty session and 720 B per kept StepResult),
-# rounded up: what one session costs besides its strings.
-SESSION_BYTES = 1024
+# Measured with tracemalloc (about 680 B per empty session, 350 B more for its step context once
+# a step is observed, and 720 B per kept StepResult), rounded up: what one session costs besides
+# its strings.
+SESSION_BYTES = 1536
 REPLY_BYTES = 1024
 
 
@@ -62,6 +65,9 @@ class Session:
     pooled_logit: float | None = None
     last_index: int | None = None
     replies: OrderedDict[int, tuple[bytes, Any]] = field(default_factory=OrderedDict)
+    # The episode's steps so far, for a model with context across steps (kept for every model, so
+    # a reload to one mid-episode reads the whole episode).
+    context: StepContext = field(default_factory=StepContext)
     lock: threading.Lock = field(default_factory=threading.Lock)
     nbytes: int = 0  # accounted size (session_bytes), set by the table
 

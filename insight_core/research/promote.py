@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from insight_core.research.batches import chunked_logits
+from insight_core.research.batches import chunked_logits, episode_inputs
 from insight_core.research.metrics import classification, realtime
 from insight_core.research.records import RolloutDataset
 from insight_core.scoring import Scorer
@@ -36,7 +36,7 @@ def _rates(y: np.ndarray, pred: np.ndarray) -> dict[str, float]:
 def evaluate_checkpoint(scorer: Scorer, ds: RolloutDataset) -> dict[str, dict[str, float]]:
     """Step-level and episode-level figures of one checkpoint on `ds` (see the module docstring)."""
     scorer.contract.check_matches(ds.contract, "checkpoint", "dataset")
-    steps = [s.features for ep in ds.episodes for s in ep.steps]
+    steps = [x for ep in ds.episodes for x in episode_inputs(ep, scorer.meta.model.context)]
     logits = chunked_logits(scorer.step_logits, steps)
     decided = scorer.meta.threshold.decide(logits)
     decode = np.array([s.decode_failed for ep in ds.episodes for s in ep.steps], dtype=bool)

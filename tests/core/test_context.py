@@ -1,5 +1,5 @@
 """Context across steps (`--context previous`): the inputs, training both models, the checkpoint
-format, and the sidecar's refusal to serve a model that needs earlier steps."""
+format (tests/server/test_context_serving.py serves such a model)."""
 
 from __future__ import annotations
 
@@ -13,13 +13,11 @@ import pytest
 from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta, save_checkpoint
 from insight_core.context import with_step_context
 from insight_core.default_model import shipped_checkpoint
-from insight_core.errors import InsightError
 from insight_core.model_config import ModelConfig
 from insight_core.research.batches import episode_inputs
 from insight_core.research.synthetic import synthetic_dataset
 from insight_core.research.train import step_logits, train_model
 from insight_core.research.train_config import TrainConfig
-from insight_core.scoring import Scorer
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
@@ -60,24 +58,6 @@ def test_a_context_model_trains_round_trips_and_reads_earlier_steps(tmp_path: Pa
     changed = dataclasses.replace(ep, steps=(first, *ep.steps[1:]))
     moved = step_logits(model, episode_inputs(changed, "previous"))
     assert not np.isclose(moved[1], step_logits(model, inputs)[1])
-    # the sidecar scores each step on its own: it refuses the model, naming the option
-    with pytest.raises(InsightError, match="model.context: expected 'none'"):
-        Scorer.from_checkpoint(tmp_path / "ctx")
-
-
-def test_the_sidecar_refuses_a_context_model_before_it_starts(tmp_path: Path, capsys):
-    from insight_cli.main import main
-
-    data = synthetic_dataset(6, seed=2, steps=(4, 7), tokens=(5, 12), prefix="s")
-    model_config = ModelConfig(d_ff=64, context="previous")
-    config = TrainConfig(max_epochs=1, patience=1, model=model_config)
-    result = train_model(list(data.episodes), config, progress=False)
-    meta = CheckpointMeta(model_config, data.contract, result.threshold)
-    save_checkpoint(tmp_path / "ctx", result.model, meta)
-    argv = ["serve", "--model", str(tmp_path / "ctx"), "--grpc-address", "127.0.0.1:0",
-            "--metrics-address", "none", "--zenoh-endpoint", "none"]
-    assert main(argv) == 2
-    assert "model.context: expected 'none'" in capsys.readouterr().err
 
 
 def test_a_model_without_context_keeps_its_insight_json_and_version(tmp_path: Path):
