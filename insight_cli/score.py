@@ -14,7 +14,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--features",
         required=True,
-        help=".npz with one [T, 4] float array per step (trimmed features), in file order",
+        help=".npz with one [T, 4] float array per step (trimmed features), in file order (for a "
+        "model with --context previous: one episode's steps, in order)",
     )
     p.set_defaults(func=_score)
 

@@ -59,7 +59,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
         choices=list(CONTEXTS),
         default=m.context,
         help="none (the paper's), or previous: also read the earlier steps' mean features "
-        "(not served by the sidecar)",
+        "(beyond the paper)",
     )
     # One thread by default: on a busy 2-core machine two torch threads ran 20x slower.
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")

@@ -49,6 +49,12 @@ class StepContext:
         self._steps += 1
 
 
+def model_inputs(steps: Sequence[np.ndarray], context: str) -> list[np.ndarray]:
+    """What a model with `context` reads for one episode's step features [(T_i, F)] in order: the
+    features themselves, or `with_step_context` of them."""
+    return list(steps) if context == "none" else with_step_context(steps)
+
+
 def with_step_context(steps: Sequence[np.ndarray]) -> list[np.ndarray]:
     """One episode's step features [(T_i, F)], in step order -> [(T_i, 3F + 1)] float32: each
     token's F features, then the previous step's mean, the mean of all earlier steps' means and

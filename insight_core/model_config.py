@@ -42,7 +42,7 @@ class ModelConfig:
     # Weak model only: temperature of log-sum-exp pooling, logsumexp(lambda * l) / lambda.
     lse_lambda: float = 6.0
     # "none" (the paper's: a step's own tokens) or "previous" (also the earlier steps' mean
-    # features, `insight_core.context`; not the release's, and not served by the sidecar).
+    # features, `insight_core.context`; not the release's).
     context: str = "none"
 
     @property

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta
-from insight_core.context import StepContext
+from insight_core.context import StepContext, model_inputs
 from insight_core.contract import FeatureContract
 from insight_core.features import validate_features
 from insight_core.models import EpisodeScorer, StepScorer, pad_steps
@@ -73,10 +73,5 @@ class Scorer:
         """Validate raw feature arrays, score them, and apply the checkpoint's threshold. The
         steps are one episode's, in order: a context model reads each step's predecessors."""
         checked = [validate_features(s, self.contract, f"steps[{i}]") for i, s in enumerate(steps)]
-        context = StepContext()
-        inputs = []
-        for x in checked:
-            inputs.append(self.model_input(x, context))
-            context.observe(x)
-        logits = self.step_logits(inputs)
+        logits = self.step_logits(model_inputs(checked, self.meta.model.context))
         return StepScores(logits, 1.0 / (1.0 + np.exp(-logits)), self.meta.threshold.decide(logits))

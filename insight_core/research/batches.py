@@ -19,7 +19,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import torch
 
-from insight_core.context import with_step_context
+from insight_core.context import model_inputs
 from insight_core.errors import InsightError
 from insight_core.models import pad_steps
 from insight_core.research.records import EpisodeRecord
@@ -49,8 +49,7 @@ class StepTable:
 def episode_inputs(ep: EpisodeRecord, context: str = "none") -> list[np.ndarray]:
     """A model's inputs for each step of `ep`: its features [(T, F)], with a context model's
     channels appended (`insight_core.context`, from the episode's earlier steps)."""
-    feats = [s.features for s in ep.steps]
-    return feats if context == "none" else with_step_context(feats)
+    return model_inputs([s.features for s in ep.steps], context)
 
 
 def labelled_steps(
