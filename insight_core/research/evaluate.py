@@ -38,7 +38,14 @@ import numpy as np
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.checkpoint import CheckpointMeta, Provenance, Threshold, load_checkpoint, save_checkpoint
+from insight_core.checkpoint import (
+    CheckpointMeta,
+    Provenance,
+    Threshold,
+    load_checkpoint,
+    model_doc,
+    save_checkpoint,
+)
 from insight_core.config_io import to_dict
 from insight_core.errors import InsightError
 from insight_core.research.batches import episode_inputs
@@ -180,6 +187,7 @@ def training_key(method: str, config: TrainConfig, fit: Sequence[EpisodeRecord],
     """Hash of what determines a fold's trained weights: the method, the training recipe (less
     the threshold, which is chosen after training) and the fit and validation episodes."""
     recipe = {k: v for k, v in to_dict(config).items() if k not in ("threshold", "threshold_value")}
+    recipe["model"] = model_doc(config.model)  # as insight.json: a later option at its default is left out
     doc = {
         "method": method,
         "train": recipe,
