@@ -53,8 +53,8 @@ class VariantError(ValueError):
 def _recipe(config: dict) -> dict:
     train = {k: v for k, v in config["train"].items() if k not in VARIANT_OPTIONS}
     train["model"] = {k: v for k, v in train["model"].items() if k not in MODEL_OPTIONS}
-    rest = {k: v for k, v in config.items() if k not in ("train", "methods", "save_models", "models_from")
-            and k not in RUN_OPTIONS}
+    rest = {k: v for k, v in config.items()
+            if k not in ("train", "methods", "save_models", "models_from", *RUN_OPTIONS)}
     return {"train": train, **rest}
 
 

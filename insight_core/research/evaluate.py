@@ -107,6 +107,8 @@ def predict_fold(
     mean logit of the `models_from` run's fold models, one per (train, val) of `all_folds`."""
     start = time.perf_counter()
     test_feats = [s.features for ep in test for s in ep.steps]
+    # both INSIGHT models read the same inputs (the recipe's model options, context included)
+    inputs = [x for ep in test for x in episode_inputs(ep, config.train.model.context)]
     outputs, thresholds, training = {}, {}, {}
     for method in config.methods:
         if method.startswith("insight-"):
@@ -116,7 +118,6 @@ def predict_fold(
             )
             fit_m, val_m = _fit_and_validation(train, val, tc)
             key = training_key(method, tc, fit_m, val_m)
-            inputs = [x for ep in test for x in episode_inputs(ep, tc.model.context)]
             if config.ensemble:
                 logits, training[method] = _ensemble_logits(Path(config.models_from), method, tc, all_folds,
                                                             test, inputs)
