@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -112,17 +113,22 @@ def compare(base: dict, var: dict, cp_run: dict) -> list[dict]:
 def discover(baseline: Path, variants: Path) -> dict[str, dict]:
     found = {}
     for var_dir in sorted(p for p in variants.iterdir() if (p / "results.json").is_file()):
-        setting = next((s for s in sorted((q.name for q in baseline.iterdir()), key=len, reverse=True)
+        settings = (q.name for q in baseline.iterdir() if not re.search(r"_seed\d+$", q.name))
+        setting = next((s for s in sorted(settings, key=len, reverse=True)
                         if var_dir.name.startswith(s + "_")), None)
         if setting is None:
             raise VariantError(str(var_dir), f"a folder <setting>_<variant> with <setting> in {baseline}",
                                var_dir.name)
         variant = var_dir.name[len(setting) + 1:]
-        full_dir = baseline / setting
+        # `<variant>_seed<N>`: the variant under another seed, against the release recipe's run of
+        # that seed (`BASELINE/<setting>_seed<N>`, `VARIANTS/<setting>_release_seed<N>` if present).
+        seed = re.fullmatch(r"(.+)_seed(\d+)", variant)
+        suffix = f"_seed{seed.group(2)}" if seed else ""
+        full_dir = baseline / f"{setting}{suffix}"
         # The release recipe retrained beside the variants (same machine) is their baseline when
         # present: training is not bit-reproducible across CPUs. It is itself compared with the
         # committed run (the cross-machine spread); CP comes from the committed run either way.
-        release_dir = variants / f"{setting}_release"
+        release_dir = variants / f"{setting}_release{suffix}"
         same_machine = variant != "release" and (release_dir / "results.json").is_file()
         base_dir = release_dir if same_machine else full_dir
         full = json.loads((full_dir / "results.json").read_text())
@@ -130,11 +136,42 @@ def discover(baseline: Path, variants: Path) -> dict[str, dict]:
         var = json.loads((var_dir / "results.json").read_text())
         check_pair(full_dir, full, var_dir, var)
         check_pair(base_dir, base, var_dir, var)
-        found[var_dir.name] = {"setting": setting, "variant": variant, "baseline": str(base_dir),
+        found[var_dir.name] = {"setting": setting, "variant": seed.group(1) if seed else variant,
+                               "seed": var["config"]["train"]["seed"], "baseline": str(base_dir),
                                "options": options(var["config"]), "seconds": var["seconds"],
                                "models_from": var["config"].get("models_from"),
                                "rows": compare(base, var, full)}
     return found
+
+
+def find_row(rows: list[dict], method: str, labels: str, metric: str, asks: bool) -> dict:
+    """The row of `compare` for one method, test-label regime, metric and decode rule."""
+    return next(r for r in rows if (r["method"], r["test_labels"], r["metric"], r["decode_failed_asks"])
+                == (method, labels, metric, asks))
+
+
+def seed_rows(found: dict[str, dict]) -> list[dict]:
+    """A variant run under several seeds: its F1 delta per seed (strong test labels, both rules),
+    beside the mean over the seeds; each seed is paired with the release recipe of that seed."""
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for run in found.values():
+        runs.setdefault((run["setting"], run["variant"]), []).append(run)
+    out = []
+    for (setting, variant), group in runs.items():
+        if len(group) < 2:
+            continue
+        for asks, _ in RULES:
+            for method in sorted({r["method"] for r in group[0]["rows"]}):
+                per_seed = []
+                for run in sorted(group, key=lambda r: r["seed"]):
+                    row = find_row(run["rows"], method, "strong", "f1", asks)
+                    per_seed.append({"seed": run["seed"], **{k: row[k] for k in
+                                                             ("baseline", "variant", "delta", "p_value")}})
+                deltas = [r["delta"] for r in per_seed]
+                out.append({"setting": setting, "variant": variant, "method": method,
+                            "decode_failed_asks": asks, "seeds": per_seed,
+                            "mean_delta": float(np.mean(deltas)), "seed_std_delta": float(np.std(deltas))})
+    return out
 
 
 def markdown(found: dict[str, dict]) -> str:
@@ -144,10 +181,24 @@ def markdown(found: dict[str, dict]) -> str:
              "`<setting>_release` itself is compared with the committed run of `docs/results/full` "
              "(trained on another CPU: training is not bit-reproducible across CPUs, so that row is "
              "the machine's spread). delta = mean over folds of (variant - baseline).", ""]
+    seeds = seed_rows(found)
+    if seeds:
+        lines += ["## Variants under several seeds (F1, strong test labels)", "",
+                  "Each seed's variant is paired with the release recipe of the same seed, fold by fold; "
+                  "std: the population std of the per-seed deltas.", "",
+                  "| setting | variant | method | decode rule | per seed: baseline -> variant (delta, p) "
+                  "| mean delta | seed std |", "|---" * 7 + "|"]
+        for r in seeds:
+            per = "; ".join(f"{s['seed']}: {s['baseline']:.3f} -> {s['variant']:.3f} "
+                            f"({s['delta']:+.3f}, p={s['p_value']:.3f})" for s in r["seeds"])
+            rule = "decode failures ask" if r["decode_failed_asks"] else "model only"
+            lines.append(f"| {r['setting']} | {r['variant']} | {NAMES[r['method']]} | {rule} | {per} | "
+                         f"{r['mean_delta']:+.3f} | {r['seed_std_delta']:.3f} |")
+        lines.append("")
     for run in found.values():
         opts = ", ".join(f"{k}={v}" for k, v in run["options"].items())
         reused = f" (the fold models of `{run['models_from']}`: no training)" if run["models_from"] else ""
-        lines += [f"## {run['setting']}: {run['variant']} ({opts})", "",
+        lines += [f"## {run['setting']}: {run['variant']}, seed {run['seed']} ({opts})", "",
                   f"Baseline `{run['baseline']}`. Wall time {run['seconds']:.0f} s{reused}.", ""]
         for asks, rule in RULES:
             lines += [f"{rule}:", "",
@@ -176,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"variants: {exc}", file=sys.stderr)
         return 2
     args.out.write_text(markdown(found) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps(found, indent=1) + "\n")
+    doc = {"runs": found, "seeds": seed_rows(found)}
+    args.out.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {args.out} and {args.out.with_suffix('.json')} ({len(found)} variant runs)")
     return 0
 

@@ -42,7 +42,7 @@ def runs(tmp_path_factory):
 def test_variant_rows_are_paired_fold_differences_with_wilcoxon(runs):
     root, base, var = runs
     assert variants.main(["--baseline", str(base), "--variants", str(var), "--out", str(root / "v.md")]) == 0
-    found = json.loads((root / "v.json").read_text())["in_distribution_balanced"]
+    found = json.loads((root / "v.json").read_text())["runs"]["in_distribution_balanced"]
     assert found["setting"] == "in_distribution" and found["options"]["class_weight"] == "balanced"
     b = json.loads((base / "in_distribution" / "results.json").read_text())
     v = json.loads((var / "in_distribution_balanced" / "results.json").read_text())
@@ -83,7 +83,8 @@ def test_a_feed_forward_width_is_a_variant_and_another_model_change_is_not(runs,
         return variants.main(argv)
 
     assert run(wide, "w.md") == 0  # TINY's --d-ff 64 is the baseline's width; 32 is the variant's
-    assert json.loads((tmp_path / "w.json").read_text())["in_distribution_dff32"]["options"]["d_ff"] == 32
+    wide_run = json.loads((tmp_path / "w.json").read_text())["runs"]["in_distribution_dff32"]
+    assert wide_run["options"]["d_ff"] == 32
     assert run(deep, "d.md") == 2
     assert "config: expected the recipe of" in capsys.readouterr().err
 
@@ -96,7 +97,7 @@ def test_a_release_rerun_beside_the_variants_is_their_baseline(runs, tmp_path):
              str(both / "in_distribution_release"), "--methods", "insight-strong", "insight-weak"])
     argv = ["--baseline", str(base), "--variants", str(both), "--out", str(tmp_path / "v.md")]
     assert variants.main(argv) == 0
-    found = json.loads((tmp_path / "v.json").read_text())
+    found = json.loads((tmp_path / "v.json").read_text())["runs"]
     assert found["in_distribution_balanced"]["baseline"] == str(both / "in_distribution_release")
     rerun = found["in_distribution_release"]
     assert rerun["baseline"] == str(base / "in_distribution")
@@ -116,7 +117,37 @@ def test_the_fold_model_ensemble_is_a_variant_of_the_same_fold_models(runs, tmp_
     assert insight([*common, *test, "--ensemble", "--out", str(var / "shift_ensemble")]) == 0
     argv = ["--baseline", str(base), "--variants", str(var), "--out", str(tmp_path / "v.md")]
     assert variants.main(argv) == 0
-    found = json.loads((tmp_path / "v.json").read_text())["shift_ensemble"]
+    found = json.loads((tmp_path / "v.json").read_text())["runs"]["shift_ensemble"]
     assert found["options"]["ensemble"] is True and found["baseline"] == str(base / "shift")
     per_fold = json.loads((var / "shift_ensemble" / "results.json").read_text())["rows"][0]["per_fold"]["f1"]
     assert len(set(per_fold)) == 1  # one ensemble, the same in every fold
+
+
+def test_a_variant_under_another_seed_is_paired_with_the_release_recipe_of_that_seed(runs, tmp_path, capsys):
+    """`<setting>_<variant>_seed<N>` against `BASELINE/<setting>_seed<N>`; the seed table holds
+    one row per seed, each with that seed's own paired delta."""
+    root, base, var = runs
+    common = ["evaluate", "--data", str(root / "ds"), *TINY, "--jobs", "1"]
+    full, both = tmp_path / "full", tmp_path / "variants"
+    shutil.copytree(base / "in_distribution", full / "in_distribution")
+    shutil.copytree(var / "in_distribution_balanced", both / "in_distribution_balanced")
+    assert insight([*common, "--seed", "7", "--out", str(full / "in_distribution_seed7")]) == 0
+    assert insight([*common, "--seed", "7", "--class-weight", "balanced", "--methods", "insight-strong",
+                    "insight-weak", "--out", str(both / "in_distribution_balanced_seed7")]) == 0
+    argv = ["--baseline", str(full), "--variants", str(both), "--out", str(tmp_path / "v.md")]
+    assert variants.main(argv) == 0
+    doc = json.loads((tmp_path / "v.json").read_text())
+    seeded = doc["runs"]["in_distribution_balanced_seed7"]
+    assert seeded["variant"] == "balanced" and seeded["seed"] == 7
+    assert seeded["baseline"] == str(full / "in_distribution_seed7")
+    row = next(r for r in doc["seeds"] if (r["method"], r["decode_failed_asks"]) == ("insight-strong", True))
+    assert [s["seed"] for s in row["seeds"]] == [7, 1337]
+    deltas = {s["seed"]: s["delta"] for s in row["seeds"]}
+    for name, seed in (("in_distribution_balanced", 1337), ("in_distribution_balanced_seed7", 7)):
+        own = variants.find_row(doc["runs"][name]["rows"], "insight-strong", "strong", "f1", True)
+        assert deltas[seed] == own["delta"]
+    assert row["mean_delta"] == pytest.approx(np.mean(list(deltas.values())))
+    # a seeded variant whose seed has no release run is refused
+    shutil.copytree(both / "in_distribution_balanced_seed7", both / "in_distribution_balanced_seed8")
+    assert variants.main(argv) == 2
+    assert "in_distribution_seed8" in capsys.readouterr().err
