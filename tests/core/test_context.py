@@ -12,8 +12,8 @@ import pytest
 
 from insight_core.checkpoint import CheckpointMeta, load_checkpoint, model_version, read_meta, save_checkpoint
 from insight_core.context import with_step_context
-from insight_core.default_model import shipped_checkpoint
 from insight_core.model_config import ModelConfig
+from insight_core.models import build_model
 from insight_core.research.batches import episode_inputs
 from insight_core.research.synthetic import synthetic_dataset
 from insight_core.research.train import step_logits, train_model
@@ -62,17 +62,16 @@ def test_a_context_model_trains_round_trips_and_reads_earlier_steps(tmp_path: Pa
 
 def test_a_model_without_context_keeps_its_insight_json_and_version(tmp_path: Path):
     """The option postdates format_version 1: a model without it is written and versioned as
-    before (the shipped model's version is unchanged by the new field)."""
-    shipped = shipped_checkpoint()
-    doc = json.loads((shipped / "insight.json").read_text())
+    before. The fixture is the insight.json of the model shipped before the option existed
+    (`strong-d3dd86d7cc13`, its weights not kept here: the version hashes their SHA-256)."""
+    before = Path(__file__).parent / "data" / "model_before_context"
+    doc = json.loads((before / "insight.json").read_text())
     assert "context" not in doc["model"]
-    model, meta = load_checkpoint(shipped)
-    save_checkpoint(tmp_path / "again", model, meta)
+    meta, sha = read_meta(before)
+    assert meta.model.context == "none" and model_version(meta, sha) == "strong-d3dd86d7cc13"
+    save_checkpoint(tmp_path / "again", build_model(meta.model), meta)
     again = json.loads((tmp_path / "again" / "insight.json").read_text())
     assert again["model"] == doc["model"]
-    meta2, sha = read_meta(tmp_path / "again")
-    # the shipped model's version before the option existed (retraining the shipped model changes it)
-    assert model_version(meta2, sha) == "strong-d3dd86d7cc13"
     assert model_version(dataclasses.replace(meta, model=dataclasses.replace(meta.model, context="previous")),
                          sha) != model_version(meta, sha)
 
