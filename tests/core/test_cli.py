@@ -130,4 +130,4 @@ def test_score_defaults_to_the_shipped_model(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     row = json.loads(done.stdout)
     assert row["model_version"] == shipped.version
-    np.testing.assert_allclose(row["logit"], shipped.step_logits(steps)[0], atol=1e-6)
+    np.testing.assert_allclose(row["logit"], shipped.score(steps).logits[0], atol=1e-6)

@@ -18,6 +18,8 @@ import pytest
 import torch
 from prometheus_client import CollectorRegistry
 
+from insight_core.checkpoint import read_meta
+from insight_core.context import StepContext, model_inputs
 from insight_core.default_model import DEFAULT_CHECKPOINT
 from insight_core.errors import InsightError
 from insight_core.features import features_from_topk
@@ -47,10 +49,16 @@ def compiled(cache: Path) -> Scorer:
     return scorer
 
 
+SHIPPED = read_meta(DEFAULT_CHECKPOINT)[0].model  # what the shipped model reads: its context, its width
+
+
 def _dataset_steps() -> list[np.ndarray]:
-    """Synthetic steps as the fixture datasets draw them: 1-100 tokens, good to bad."""
+    """The shipped model's inputs for synthetic steps as the fixture datasets draw them (1-100
+    tokens, good to bad), read as one episode."""
     rng = np.random.default_rng(7)
-    return [synthetic_features(rng, int(rng.integers(1, 101)), float(rng.uniform(0, 1.5))) for _ in range(80)]
+    steps = [synthetic_features(rng, int(rng.integers(1, 101)), float(rng.uniform(0, 1.5)))
+             for _ in range(80)]
+    return model_inputs(steps, SHIPPED.context)
 
 
 def test_compiled_matches_eager_alone_and_in_padded_batches(eager: Scorer, compiled: Scorer) -> None:
@@ -62,7 +70,7 @@ def test_compiled_matches_eager_alone_and_in_padded_batches(eager: Scorer, compi
     for size in (8, 16, 33):
         batch = steps[:size]
         assert np.abs(compiled.step_logits(batch) - eager.step_logits(batch)).max() <= 1e-4
-    long = [np.tile(steps[0], (20, 1))[:256]]  # (256, 4): the contract's longest step
+    long = [np.tile(steps[0], (20, 1))[:256]]  # 256 tokens: the contract's longest step
     assert np.abs(compiled.step_logits(long) - eager.step_logits(long)).max() <= 1e-4
 
 
@@ -104,6 +112,7 @@ def test_a_busy_fleet_is_batched_on_the_compiled_model(compiled: Scorer) -> None
     async def robot(name: str) -> None:
         for _ in range(15):
             features = features_from_topk(top_k, compiled.contract).values  # as the servicer does
+            features = compiled.model_input(features, StepContext())  # an episode's first step
             await batcher.score_async(scorer, features, time.monotonic() + 60.0, name)
 
     async def fleet() -> None:
@@ -124,7 +133,8 @@ def test_compiled_matches_eager_on_meta_world_steps(tmp_path: Path, eager: Score
     assert main(["sim", "build", "--out", str(tmp_path / "small"), "--small", "--quiet"]) == 0
     for setting in ("in_distribution", "shift", "ood"):
         ds = read_dataset(tmp_path / "small" / "datasets" / setting)
-        steps = [s.features for ep in ds.episodes for s in ep.steps]
+        episodes = ([s.features for s in ep.steps] for ep in ds.episodes)
+        steps = [x for ep in episodes for x in model_inputs(ep, SHIPPED.context)]
         assert steps
         alone = np.array([compiled.step_logits([s])[0] for s in steps])
         assert np.abs(alone - eager.step_logits(steps)).max() <= 1e-4, setting
@@ -189,8 +199,9 @@ def test_the_parity_check_fails_a_forward_that_gives_nan(eager: Scorer) -> None:
     def nan_forward(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         return torch.full((x.shape[0],), float("nan"))
 
-    assert parity_delta(nan_forward, eager.runtime.forward, 4) == float("inf")
-    assert parity_delta(eager.runtime.forward, eager.runtime.forward, 4) == 0.0
+    width = eager.meta.model.input_width
+    assert parity_delta(nan_forward, eager.runtime.forward, width) == float("inf")
+    assert parity_delta(eager.runtime.forward, eager.runtime.forward, width) == 0.0
 
 
 def test_an_unknown_runtime_is_refused_naming_the_field() -> None:
