@@ -12,7 +12,9 @@ against it. A variant keeps the release's model architecture (checked: the recip
 includes the model config), except the feed-forward width (`--d-ff`: it sets the serving cost
 per step, `python bench/runtime.py` measures a width against the shipped one) and context across
 steps (`--context previous`), and the evaluation's `ensemble` option (all fold models at once,
-`insight evaluate --ensemble`).
+`insight evaluate --ensemble`). A run named `<setting>_<variant>_seed<N>` is the variant under
+training seed N, paired with the recipe's run of that seed (`BASELINE/<setting>_seed<N>`); a
+variant run under several seeds also gets a table of its per-seed F1 deltas.
 
     python bench/variants.py [--baseline docs/results/full] [--variants docs/results/variants]
                              [--out docs/results/variants/variants.md]
