@@ -227,15 +227,33 @@ def _trained_elsewhere(run: Path, fold: int, method: str, key: str):
     return model, record["training"]
 
 
+def run_config(config: EvalConfig) -> dict:
+    """The config as a run's fold files record it: all of it but `save_models`, JSON-ready."""
+    doc = {k: v for k, v in to_dict(config).items() if k != "save_models"}
+    return json.loads(json.dumps(doc, default=str))
+
+
 def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None) -> str:
-    """Hash of the config (less `save_models`) and both datasets' episode ids and step counts:
-    fold files are reused only by a rerun of the same run."""
+    """Hash of `run_config` and both datasets' episode ids and step counts: fold files are reused
+    only by a rerun of the same run."""
     doc = {
-        "config": {k: v for k, v in to_dict(config).items() if k != "save_models"},
+        "config": run_config(config),
         "data": [(ep.episode_id, len(ep.steps)) for ep in data.episodes],
         "test": [(ep.episode_id, len(ep.steps)) for ep in test.episodes] if test is not None else None,
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def config_changes(stored: dict, current: dict, prefix: str = "") -> list[str]:
+    """'key: stored -> current' for every (dotted) config field that differs."""
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        a, b = stored.get(key, "(absent)"), current.get(key, "(absent)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_changes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a} -> {b}")
+    return out
 
 
 def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None = None) -> list[dict]:
@@ -260,7 +278,7 @@ def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | N
     return plan
 
 
-def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str) -> None:
+def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str, config: dict) -> None:
     """OUT/folds/fold_<k>.npz (per method: scores, flags over the test steps) then fold_<k>.json
     (written last: a fold without it is unfinished)."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -274,6 +292,7 @@ def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str) -> None:
     os.replace(f"{stem}.npz.tmp", f"{stem}.npz")
     meta = {
         "fingerprint": fingerprint,
+        "config": config,
         "fold": pred.fold,
         "test_episode_ids": [ep.episode_id for ep in pred.test],
         "thresholds": pred.thresholds,
@@ -285,19 +304,23 @@ def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str) -> None:
 
 
 def _read_fold(
-    folder: Path, k: int, test: Sequence[EpisodeRecord], fingerprint: str
+    folder: Path, k: int, test: Sequence[EpisodeRecord], fingerprint: str, config: dict
 ) -> FoldPredictions | None:
-    """A finished fold of this run, or None when there is none (another run's fold is an error)."""
+    """A finished fold of this run, or None when there is none (another run's fold is an error
+    that names the config fields that differ, when the fold file records its config)."""
     stem = folder / f"fold_{k}"
     if not Path(f"{stem}.json").is_file():
         return None
     meta = json.loads(Path(f"{stem}.json").read_text())
     if meta.get("fingerprint") != fingerprint:
-        raise InsightError(
-            f"{stem}.json",
-            "fold files of this same run (config and data) to resume, or a new --out folder",
-            "the files of a different run",
-        )
+        if "config" not in meta:
+            why = "the files of a different run (config or data)"
+        elif changes := config_changes(meta["config"], config):
+            why = "the files of a run with another config (" + "; ".join(changes) + ")"
+        else:
+            why = "the files of a run on other data (episode ids or step counts differ)"
+        raise InsightError(f"{stem}.json", "fold files of this same run to resume, or a new --out folder",
+                           why)
     if meta["test_episode_ids"] != [ep.episode_id for ep in test]:
         raise InsightError(f"{stem}.json.test_episode_ids", "this fold's test episodes", "others")
     bounds = np.cumsum([0] + [len(ep.steps) for ep in test])
@@ -332,7 +355,7 @@ def _fold_job(k: int) -> float:
     pred = predict_fold(
         k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps, all_folds
     )
-    _write_fold(j["folder"], pred, j["fingerprint"])
+    _write_fold(j["folder"], pred, j["fingerprint"], j["run_config"])
     return pred.seconds
 
 
@@ -374,7 +397,7 @@ def run_folds(
         raise InsightError("jobs", "an integer >= 1", jobs)
     plan = fold_plan(data, config, test)
     wanted = list(range(len(plan))) if only_folds is None else list(only_folds)
-    fingerprint = run_fingerprint(data, config, test)
+    fingerprint, stored_config = run_fingerprint(data, config, test), run_config(config)
     scratch = tempfile.TemporaryDirectory(prefix="insight-folds-") if out is None else None
     folder = Path(scratch.name) if scratch is not None else Path(out) / FOLDS_DIR
     models_dir = out / "models" if (out is not None and config.save_models) else None
@@ -383,7 +406,8 @@ def run_folds(
         return list(test.episodes) if test is not None else [data.episodes[i] for i in plan[k]["test"]]
 
     try:
-        done = {k: p for k in wanted if (p := _read_fold(folder, k, test_eps(k), fingerprint)) is not None}
+        found = {k: _read_fold(folder, k, test_eps(k), fingerprint, stored_config) for k in wanted}
+        done = {k: p for k, p in found.items() if p is not None}
         if done:
             log.info("resuming: folds %s already done in %s", sorted(done), folder)
         todo = [k for k in wanted if k not in done]
@@ -395,6 +419,7 @@ def run_folds(
             models_dir=models_dir,
             folder=folder,
             fingerprint=fingerprint,
+            run_config=stored_config,
             threads=torch.get_num_threads(),
             progress=progress and jobs == 1,
         )
@@ -411,7 +436,7 @@ def run_folds(
                     bar.update()
         bar.close()
         for k in todo:
-            done[k] = _read_fold(folder, k, test_eps(k), fingerprint)
+            done[k] = _read_fold(folder, k, test_eps(k), fingerprint, stored_config)
         return [done[k] for k in wanted]
     finally:
         _JOB.clear()

@@ -81,8 +81,12 @@ def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_pat
     kept = [f["seconds"] for f in second["folds"]]
     assert kept[0] == first["folds"][0]["seconds"] and kept[2] == first["folds"][2]["seconds"]  # loaded
     assert kept[1] != first["folds"][1]["seconds"]  # trained again, same predictions
-    with pytest.raises(InsightError, match="different run"):
+    with pytest.raises(InsightError, match=r"another config \(beta: 0.2 -> 0.1\)"):
         evaluate(data, dataclasses.replace(config, beta=0.1), tmp_path / "run", progress=False)
+    fewer = dataclasses.replace(data, episodes=data.episodes[:-1])
+    with pytest.raises(InsightError, match="other data"):
+        evaluate(fewer, config, tmp_path / "run", progress=False)
+    assert _rows(evaluate(data, config, tmp_path / "run", progress=False)) == _rows(first)  # nothing lost
 
 
 def test_parallel_folds_give_the_same_predictions(data):
