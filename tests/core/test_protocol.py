@@ -83,6 +83,9 @@ def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_pat
     assert kept[1] != first["folds"][1]["seconds"]  # trained again, same predictions
     with pytest.raises(InsightError, match=r"another config \(beta: 0.2 -> 0.1\)"):
         evaluate(data, dataclasses.replace(config, beta=0.1), tmp_path / "run", progress=False)
+    wider = dataclasses.replace(TINY, model=ModelConfig(d_ff=128))
+    with pytest.raises(InsightError, match=r"train\.model\.d_ff: 64 -> 128"):
+        evaluate(data, dataclasses.replace(config, train=wider), tmp_path / "run", progress=False)
     fewer = dataclasses.replace(data, episodes=data.episodes[:-1])
     with pytest.raises(InsightError, match="other data"):
         evaluate(fewer, config, tmp_path / "run", progress=False)
