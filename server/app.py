@@ -177,8 +177,8 @@ class Signals:
         while True:
             sig = os.read(self._read, 1)[0]
             if sig == signal.SIGHUP:
-                if self.on_reload is not None:
-                    threading.Thread(target=self.on_reload, name="insight-reload").start()
+                if self.on_reload is not None:  # a daemon: a stop does not wait for a reload
+                    threading.Thread(target=self.on_reload, name="insight-reload", daemon=True).start()
             elif sig in self.stop_signals:
                 if self.stopping and not self.second_exits:
                     continue  # the same stop again (a process group's and the parent's SIGTERM)
@@ -268,6 +268,7 @@ class _Channel:
         self.file = sock.makefile("rb")
         self.handle = handle
         self._send_lock = threading.Lock()
+        self._pending_lock = threading.Lock()
         self._pending: dict[int, tuple[threading.Event, list]] = {}
         self._next = 0
         self.closed = threading.Event()
@@ -279,8 +280,12 @@ class _Channel:
             self.sock.sendall(data)
 
     def request(self, msg: dict, timeout_s: float) -> dict:
+        """The other side's reply; TimeoutError after `timeout_s`, ConnectionError at once when
+        the channel closes first (the other process is gone)."""
         done, box = threading.Event(), []
-        with self._send_lock:
+        with self._pending_lock:
+            if self.closed.is_set():
+                raise ConnectionError(f"channel closed: no reply to {msg.get('op')}")
             self._next += 1
             rid = self._next
             self._pending[rid] = (done, box)
@@ -288,6 +293,8 @@ class _Channel:
         if not done.wait(timeout_s):
             self._pending.pop(rid, None)
             raise TimeoutError(f"no reply to {msg.get('op')} within {timeout_s} s")
+        if not box:
+            raise ConnectionError(f"channel closed before a reply to {msg.get('op')}")
         return box[0]
 
     def _read(self) -> None:
@@ -304,7 +311,11 @@ class _Channel:
         except (OSError, ValueError):
             pass
         finally:
-            self.closed.set()
+            with self._pending_lock:
+                self.closed.set()
+                waiting, self._pending = list(self._pending.values()), {}
+            for done, _ in waiting:  # they find no reply: ConnectionError
+                done.set()
 
     def _answer(self, msg: dict) -> None:
         reply = self.handle(msg)
@@ -332,12 +343,19 @@ class _Supervisor:
     def reload_all(self) -> dict:
         """Reload every worker; reloaded only when all did (the reply names any that did not)."""
         with self._reload_lock:
-            replies = [c.request({"op": "reload"}, WORKER_START_TIMEOUT_S) for c in self.channels]
+            replies = [self._reload_one(c) for c in self.channels]
         ok = all(r["reloaded"] for r in replies)
         versions = sorted({r["version"] for r in replies})
         errors = [f"worker {i}: {r['error']}" for i, r in enumerate(replies) if r["error"]]
         return {"reloaded": ok, "version": versions[-1] if len(versions) == 1 else ",".join(versions),
                 "error": "; ".join(errors)}
+
+    @staticmethod
+    def _reload_one(channel: _Channel) -> dict:
+        try:
+            return channel.request({"op": "reload"}, WORKER_START_TIMEOUT_S)
+        except (TimeoutError, OSError) as e:  # ConnectionError: the worker has exited
+            return {"reloaded": False, "version": "", "error": str(e)}
 
     def _handle(self, i: int, msg: dict) -> dict:
         if msg["op"] == "ready":
@@ -369,7 +387,7 @@ class _Supervisor:
             for i in range(self.n):
                 self._start_worker(i, metrics_dir)
             if not self._wait_ready():
-                return 1
+                return 0 if self.stop.is_set() else 1  # a stop while starting is still a stop
             metrics_port = None
             if self.config.metrics_address != DISABLED:
                 registry = CollectorRegistry()
@@ -420,7 +438,10 @@ class _Supervisor:
     def _wait_ready(self) -> bool:
         end = time.monotonic() + WORKER_START_TIMEOUT_S
         while not self.ready_event.wait(0.2):
-            if self.stop.is_set() or any(p.poll() is not None for p in self.procs) or time.monotonic() > end:
+            if self.stop.is_set():
+                log.info("stop signal before every worker was ready")
+                return False
+            if any(p.poll() is not None for p in self.procs) or time.monotonic() > end:
                 log.error("workers did not start", extra={"exits": [p.poll() for p in self.procs]})
                 return False
         return True
@@ -468,7 +489,10 @@ def _worker_main() -> int:
     channel = _Channel(socket.socket(fileno=spec["fd"]), handle, "insight-parent-channel")
 
     def reload_all() -> ReloadResult:
-        r = channel.request({"op": "reload_all"}, WORKER_START_TIMEOUT_S * 2)
+        try:
+            r = channel.request({"op": "reload_all"}, WORKER_START_TIMEOUT_S * 2)
+        except (TimeoutError, OSError) as e:  # ConnectionError: the parent has exited
+            return ReloadResult(False, holder[0].core.models.current.version if holder else "", str(e))
         return ReloadResult(r["reloaded"], r["version"], r["error"])
 
     from insight_server.routing import Router

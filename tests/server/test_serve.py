@@ -6,9 +6,12 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -67,20 +70,53 @@ def test_serve_with_no_arguments_serves_the_shipped_model(monkeypatch):
     assert info.kind == "strong"
 
 
-def _wait_serving(address: str, timeout_s: float = 60.0) -> HelpClient:
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
+class _Serving:
+    """`insight serve` as a child process whose JSON log lines are read as they come (so the
+    pipe never fills), with `wait_for(msg)`; a failure's message carries the last lines."""
 
-    c = HelpClient(address, deadline_s=1.0)
-    end = time.monotonic() + timeout_s
-    while True:
+    def __init__(self, cmd: list[str], env: dict | None = None):
+        self.proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+        self.logs: list[dict] = []
+        self._new = threading.Condition()
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        for line in self.proc.stderr:
+            with self._new:
+                if line.startswith("{"):
+                    self.logs.append(json.loads(line))
+                self._new.notify_all()
+        with self._new:
+            self._new.notify_all()
+
+    def msgs(self) -> list[str]:
+        return [entry["msg"] for entry in self.logs]
+
+    def wait_for(self, msg: str, timeout_s: float = 180.0) -> dict:
+        end = time.monotonic() + timeout_s
+        with self._new:
+            while msg not in self.msgs():
+                assert self.proc.poll() is None, f"{msg!r} never came: {self.explain()}"
+                assert time.monotonic() < end, f"no {msg!r} within {timeout_s} s: {self.logs[-8:]}"
+                self._new.wait(0.2)
+            return self.logs[self.msgs().index(msg)]
+
+    def stop(self, timeout_s: float = 60.0) -> int:
+        self.proc.send_signal(signal.SIGTERM)
         try:
-            resp = health_pb2_grpc.HealthStub(c.channel).Check(health_pb2.HealthCheckRequest(), timeout=1)
-            if resp.status == health_pb2.HealthCheckResponse.SERVING:
-                return c
-        except Exception:
-            if time.monotonic() > end:
-                raise
-        time.sleep(0.2)
+            return self.proc.wait(timeout=timeout_s)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+
+    def explain(self) -> str:
+        return f"exit {self.proc.returncode}; last log lines: {self.logs[-8:]}"
+
+
+def _serve_cmd(ckpt: Path, grpc_address: str = "127.0.0.1:0", *flags: str) -> list[str]:
+    return [sys.executable, "-m", "insight_cli.main", "serve", "--model", str(ckpt),
+            "--grpc-address", grpc_address, "--zenoh-endpoint", "none", "--drain-s", "0.2", *flags]
 
 
 @pytest.mark.slow
@@ -88,31 +124,63 @@ def test_serve_process_reload_and_graceful_exit(tmp_path):
     ckpt = write_checkpoint(tmp_path / "ck", seed=11)
     grpc_port, metrics_port = free_port(), free_port()
     env = {**os.environ, "INSIGHT_METRICS_ADDRESS": f"127.0.0.1:{metrics_port}"}
-    cmd = [sys.executable, "-m", "insight_cli.main", "serve", "--model", str(ckpt),
-           "--grpc-address", f"127.0.0.1:{grpc_port}", "--zenoh-endpoint", "none",
-           "--drain-s", "0.2", "--grace-s", "2"]
-    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    sc = _Serving(_serve_cmd(ckpt, f"127.0.0.1:{grpc_port}", "--grace-s", "2"), env=env)
     try:
-        c = _wait_serving(f"127.0.0.1:{grpc_port}")
-        v1 = c.model_info().version
-        step = make_steps(1)[0]
-        assert c.score(features_request(step, "p", "e", 0)).model_version == v1
-        write_checkpoint(ckpt, seed=12)
-        proc.send_signal(signal.SIGHUP)
-        end = time.monotonic() + 30
-        while c.model_info().version == v1:
-            assert time.monotonic() < end, "SIGHUP did not reload the model"
-            time.sleep(0.1)
-        c.close()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0
+        serving = sc.wait_for("sidecar serving")  # every worker is up (health answers with the first)
+        with HelpClient(f"127.0.0.1:{grpc_port}", deadline_s=5.0) as c:
+            v1 = c.model_info().version
+            step = make_steps(1)[0]
+            assert c.score(features_request(step, "p", "e", 0)).model_version == v1
+            write_checkpoint(ckpt, seed=12)
+            sc.proc.send_signal(signal.SIGHUP)
+            end = time.monotonic() + 60
+            while c.model_info().version == v1:
+                assert time.monotonic() < end, "SIGHUP did not reload the model"
+                time.sleep(0.1)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    logs = [json.loads(line) for line in proc.stderr.read().splitlines() if line.startswith("{")]
-    msgs = [entry["msg"] for entry in logs]
-    for expected in ("sidecar serving", "model reloaded", "sidecar draining", "sidecar stopped"):
-        assert expected in msgs
-    serving = logs[msgs.index("sidecar serving")]
+        code = sc.stop()
+    assert code == 0, sc.explain()
+    for expected in ("model reloaded", "sidecar draining", "sidecar stopped"):
+        assert expected in sc.msgs()
     assert serving["grpc_port"] == grpc_port and serving["metrics_port"] == metrics_port
+
+
+@pytest.mark.slow
+def test_a_stop_while_workers_start_or_reload_is_a_clean_exit(tmp_path):
+    """SIGTERM as soon as the first of two workers serves (the second is usually still loading
+    its model), and SIGTERM right behind a SIGHUP (the reload still running): exit 0 both times,
+    never the watchdog's 1 (a reload waiting on a worker that has gone held the parent up)."""
+    ckpt = write_checkpoint(tmp_path / "ck", seed=11)
+    starting = _Serving(_serve_cmd(ckpt, "127.0.0.1:0", "--workers", "2", "--metrics-address", "none"))
+    try:
+        starting.wait_for("worker serving")
+    finally:
+        code = starting.stop()
+    assert code == 0, starting.explain()
+    assert "sidecar stopped" in starting.msgs()
+
+    reloading = _Serving(_serve_cmd(ckpt, "127.0.0.1:0", "--workers", "2", "--metrics-address", "none"))
+    try:
+        reloading.wait_for("sidecar serving")
+        write_checkpoint(ckpt, seed=12)
+        reloading.proc.send_signal(signal.SIGHUP)
+    finally:
+        code = reloading.stop()
+    assert code == 0, reloading.explain()
+    assert "sidecar stopped" in reloading.msgs()
+
+
+def test_a_worker_channel_that_closes_fails_a_waiting_request_at_once():
+    """The parent's reload broadcast asks each worker over a socketpair; a worker that exits
+    mid-request must fail the request now (ConnectionError), not after its 120 s timeout."""
+    from insight_server.app import _Channel
+
+    ours, theirs = socket.socketpair()
+    channel = _Channel(ours, lambda msg: {}, "test-channel")
+    threading.Timer(0.3, lambda: (theirs.shutdown(socket.SHUT_RDWR), theirs.close())).start()
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="reload"):
+        channel.request({"op": "reload"}, timeout_s=120.0)
+    assert time.monotonic() - t0 < 60.0  # woken by the close, far inside the timeout
+    with pytest.raises(ConnectionError, match="channel closed"):
+        channel.request({"op": "reload"}, timeout_s=120.0)
