@@ -52,10 +52,28 @@ class SpreadError(ValueError):
         super().__init__(f"{field}: expected {expected}, got {got}")
 
 
+# Config fields `insight evaluate` records since a later version, with the value every run made
+# before them had (the features did not exist): an absent field and this value compare equal.
+ADDED_LATER = ((("ensemble",), False), (("train", "model", "context"), "none"))
+SEED_SUFFIX = re.compile(r"_seed\d+$")
+
+
 def _without_seed(config: dict) -> dict:
+    """The config with what may differ between the seeds of one setting taken out: the seed,
+    whether the models were saved, and the `_seed<N>` of a `--models-from` run (each seed is
+    scored from its own seed's fold models)."""
     doc = json.loads(json.dumps(config))
     doc.pop("save_models", None)
     doc.get("train", {}).pop("seed", None)
+    for path, default in ADDED_LATER:
+        *parents, leaf = path
+        node = doc
+        for key in parents:
+            node = node.setdefault(key, {})
+        if node.get(leaf) is None:
+            node[leaf] = default
+    if doc.get("models_from"):
+        doc["models_from"] = SEED_SUFFIX.sub("", doc["models_from"].rstrip("/"))
     return doc
 
 

@@ -126,6 +126,30 @@ def test_runs_differing_beyond_the_seed_are_refused(tmp_path, capsys):
     assert not (tmp_path / "seeds.md").exists()
 
 
+def test_fields_added_later_and_the_seeds_own_models_compare_equal(tmp_path):
+    """An older run lacks `ensemble` and `train.model.context` (it ran without them); a shift run
+    scores its own seed's fold models (`--models-from .../in_distribution_seed1338`)."""
+    old = _results(1337, [0.5, 0.6], [0.5, 0.6])
+    old["config"]["models_from"] = "docs/results/x/in_distribution"
+    new = _results(1338, [0.5, 0.7], [0.5, 0.7])
+    new["config"].update(ensemble=False, models_from="docs/results/x/in_distribution_seed1338")
+    new["config"]["train"]["model"] = {"context": "none"}
+    _write(tmp_path, "shift", old)
+    _write(tmp_path, "shift_seed1338", new)
+    runs, _ = seed_spread.discover(tmp_path)
+    seed_spread.check_comparable("shift", runs["shift"])  # no error
+
+    for field, value in (("models_from", "docs/results/x/combined_seed1338"), ("ensemble", True)):
+        other = json.loads(json.dumps(new))
+        other["config"][field] = value
+        with pytest.raises(seed_spread.SpreadError, match="shift_seed1338.config"):
+            seed_spread.check_comparable("shift", {1337: old, 1338: other})
+    other = json.loads(json.dumps(new))
+    other["config"]["train"]["model"]["context"] = "previous"
+    with pytest.raises(seed_spread.SpreadError, match="shift_seed1338.config"):
+        seed_spread.check_comparable("shift", {1337: old, 1338: other})
+
+
 def test_folder_name_and_config_seed_must_agree(tmp_path, capsys):
     _write(tmp_path, "in_distribution_seed1339", _results(1338, [0.5], [0.5]))
     assert seed_spread.main(["--root", str(tmp_path)]) == 2
