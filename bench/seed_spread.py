@@ -258,7 +258,8 @@ def setting_markdown(setting: str, by_seed: dict[int, dict]) -> str:
             "| Model | Baseline | p (F1) | p (accuracy) | p (ROC-AUC) |",
             "|---|---|---|---|---|",
         ]
-        for method in ("insight-strong", "insight-weak"):
+        ran = {row["method"] for run in by_seed.values() for row in run["rows"]}  # others: no rows
+        for method in (m for m in ("insight-strong", "insight-weak") if m in ran):
             for baseline in ("cp-s-entropy", "cp-s-perplexity", "cp-w-entropy", "cp-w-perplexity"):
                 ps = [_seed_p(by_seed, method, baseline, m, asks) for m in ("f1", "accuracy", "roc_auc")]
                 lines.append(f"| {NAMES[method]} | {NAMES[baseline]} | " + " | ".join(ps) + " |")

@@ -103,6 +103,7 @@ def test_spread_figures_from_per_fold_values(tmp_path):
     deployed, model_only = text.split("**Does the verdict depend on the seed?**")[1:]
     assert "| Strong Superv. | CP-S (entropy) | 0.250 / 0.500 |" in deployed
     assert "| Strong Superv. | CP-S (entropy) | 0.125 / 0.125 |" in model_only
+    assert "Weak Superv." not in text  # these runs trained no weak model: no rows of n/a
 
 
 def test_unfinished_run_is_listed_not_used(tmp_path):
