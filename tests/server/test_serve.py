@@ -3,6 +3,7 @@ health SERVING, a scored step, SIGHUP reload, SIGTERM graceful exit, JSON log li
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -84,7 +85,8 @@ class _Serving:
         for line in self.proc.stderr:
             with self._new:
                 if line.startswith("{"):
-                    self.logs.append(json.loads(line))
+                    with contextlib.suppress(json.JSONDecodeError):  # a line that only looks like JSON
+                        self.logs.append(json.loads(line))
                 self._new.notify_all()
         with self._new:
             self._new.notify_all()
