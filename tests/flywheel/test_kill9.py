@@ -98,11 +98,14 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
     fleet_ended = sum(v for k, v in report["episodes"].items() if k.startswith("ended_"))
     fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
     assert 1 <= fleet_ended <= fleet_kept <= fleet_ended + 4  # + at most one in flight per robot
-    # closed segments, and the one the killed process never closed (its tail, if cut, skipped);
-    # none rotated out (sequence numbers 1..n)
+    # closed segments, and the one the killed process never renamed: the one being written (its
+    # tail, if cut, skipped) or, when the kill fell between a segment's end-of-stream marker (then
+    # its fsync) and its rename, a complete one; either way its rows are read. None rotated out
+    # (sequence numbers 1..n)
     open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
-    assert len(open_segments) == 1 and not open_segments[0].closed and open_segments[0].rows > 0
-    assert sum(s.closed for s in rec.segments) == len(rec.segments) - 1 >= 1
+    assert len(open_segments) == 1 and open_segments[0].rows > 0
+    renamed = [s for s in rec.segments if not s.path.endswith(OPEN_SUFFIX)]
+    assert all(s.closed for s in renamed) and len(renamed) >= 1
     seqs = sorted(int(Path(s.path).name.split("-")[2].split(".")[0]) for s in rec.segments)
     assert seqs == list(range(1, len(seqs) + 1))
     print(json.dumps({"kill9": {"scripted_ended": len(sent), "scripted_recovered": sum(
