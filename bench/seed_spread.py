@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from insight_core.config_io import config_changes, to_dict
+from insight_core.research.eval_config import EvalConfig
 from insight_core.research.report import NAMES, rows_under_rule  # display names as in tables.md
 
 METRICS = (
@@ -52,26 +54,29 @@ class SpreadError(ValueError):
         super().__init__(f"{field}: expected {expected}, got {got}")
 
 
-# Config fields `insight evaluate` records since a later version, with the value every run made
-# before them had (the features did not exist): an absent field and this value compare equal.
-ADDED_LATER = ((("ensemble",), False), (("train", "model", "context"), "none"))
 SEED_SUFFIX = re.compile(r"_seed\d+$")
 
 
+def _with_defaults(doc: dict, defaults: dict) -> dict:
+    """`doc` with every field it lacks taken from `defaults`: a run made before a config field
+    existed ran with what is now that field's default (e.g. `ensemble`, `train.model.context`)."""
+    out = dict(doc)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, dict) and isinstance(out[key], dict):
+            out[key] = _with_defaults(out[key], value)
+    return out
+
+
 def _without_seed(config: dict) -> dict:
-    """The config with what may differ between the seeds of one setting taken out: the seed,
-    whether the models were saved, and the `_seed<N>` of a `--models-from` run (each seed is
-    scored from its own seed's fold models)."""
-    doc = json.loads(json.dumps(config))
+    """The config, completed with today's defaults, with what may differ between the seeds of one
+    setting taken out: the seed, whether the models were saved, and the `_seed<N>` of a
+    `--models-from` run (each seed is scored from its own seed's fold models)."""
+    defaults = json.loads(json.dumps(to_dict(EvalConfig()), default=str))
+    doc = _with_defaults(json.loads(json.dumps(config)), defaults)
     doc.pop("save_models", None)
-    doc.get("train", {}).pop("seed", None)
-    for path, default in ADDED_LATER:
-        *parents, leaf = path
-        node = doc
-        for key in parents:
-            node = node.setdefault(key, {})
-        if node.get(leaf) is None:
-            node[leaf] = default
+    doc["train"].pop("seed", None)
     if doc.get("models_from"):
         doc["models_from"] = SEED_SUFFIX.sub("", doc["models_from"].rstrip("/"))
     return doc
@@ -120,10 +125,10 @@ def check_comparable(setting: str, by_seed: dict[int, dict]) -> None:
     ref = by_seed[seeds[0]]
     for seed in seeds[1:]:
         run = by_seed[seed]
-        if _without_seed(run["config"]) != _without_seed(ref["config"]):
-            raise SpreadError(
-                f"{setting}_seed{seed}.config", f"the config of seed {seeds[0]} but the seed", "another"
-            )
+        changes = config_changes(_without_seed(ref["config"]), _without_seed(run["config"]))
+        if changes:
+            expected = f"the config of seed {seeds[0]} but the seed"
+            raise SpreadError(f"{setting}_seed{seed}.config", expected, "; ".join(changes))
         if run.get("data") != ref.get("data"):
             raise SpreadError(f"{setting}_seed{seed}.data", f"the data of seed {seeds[0]}", "other data")
         for a, b in zip(run["folds"], ref["folds"]):

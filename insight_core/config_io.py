@@ -41,3 +41,15 @@ def from_dict(cls: type[T], data: Any, where: str) -> T:
         raise InsightError(f"{where}.{e.field}", e.expected, e.got) from None
     except (TypeError, ValueError) as e:
         raise InsightError(where, f"valid {cls.__name__} fields", str(e)) from None
+
+
+def config_changes(stored: dict, current: dict, prefix: str = "") -> list[str]:
+    """'key: stored -> current' for every (dotted) config field that differs."""
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        a, b = stored.get(key, "(absent)"), current.get(key, "(absent)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_changes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a} -> {b}")
+    return out

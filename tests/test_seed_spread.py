@@ -124,6 +124,7 @@ def test_runs_differing_beyond_the_seed_are_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0
     assert "in_distribution_seed1338.config: expected the config of seed 1337 but the seed" in err
+    assert err.endswith("got train.max_epochs: 100 -> 40")  # names the field that differs
     assert not (tmp_path / "seeds.md").exists()
 
 

@@ -46,7 +46,7 @@ from insight_core.checkpoint import (
     model_doc,
     save_checkpoint,
 )
-from insight_core.config_io import to_dict
+from insight_core.config_io import config_changes, to_dict
 from insight_core.errors import InsightError
 from insight_core.research.batches import episode_inputs
 from insight_core.research.conformal import calibrate, step_scores
@@ -242,18 +242,6 @@ def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDatas
         "test": [(ep.episode_id, len(ep.steps)) for ep in test.episodes] if test is not None else None,
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def config_changes(stored: dict, current: dict, prefix: str = "") -> list[str]:
-    """'key: stored -> current' for every (dotted) config field that differs."""
-    out = []
-    for key in sorted(set(stored) | set(current)):
-        a, b = stored.get(key, "(absent)"), current.get(key, "(absent)")
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_changes(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}: {a} -> {b}")
-    return out
 
 
 def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None = None) -> list[dict]:
