@@ -13,7 +13,9 @@ with `splits="release"`, exactly the official release's (scikit-learn `KFold(10,
 random_state=42)`, validation `StratifiedShuffleSplit(0.12, random_state=42 + fold)`).
 With an output folder each fold's predictions are written as the fold finishes
 (`OUT/folds/fold_<k>.npz` arrays + `fold_<k>.json`, no pickle) and a rerun with the same config
-and data loads finished folds instead of training them again; `jobs` > 1 runs folds in parallel
+and data loads finished folds instead of training them again and continues an unfinished fold's
+training from its last finished epoch (`insight_core.research.train`'s state file, in the same
+folder, removed when the fold's training ends); `jobs` > 1 runs folds in parallel
 worker processes (forked; each writes its fold files, the parent reads them back).
 `models_from` scores an earlier `save_models` run's fold models instead of training; with
 `ensemble` every fold scores the test set with all of them (their mean logit).
@@ -101,10 +103,12 @@ def predict_fold(
     progress: bool = True,
     val: Sequence[EpisodeRecord] | None = None,
     all_folds: Sequence[tuple[Sequence[EpisodeRecord], Sequence[EpisodeRecord] | None]] = (),
+    state_dir: Path | None = None,
 ) -> FoldPredictions:
     """Train/calibrate every method on `train` (INSIGHT validation: `val` when given, else split
     from `train`) and score every step of `test`. With `config.ensemble`, INSIGHT scores are the
-    mean logit of the `models_from` run's fold models, one per (train, val) of `all_folds`."""
+    mean logit of the `models_from` run's fold models, one per (train, val) of `all_folds`.
+    With `state_dir`, training is resumable by epoch (`STATE_DIR/fold_<k>.<method>.training.safetensors`)."""
     start = time.perf_counter()
     test_feats = [s.features for ep in test for s in ep.steps]
     # both INSIGHT models read the same inputs (the recipe's model options, context included)
@@ -127,8 +131,9 @@ def predict_fold(
                 threshold = choose_threshold(model, val_m, tc)
             else:
                 t0 = time.perf_counter()
+                state = None if state_dir is None else state_dir / f"fold_{fold}.{method}.{STATE_SUFFIX}"
                 result = train_model(fit_m, tc, val_episodes=val_m, progress=progress,
-                                     desc=f"fold {fold} {kind}")
+                                     desc=f"fold {fold} {kind}", state_file=state, state_key=key)
                 model, threshold = result.model, result.threshold
                 training[method] = {"epochs": len(result.history), "best_epoch": result.best_epoch,
                                     "seconds": time.perf_counter() - t0}
@@ -181,6 +186,7 @@ def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, tes
 
 
 FOLDS_DIR = "folds"
+STATE_SUFFIX = "training.safetensors"  # an unfinished fold's training state, beside its fold files
 
 
 def training_key(method: str, config: TrainConfig, fit: Sequence[EpisodeRecord],
@@ -341,7 +347,8 @@ def _fold_job(k: int) -> float:
         all_folds = [([data.episodes[i] for i in p["train"]],
                       None if p["val"] is None else [data.episodes[i] for i in p["val"]]) for p in j["plan"]]
     pred = predict_fold(
-        k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps, all_folds
+        k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps,
+        all_folds, j["folder"],
     )
     _write_fold(j["folder"], pred, j["fingerprint"], j["run_config"])
     return pred.seconds

@@ -13,17 +13,29 @@ the encoder run on real tokens only (`packed_step_logits`: padding costs attenti
 seeded by the training seed (`MaskDropout`), Adam is the fused kernel, validation scores all steps
 in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) runs the feed-forward
 blocks under bfloat16 autocast.
+
+Resumable within a run: with `state_file`, everything the next epoch depends on (weights, Adam's
+moments, the best epoch so far, the history, and the three random streams: batch order, the
+feed-forward dropout's numpy stream, torch's generator) is written there after every epoch
+(safetensors + JSON metadata, no pickle); a later call with the same file and `state_key`
+continues from the last finished epoch and gives bit-identical results; the file is removed
+when training ends.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import logging
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 from scipy.special import expit
 from tqdm import tqdm
 
@@ -184,8 +196,13 @@ def train_model(
     val_episodes: Sequence[EpisodeRecord] | None = None,
     progress: bool = True,
     desc: str = "train",
+    state_file: Path | None = None,
+    state_key: str = "",
 ) -> TrainResult:
-    """Train on `episodes` (validation split from them unless `val_episodes` is given)."""
+    """Train on `episodes` (validation split from them unless `val_episodes` is given).
+
+    With `state_file`, resumable at epoch boundaries (module docstring); `state_key` names what
+    the training depends on (recipe and episodes), and a state file of another key is refused."""
     kind = config.supervision
     if val_episodes is None:
         episodes, val_episodes = split_validation(episodes, config)
@@ -214,7 +231,14 @@ def train_model(
     dropout = MaskDropout(config.seed)
     best = (float("inf"), 0, copy.deepcopy(model.state_dict()))
     history: list[dict[str, float]] = []
-    bar = tqdm(range(1, config.max_epochs + 1), desc=desc, disable=not progress or None, leave=False)
+    streams = {"batches": rng, "dropout": dropout.rng}
+    if state_file is not None and Path(state_file).is_file():
+        best, history = _load_state(Path(state_file), state_key, model, opt, streams)
+        log.info("%s: resuming after epoch %d from %s", desc, len(history), state_file)
+    first = len(history) + 1
+    done = bool(has_val and history) and first - 1 - best[1] >= config.patience  # stopped early
+    epochs = range(first, config.max_epochs + 1) if not done else range(0)
+    bar = tqdm(epochs, desc=desc, disable=not progress or None, leave=False)
     for epoch in bar:
         if kind == "strong":
             batches = step_batches(table, labels, config.batch_steps, rng)
@@ -247,13 +271,64 @@ def train_model(
         history.append(row)
         bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
         log.debug("%s epoch %d: %s", desc, epoch, row)
+        if state_file is not None:
+            _save_state(Path(state_file), state_key, model, opt, streams, best, history)
         if has_val and epoch - best[1] >= config.patience:
             break
     if has_val:
         model.load_state_dict(best[2])
     best_epoch = best[1] if has_val else len(history)
     threshold = choose_threshold(model, val_episodes, config)
+    if state_file is not None:
+        Path(state_file).unlink(missing_ok=True)
     return TrainResult(model.eval(), threshold, tuple(history), best_epoch, token_range)
+
+
+_STATE_META = "insight_training_state"
+
+
+def _save_state(path: Path, key: str, model, opt, streams: dict, best: tuple, history: list) -> None:
+    """Write the state after an epoch to `path` (atomically: a temporary file, then a rename)."""
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors |= {f"best.{k}": v for k, v in best[2].items()}
+    for i, state in opt.state_dict()["state"].items():
+        tensors |= {f"adam.{i}.{name}": v for name, v in state.items()}
+    tensors["torch_rng"] = torch.get_rng_state()
+    doc = {"key": key, "best_loss": best[0], "best_epoch": best[1], "history": history,
+           "streams": {name: g.bit_generator.state for name, g in streams.items()}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp),
+              metadata={_STATE_META: json.dumps(doc)})
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path, key: str, model, opt, streams: dict) -> tuple[tuple, list]:
+    """Restore `model`, `opt` and `streams` from `path`; (best, history) as the loop keeps them."""
+    try:
+        with safe_open(str(path), "pt") as f:
+            doc = json.loads((f.metadata() or {})[_STATE_META])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not iterable)
+    except Exception as e:  # safetensors raises its own error types on a corrupt file
+        raise InsightError(str(path), "a training state written by insight evaluate", str(e)) from None
+    if doc.get("key") != key:
+        raise InsightError(str(path), "the training state of this fold's recipe and episodes",
+                           "one of another recipe or other episodes (delete it to train the fold anew)")
+
+    def group(prefix: str) -> dict[str, torch.Tensor]:
+        return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+    model.load_state_dict(group("model."))
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for k, v in group("adam.").items():
+        i, name = k.split(".", 1)
+        state.setdefault(int(i), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": opt.state_dict()["param_groups"]})
+    torch.set_rng_state(tensors["torch_rng"])
+    for name, g in streams.items():
+        g.bit_generator.state = doc["streams"][name]
+    best = (float(doc["best_loss"]), int(doc["best_epoch"]), group("best."))
+    return best, [dict(row) for row in doc["history"]]
 
 
 def has_labels(episodes: Sequence[EpisodeRecord], kind: str) -> bool:

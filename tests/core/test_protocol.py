@@ -92,6 +92,32 @@ def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_pat
     assert _rows(evaluate(data, config, tmp_path / "run", progress=False)) == _rows(first)  # nothing lost
 
 
+def test_a_fold_killed_mid_training_resumes_from_its_last_epoch(data, tmp_path, monkeypatch):
+    """A weak fold takes hours on the larger settings: a rerun continues its training from the
+    last finished epoch (the state file beside the fold files) and reproduces the whole run."""
+    import insight_core.research.train as train_mod
+
+    config = EvalConfig(folds=3, train=dataclasses.replace(TINY, max_epochs=3), splits="release",
+                        methods=("insight-weak", "cp-w-entropy"))
+    whole = evaluate(data, config, tmp_path / "whole", progress=False)
+    real, calls = train_mod._validation, iter(range(1, 10**6))
+
+    def validation(*args, **kwargs):  # fault injection: killed in fold 0's second epoch
+        if next(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(train_mod, "_validation", validation)
+        with pytest.raises(KeyboardInterrupt):
+            evaluate(data, config, tmp_path / "run", progress=False)
+    folds = tmp_path / "run" / "folds"
+    assert sorted(p.name for p in folds.iterdir()) == ["fold_0.insight-weak.training.safetensors"]
+    again = evaluate(data, config, tmp_path / "run", progress=False)
+    assert _rows(again) == _rows(whole)
+    assert not list(folds.glob("*.safetensors"))
+
+
 def test_parallel_folds_give_the_same_predictions(data):
     config = EvalConfig(folds=3, train=TINY)
     one = run_folds(data, config, progress=False)

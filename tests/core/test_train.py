@@ -10,6 +10,7 @@ import torch
 
 from insight_cli.main import main
 from insight_core.checkpoint import read_meta
+from insight_core.errors import InsightError
 from insight_core.models import ModelConfig
 from insight_core.research.batches import augmented_bags, pad_bags
 from insight_core.research.conformal import ConformalConfig, calibrate, step_scores
@@ -86,6 +87,80 @@ def test_training_is_deterministic_under_a_seed(supervision):
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
     assert a.model.config.kind == supervision
+
+
+class Interrupted(Exception):
+    """Stands in for a killed process in the resume tests."""
+
+
+def _interrupt_at_validation(monkeypatch, call: int) -> None:
+    """Fault injection: the `call`-th validation pass raises, as if the run were killed there
+    (after the previous epoch's state was written)."""
+    import insight_core.research.train as train_mod
+
+    real, calls = train_mod._validation, iter(range(1, 10**6))
+
+    def validation(*args, **kwargs):
+        if next(calls) == call:
+            raise Interrupted
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "_validation", validation)
+
+
+@pytest.mark.parametrize("supervision", ["strong", "weak"])
+def test_interrupted_training_resumes_from_its_last_epoch_bit_identically(supervision, tmp_path, monkeypatch):
+    eps = list(_tiny().episodes)
+    cfg = TrainConfig(supervision=supervision, max_epochs=4, model=SMALL)
+    whole = train_model(eps, cfg, progress=False)
+    state = tmp_path / "fold_0.training.safetensors"
+    with monkeypatch.context() as m:
+        _interrupt_at_validation(m, call=3)  # killed during epoch 3
+        with pytest.raises(Interrupted):
+            train_model(eps, cfg, progress=False, state_file=state, state_key="k")
+    assert state.is_file()
+    resumed = train_model(eps, cfg, progress=False, state_file=state, state_key="k")
+    assert not state.exists()  # removed once training ended
+    assert resumed.history == whole.history and resumed.best_epoch == whole.best_epoch
+    sa, sb = whole.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert resumed.threshold == whole.threshold
+
+
+def test_a_run_killed_after_early_stopping_does_not_train_on(tmp_path, monkeypatch):
+    import insight_core.research.train as train_mod
+
+    eps = list(_tiny().episodes)
+    cfg = TrainConfig(lr=3e-3, max_epochs=30, patience=1, model=SMALL)
+    whole = train_model(eps, cfg, progress=False)
+    assert len(whole.history) < cfg.max_epochs  # it did stop early
+    state = tmp_path / "s.safetensors"
+
+    def killed(*args, **kwargs):
+        raise Interrupted
+
+    with monkeypatch.context() as m:
+        m.setattr(train_mod, "choose_threshold", killed)  # after the last epoch's state was written
+        with pytest.raises(Interrupted):
+            train_model(eps, cfg, progress=False, state_file=state, state_key="k")
+    resumed = train_model(eps, cfg, progress=False, state_file=state, state_key="k")
+    assert resumed.history == whole.history and resumed.best_epoch == whole.best_epoch
+
+
+def test_a_training_state_of_another_recipe_or_a_corrupt_one_is_refused(tmp_path, monkeypatch):
+    eps = list(_tiny().episodes)
+    cfg = TrainConfig(max_epochs=3, model=SMALL)
+    state = tmp_path / "s.safetensors"
+    with monkeypatch.context() as m:
+        _interrupt_at_validation(m, call=2)
+        with pytest.raises(Interrupted):
+            train_model(eps, cfg, progress=False, state_file=state, state_key="recipe-a")
+    with pytest.raises(InsightError, match="another recipe or other episodes"):
+        train_model(eps, cfg, progress=False, state_file=state, state_key="recipe-b")
+    assert state.is_file()  # kept: the operator decides
+    state.write_bytes(b"not a safetensors file")
+    with pytest.raises(InsightError, match="a training state written by insight evaluate"):
+        train_model(eps, cfg, progress=False, state_file=state, state_key="recipe-a")
 
 
 def test_early_stopping_keeps_the_best_epoch():
