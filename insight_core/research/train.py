@@ -16,10 +16,11 @@ blocks under bfloat16 autocast.
 
 Resumable within a run: with `state_file`, everything the next epoch depends on (weights, Adam's
 moments, the best epoch so far, the history, and the three random streams: batch order, the
-feed-forward dropout's numpy stream, torch's generator) is written there after every epoch
-(safetensors + JSON metadata, no pickle); a later call with the same file and `state_key`
-continues from the last finished epoch and gives bit-identical results; the file is removed
-when training ends.
+feed-forward dropout's numpy stream, torch's generator) is written there after an epoch, at most
+once per `STATE_EVERY_S` seconds (safetensors + JSON metadata, no pickle; a write is about 7 MB
+and 80 ms for the default model, 8 % of a short epoch if written every time); a later call with
+the same file and `state_key` continues from the last written epoch and gives bit-identical
+results; the file is removed when training ends.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import copy
 import json
 import logging
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +60,8 @@ from insight_core.research.splits import stratified_split
 from insight_core.research.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
+
+STATE_EVERY_S = 60.0  # the most training a kill can lose when a state file is kept
 
 
 @dataclass(frozen=True)
@@ -239,6 +243,7 @@ def train_model(
     done = bool(has_val and history) and first - 1 - best[1] >= config.patience  # stopped early
     epochs = range(first, config.max_epochs + 1) if not done else range(0)
     bar = tqdm(epochs, desc=desc, disable=not progress or None, leave=False)
+    saved = time.monotonic()
     for epoch in bar:
         if kind == "strong":
             batches = step_batches(table, labels, config.batch_steps, rng)
@@ -271,8 +276,9 @@ def train_model(
         history.append(row)
         bar.set_postfix({k: f"{v:.3f}" for k, v in row.items() if k != "epoch"})
         log.debug("%s epoch %d: %s", desc, epoch, row)
-        if state_file is not None:
+        if state_file is not None and time.monotonic() - saved >= STATE_EVERY_S:
             _save_state(Path(state_file), state_key, model, opt, streams, best, history)
+            saved = time.monotonic()
         if has_val and epoch - best[1] >= config.patience:
             break
     if has_val:

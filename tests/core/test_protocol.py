@@ -100,6 +100,7 @@ def test_a_fold_killed_mid_training_resumes_from_its_last_epoch(data, tmp_path, 
     config = EvalConfig(folds=3, train=dataclasses.replace(TINY, max_epochs=3), splits="release",
                         methods=("insight-weak", "cp-w-entropy"))
     whole = evaluate(data, config, tmp_path / "whole", progress=False)
+    monkeypatch.setattr(train_mod, "STATE_EVERY_S", 0.0)  # a state after every epoch
     real, calls = train_mod._validation, iter(range(1, 10**6))
 
     def validation(*args, **kwargs):  # fault injection: killed in fold 0's second epoch

@@ -98,6 +98,7 @@ def _interrupt_at_validation(monkeypatch, call: int) -> None:
     (after the previous epoch's state was written)."""
     import insight_core.research.train as train_mod
 
+    monkeypatch.setattr(train_mod, "STATE_EVERY_S", 0.0)  # a state after every epoch
     real, calls = train_mod._validation, iter(range(1, 10**6))
 
     def validation(*args, **kwargs):
@@ -139,12 +140,27 @@ def test_a_run_killed_after_early_stopping_does_not_train_on(tmp_path, monkeypat
     def killed(*args, **kwargs):
         raise Interrupted
 
+    monkeypatch.setattr(train_mod, "STATE_EVERY_S", 0.0)
     with monkeypatch.context() as m:
         m.setattr(train_mod, "choose_threshold", killed)  # after the last epoch's state was written
         with pytest.raises(Interrupted):
             train_model(eps, cfg, progress=False, state_file=state, state_key="k")
     resumed = train_model(eps, cfg, progress=False, state_file=state, state_key="k")
     assert resumed.history == whole.history and resumed.best_epoch == whole.best_epoch
+
+
+def test_the_state_is_written_at_most_once_per_interval(tmp_path, monkeypatch):
+    import insight_core.research.train as train_mod
+
+    eps, state = list(_tiny().episodes), tmp_path / "s.safetensors"
+    monkeypatch.setattr(train_mod, "STATE_EVERY_S", 3600.0)
+    writes = []
+    monkeypatch.setattr(train_mod, "_save_state", lambda *a: writes.append(len(a[-1])))  # history length
+    train_model(eps, TrainConfig(max_epochs=3, model=SMALL), progress=False, state_file=state, state_key="k")
+    assert writes == []  # three short epochs inside one interval
+    monkeypatch.setattr(train_mod, "STATE_EVERY_S", 0.0)
+    train_model(eps, TrainConfig(max_epochs=3, model=SMALL), progress=False, state_file=state, state_key="k")
+    assert writes == [1, 2, 3]  # after each epoch
 
 
 def test_a_training_state_of_another_recipe_or_a_corrupt_one_is_refused(tmp_path, monkeypatch):
