@@ -14,7 +14,7 @@ random_state=42)`, validation `StratifiedShuffleSplit(0.12, random_state=42 + fo
 With an output folder each fold's predictions are written as the fold finishes
 (`OUT/folds/fold_<k>.npz` arrays + `fold_<k>.json`, no pickle) and a rerun with the same config
 and data loads finished folds instead of training them again and continues an unfinished fold's
-training from its last finished epoch (`insight_core.research.train`'s state file, in the same
+training from its last written epoch (`insight_core.research.train`'s state file, in the same
 folder, removed when the fold's training ends); `jobs` > 1 runs folds in parallel
 worker processes (forked; each writes its fold files, the parent reads them back).
 `models_from` scores an earlier `save_models` run's fold models instead of training; with

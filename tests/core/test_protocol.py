@@ -94,7 +94,7 @@ def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_pat
 
 def test_a_fold_killed_mid_training_resumes_from_its_last_epoch(data, tmp_path, monkeypatch):
     """A weak fold takes hours on the larger settings: a rerun continues its training from the
-    last finished epoch (the state file beside the fold files) and reproduces the whole run."""
+    last written epoch (the state file beside the fold files) and reproduces the whole run."""
     import insight_core.research.train as train_mod
 
     config = EvalConfig(folds=3, train=dataclasses.replace(TINY, max_epochs=3), splits="release",
