@@ -93,7 +93,7 @@ def test_evaluate_resumes_finished_folds_and_reproduces_the_result(data, tmp_pat
 
 
 def test_a_fold_killed_mid_training_resumes_from_its_last_epoch(data, tmp_path, monkeypatch):
-    """A weak fold takes hours on the larger settings: a rerun continues its training from the
+    """A weak fold takes up to an hour on the larger settings: a rerun continues its training from the
     last written epoch (the state file beside the fold files) and reproduces the whole run."""
     import insight_core.research.train as train_mod
 
