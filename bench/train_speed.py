@@ -44,6 +44,7 @@ from insight_core.research.splits import episode_folds, stratified_split
 from insight_core.research.synthetic import synthetic_dataset
 from insight_core.research.train import step_logits, train_model
 from insight_core.research.train_config import TrainConfig
+from insight_core.runtime import cpu_model, has_bf16
 
 
 def _collate_steps(items):
@@ -147,6 +148,7 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="also time the project's bf16-autocast path")
     ap.add_argument("--out", default="bench/results/train_speed.json")
     args = ap.parse_args()
+    load_at_start = os.getloadavg()
     torch.set_num_threads(args.threads)
     if args.data:
         ds, source = read_datasets(args.data), args.data
@@ -240,9 +242,13 @@ def main() -> None:
             "cpu_count": os.cpu_count(),
             "platform": platform.platform(),
             "torch": torch.__version__,
+            "cpu": cpu_model(),
+            "native_bf16": has_bf16(),
+            "load_average_at_start": load_at_start,
             "load_average_at_end": os.getloadavg(),
         },
-        "note": "the machine was shared with other jobs: compare within this file only",
+        "note": "compare within this file only: runs are interleaved, and the load averages say how "
+        "shared the machine was",
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")

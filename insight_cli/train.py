@@ -43,7 +43,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
         "--precision",
         choices=["fp32", "bf16"],
         default=c.precision,
-        help="training forward pass: fp32, or bf16 autocast (faster on AVX-512/AMX CPUs)",
+        help="training forward pass: fp32, or bf16 autocast (faster only with native bf16, AMX or "
+        "AVX512-BF16; emulated and about 10x slower elsewhere)",
     )
     p.add_argument("--layers", type=int, default=m.n_layers, help="encoder layers")
     p.add_argument("--d-ff", type=int, default=m.d_ff, help="feed-forward width of the encoder")

@@ -75,15 +75,26 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "insight" / "runtime"
 
 
-def cpu_flags() -> str:
-    """The CPU's feature flags (Linux /proc/cpuinfo), or the machine name where there is none."""
+def _cpuinfo(field: str) -> str | None:
+    """The first `field` line's value in Linux /proc/cpuinfo, or None."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return " ".join(sorted(line.split(":", 1)[1].split()))
+            if line.startswith(field):
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return os.uname().machine
+    return None
+
+
+def cpu_flags() -> str:
+    """The CPU's feature flags (Linux /proc/cpuinfo), or the machine name where there is none."""
+    flags = _cpuinfo("flags")
+    return " ".join(sorted(flags.split())) if flags is not None else os.uname().machine
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), or the machine name where there is none."""
+    return _cpuinfo("model name") or os.uname().machine
 
 
 def has_bf16() -> bool:

@@ -12,7 +12,8 @@ the encoder run on real tokens only (`packed_step_logits`: padding costs attenti
 64 x 2048 feed-forward that dominates) with its inner dropout mask drawn from a numpy stream
 seeded by the training seed (`MaskDropout`), Adam is the fused kernel, validation scores all steps
 in large length-sorted no-grad chunks, and `precision="bf16"` (opt-in) runs the feed-forward
-blocks under bfloat16 autocast.
+blocks under bfloat16 autocast (only worth it on a CPU with native bf16, AMX or AVX512-BF16:
+elsewhere it is emulated and much slower, and training logs a warning).
 
 Resumable within a run: with `state_file`, everything the next epoch depends on (weights, Adam's
 moments, the best epoch so far, the history, and the three random streams: batch order, the
@@ -58,6 +59,7 @@ from insight_core.research.metrics import confusion, from_confusion
 from insight_core.research.records import EpisodeRecord
 from insight_core.research.splits import stratified_split
 from insight_core.research.train_config import TrainConfig
+from insight_core.runtime import has_bf16
 
 log = logging.getLogger(__name__)
 
@@ -232,6 +234,9 @@ def train_model(
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(pos_weight) if pos_weight != 1.0 else None)
     has_val = has_labels(val_episodes, kind)
     bf16 = config.precision == "bf16"
+    if bf16 and not has_bf16():
+        log.warning("%s: precision bf16 on a CPU without AMX or AVX512-BF16 is emulated; it measured "
+                    "10x slower than fp32 on an AVX2 EPYC (bench/train_speed.py --bf16)", desc)
     dropout = MaskDropout(config.seed)
     best = (float("inf"), 0, copy.deepcopy(model.state_dict()))
     history: list[dict[str, float]] = []

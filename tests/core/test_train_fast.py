@@ -93,3 +93,19 @@ def test_bf16_feed_forward_trains_and_unknown_precision_is_refused():
     )
     with pytest.raises(InsightError, match="precision"):
         TrainConfig(precision="fp16")
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_training_warns_only_without_native_bf16(native, monkeypatch, caplog):
+    """bf16 autocast is emulated (10x slower, bench/train_speed.py) on a CPU without AMX or
+    AVX512-BF16. MOCK: the CPU-flag query, since this machine's flags are fixed."""
+    import insight_core.research.train as train
+    from insight_core.research.train_config import TrainConfig
+
+    monkeypatch.setattr(train, "has_bf16", lambda: native)
+    eps = list(synthetic_dataset(6, seed=4, steps=(3, 5), tokens=(4, 8), separation=0.5).episodes)
+    with caplog.at_level("WARNING", logger=train.__name__):
+        train.train_model(eps, TrainConfig(max_epochs=1, model=SMALL, precision="bf16"), progress=False)
+        train.train_model(eps, TrainConfig(max_epochs=1, model=SMALL), progress=False)  # fp32: never
+    warned = [r for r in caplog.records if "emulated" in r.getMessage()]
+    assert len(warned) == (0 if native else 1)
