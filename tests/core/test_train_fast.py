@@ -27,7 +27,7 @@ def _steps(n=12, seed=0):
 def test_packed_logits_and_gradients_equal_the_models_own(kind, layers):
     torch.manual_seed(0)
     model = build_model(ModelConfig(kind=kind, d_ff=128, n_layers=layers)).eval()  # no dropout
-    x, mask = pad_steps(_steps())
+    x, mask = pad_steps(_steps(n=20))  # three attention groups, the last one partial
     ref = model.step_logits(x, mask)
     ref.sum().backward()
     ref_grads = [p.grad.clone() for p in model.parameters()]
@@ -37,6 +37,31 @@ def test_packed_logits_and_gradients_equal_the_models_own(kind, layers):
     assert torch.allclose(got, ref, atol=1e-5)
     for p, g in zip(model.parameters(), ref_grads):
         assert torch.allclose(p.grad, g, atol=1e-5)
+
+
+def test_packed_dropout_draws_every_mask_from_the_seeded_stream():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(d_ff=128)).train()
+    x, mask = pad_steps(_steps(n=20))
+    ref = packed_step_logits(model, x, mask)  # no dropout object: no dropout, even in train mode
+    assert torch.allclose(ref, model.eval().step_logits(x, mask), atol=1e-5)
+    a, b = (packed_step_logits(model, x, mask, MaskDropout(5)) for _ in range(2))
+    assert torch.equal(a, b) and not torch.allclose(a, ref, atol=1e-3)
+    # each of the four dropouts (attention, after attention, feed-forward inner and output) moves
+    # the output on its own, and all four draw from the stream: torch's generator is not used
+    layer = model.enc.layers[0]
+    probs = {"attn": 0.0, "dropout1": 0.0, "dropout": 0.0, "dropout2": 0.0}
+    for name in probs:
+        for other in probs:
+            p = 0.5 if other == name else 0.0
+            if other == "attn":
+                layer.self_attn.dropout = p
+            else:
+                getattr(layer, other).p = p
+        state = torch.get_rng_state()
+        got = packed_step_logits(model, x, mask, MaskDropout(5))
+        assert torch.equal(torch.get_rng_state(), state), name
+        assert not torch.allclose(got, ref, atol=1e-4), name
 
 
 def test_step_table_slices_to_the_batch_longest_step():
