@@ -88,8 +88,12 @@ class SegmentScan:
 
 
 def scan_segment(path: str | Path) -> tuple[pa.Table | None, SegmentScan]:
-    """The complete batches of one segment and what was found; a torn tail is skipped, never read."""
+    """The complete batches of one segment and what was found; a torn tail is skipped, never read.
+    An empty segment (0 bytes: a kill right after the recorder created it, before its first
+    write) holds nothing and is no error."""
     path = Path(path)
+    if path.stat().st_size == 0:
+        return None, SegmentScan(str(path), 0, 0, False, 0, "")
     data = pa.memory_map(str(path), "r")
     size = data.size()
     batches: list[pa.RecordBatch] = []

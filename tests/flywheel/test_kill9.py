@@ -99,11 +99,13 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
     fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
     assert 1 <= fleet_ended <= fleet_kept <= fleet_ended + 4  # + at most one in flight per robot
     # closed segments, and the one the killed process never renamed: the one being written (its
-    # tail, if cut, skipped) or, when the kill fell between a segment's end-of-stream marker (then
-    # its fsync) and its rename, a complete one; either way its rows are read. None rotated out
-    # (sequence numbers 1..n)
+    # tail, if cut, skipped); or, when the kill fell between a segment's end-of-stream marker (then
+    # its fsync) and its rename, a complete one; either way its rows are read; or, when it fell
+    # between a rotation and the new segment's first write, an empty one (0 bytes, read as empty).
+    # None rotated out (sequence numbers 1..n)
     open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
-    assert len(open_segments) == 1 and open_segments[0].rows > 0
+    assert len(open_segments) == 1
+    assert open_segments[0].rows > 0 or Path(open_segments[0].path).stat().st_size == 0
     renamed = [s for s in rec.segments if not s.path.endswith(OPEN_SUFFIX)]
     assert all(s.closed for s in renamed) and len(renamed) >= 1
     seqs = sorted(int(Path(s.path).name.split("-")[2].split(".")[0]) for s in rec.segments)

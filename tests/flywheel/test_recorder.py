@@ -144,6 +144,20 @@ def test_a_torn_tail_is_detected_and_skipped_at_every_cut(tmp_path, checkpoint, 
     assert path.name.endswith(CLOSED_SUFFIX)
 
 
+def test_an_empty_segment_left_by_a_kill_after_rotation_is_read_as_empty(tmp_path, checkpoint, steps):
+    """kill -9 between the recorder creating a segment and its first write leaves a 0-byte open
+    file: the reader keeps every earlier row and reports the empty segment, with no error."""
+    path = _segment_with_batches(tmp_path, checkpoint, steps)
+    rows = read_recording(tmp_path / "rec").table.num_rows
+    worker, start, seq = path.name.removesuffix(CLOSED_SUFFIX).split("-")
+    empty = path.with_name(f"{worker}-{int(start) + 1:020d}-{int(seq) + 1:06d}{OPEN_SUFFIX}")
+    empty.touch()
+    rec = read_recording(tmp_path / "rec")
+    assert rec.table.num_rows == rows
+    assert [(s.path, s.rows, s.closed, s.torn_bytes, s.error) for s in rec.segments][-1] == (
+        str(empty), 0, False, 0, "")
+
+
 def test_a_segment_closed_or_rotated_out_while_listed_is_read_or_skipped(tmp_path, checkpoint, steps,
                                                                          monkeypatch):
     """A live sidecar renames a segment .open -> closed, or deletes it (rotation), between the
