@@ -98,18 +98,20 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
     fleet_ended = sum(v for k, v in report["episodes"].items() if k.startswith("ended_"))
     fleet_kept = sum(ep.robot_id.startswith("sim-robot") for ep in ds.episodes)
     assert 1 <= fleet_ended <= fleet_kept <= fleet_ended + 4  # + at most one in flight per robot
-    # closed segments, and the one the killed process never renamed: the one being written (its
-    # tail, if cut, skipped); or, when the kill fell between a segment's end-of-stream marker (then
-    # its fsync) and its rename, a complete one; either way its rows are read; or, when it fell
-    # between a rotation and the new segment's first write, an empty one (0 bytes, read as empty).
-    # None rotated out (sequence numbers 1..n)
+    # closed segments, and the one the killed process never renamed, the newest: the one being
+    # written (its tail, if cut, skipped; reading .open segments at every cut is
+    # test_recorder's); or a complete one, when the kill fell between its end-of-stream marker
+    # (then fsync) and its rename; or one holding no complete batch yet, when the kill fell
+    # between a rotation and the new segment's first write. None rotated out (sequence numbers 1..n)
+    def seq(s):
+        return int(Path(s.path).name.split("-")[2].split(".")[0])
+
     open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
-    assert len(open_segments) == 1
-    assert open_segments[0].rows > 0 or Path(open_segments[0].path).stat().st_size == 0
+    assert len(open_segments) == 1 and seq(open_segments[0]) == max(seq(s) for s in rec.segments)
     renamed = [s for s in rec.segments if not s.path.endswith(OPEN_SUFFIX)]
     assert all(s.closed for s in renamed) and len(renamed) >= 1
-    seqs = sorted(int(Path(s.path).name.split("-")[2].split(".")[0]) for s in rec.segments)
-    assert seqs == list(range(1, len(seqs) + 1))
+    assert sorted(seq(s) for s in rec.segments) == list(range(1, len(rec.segments) + 1))
+    assert rec.table.num_rows == sum(s.rows for s in rec.segments)  # the open one's rows too
     print(json.dumps({"kill9": {"scripted_ended": len(sent), "scripted_recovered": sum(
         f"scripted/{e}" in kept for e in sent), "fleet_ended_acknowledged": fleet_ended,
         "fleet_recovered_complete": fleet_kept, "incomplete_dropped": summary.dropped_no_end,
