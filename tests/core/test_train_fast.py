@@ -50,9 +50,9 @@ def test_packed_dropout_draws_every_mask_from_the_seeded_stream():
     # each of the four dropouts (attention, after attention, feed-forward inner and output) moves
     # the output on its own, and all four draw from the stream: torch's generator is not used
     layer = model.enc.layers[0]
-    probs = {"attn": 0.0, "dropout1": 0.0, "dropout": 0.0, "dropout2": 0.0}
-    for name in probs:
-        for other in probs:
+    names = ("attn", "dropout1", "dropout", "dropout2")
+    for name in names:
+        for other in names:
             p = 0.5 if other == name else 0.0
             if other == "attn":
                 layer.self_attn.dropout = p

@@ -8,7 +8,14 @@ import pyarrow as pa
 import pytest
 
 from insight_core.errors import InsightError
-from insight_core.recordings import CLOSED_SUFFIX, OPEN_SUFFIX, read_recording, scan_segment, segment_files
+from insight_core.recordings import (
+    CLOSED_SUFFIX,
+    OPEN_SUFFIX,
+    read_recording,
+    scan_segment,
+    segment_files,
+    segment_name,
+)
 from insight_core.research.from_recordings import dataset_from_recording
 from insight_server.errors import UnknownEpisode
 
@@ -150,7 +157,7 @@ def test_an_empty_segment_left_by_a_kill_after_rotation_is_read_as_empty(tmp_pat
     path = _segment_with_batches(tmp_path, checkpoint, steps)
     rows = read_recording(tmp_path / "rec").table.num_rows
     worker, start, seq = path.name.removesuffix(CLOSED_SUFFIX).split("-")
-    empty = path.with_name(f"{worker}-{int(start) + 1:020d}-{int(seq) + 1:06d}{OPEN_SUFFIX}")
+    empty = path.with_name(segment_name(worker.removeprefix("w"), int(start) + 1, int(seq) + 1) + OPEN_SUFFIX)
     empty.touch()
     rec = read_recording(tmp_path / "rec")
     assert rec.table.num_rows == rows
