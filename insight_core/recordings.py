@@ -3,12 +3,29 @@
 Layout of a recording folder `DIR/` (written by `insight_server.recorder.Recorder`, torch-free to
 read):
 
-- `segments/w<worker>-<start_ns>-<seq>.arrows`: a closed segment, an Arrow IPC *stream* (schema,
-  record batches, end-of-stream marker). `...arrows.open` is the segment being written, or the one a
-  crashed process left behind. One row per event (`kind` "step" or "end"), columns `SCHEMA`.
-  The schema's metadata holds the feature contract (`contract`, JSON) and the worker id.
+- `segments/w<worker>-<instance>-<start_ns>-<seq>.arrows`: a closed segment, an Arrow IPC
+  *stream* (schema, record batches, end-of-stream marker). `...arrows.open` is the segment being
+  written, or the one a crashed process left behind. One row per event (`kind` "step" or "end"),
+  columns `SCHEMA`. The schema's metadata holds the feature contract (`contract`, JSON), the
+  worker id and the recorder instance.
 - `labels/<source>.jsonl`: strong labels, one JSON object per line (`LabelRecord`), append-only;
-  a later label wins where intervals overlap.
+  a later label wins where intervals overlap. `<source>` is `w<worker>-<instance>` (the LabelSteps
+  RPC) or `import-<ns>-<random>` (`insight label import`).
+
+Names unique across a fleet: `<instance>` (`new_instance`) is `<host>.<random>`, the host name's
+first label (characters other than letters and digits as `_`, at most 32) and 48 random bits
+drawn when the Recorder starts. The random part alone keeps names apart (two containers may share
+a host name and a pid), the host part tells a reader which machine wrote a file. `<worker>` is the
+worker id the server gives (its worker index). So replicas may share one folder, or their folders
+may be copied into one, without two files of the same name; the rows' `worker` column holds the
+same `w<worker>-<instance>`. Segments written before instances existed (`w<worker>-<start_ns>-<seq>`)
+still read.
+
+Several folders of one fleet (`read_recordings`) are read as one recording: an episode's steps,
+its end row and its labels may lie in different folders. A segment found in two folders under
+the same name (a folder copied while its writer ran, then copied again) is read once, the copy
+with more rows, where one copy's rows are the head of the other's; an identical label line found
+twice is kept once.
 
 Crash safety: every record batch is a length-framed IPC message whose body length is in its
 header, so a batch cut short by `kill -9` fails to decode. `scan_segment` reads the complete
@@ -19,6 +36,10 @@ never half-read. A torn last line of a labels file fails to parse and is skipped
 from __future__ import annotations
 
 import json
+import re
+import secrets
+import socket
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,7 +61,7 @@ OUTCOMES = ("success", "failure", "unknown")
 SCHEMA = pa.schema([
     ("kind", pa.string()),  # "step" | "end"
     ("time_ns", pa.int64()),  # server wall clock (Unix ns) when the event was recorded
-    ("worker", pa.string()),  # the worker process that recorded it
+    ("worker", pa.string()),  # the recorder that wrote it: w<worker>-<instance> (see the docstring)
     ("robot_id", pa.string()),
     ("episode_id", pa.string()),
     ("step_index", pa.int32()),  # null for "end"
@@ -64,15 +85,59 @@ SCHEMA = pa.schema([
 ])
 
 
-def segment_name(worker: str, start_ns: int, seq: int) -> str:
-    return f"w{worker}-{start_ns:020d}-{seq:06d}"
+STEP_INDEX_MAX = 2**31 - 1  # the step_index column is int32
+
+
+def new_instance() -> str:
+    """`<host>.<random>`: what makes one Recorder's file names unique across a fleet (module docstring)."""
+    host = re.sub(r"[^A-Za-z0-9]", "_", socket.gethostname().split(".")[0])[:32] or "host"
+    return f"{host}.{secrets.token_hex(6)}"
+
+
+def source_name(worker: str, instance: str) -> str:
+    """`w<worker>-<instance>`: a recorder's segment-name prefix, labels file stem and `worker` column."""
+    return f"w{worker}-{instance}"
+
+
+def segment_name(worker: str, instance: str, start_ns: int, seq: int) -> str:
+    return f"{source_name(worker, instance)}-{start_ns:020d}-{seq:06d}"
+
+
+@dataclass(frozen=True)
+class SegmentName:
+    """The parts of a segment's file name (`instance` "" for a segment named before instances)."""
+
+    worker: str
+    instance: str
+    start_ns: int
+    seq: int
+
+    @property
+    def base(self) -> str:
+        """The name without its suffix (.arrows / .arrows.open): one segment, open or closed."""
+        return (segment_name(self.worker, self.instance, self.start_ns, self.seq) if self.instance
+                else f"w{self.worker}-{self.start_ns:020d}-{self.seq:06d}")
+
+
+def parse_segment_name(name: str) -> SegmentName | None:
+    """The parts of `w<worker>-<instance>-<start_ns>-<seq>.arrows[.open]` (or the older
+    `w<worker>-<start_ns>-<seq>...`); None for another file."""
+    for suffix in (OPEN_SUFFIX, CLOSED_SUFFIX):
+        if name.endswith(suffix):
+            parts = name[:-len(suffix)].split("-")
+            break
+    else:
+        return None
+    if len(parts) not in (3, 4) or not parts[0].startswith("w") or not (parts[-1] + parts[-2]).isdigit():
+        return None
+    return SegmentName(parts[0][1:], parts[1] if len(parts) == 4 else "", int(parts[-2]), int(parts[-1]))
 
 
 def segment_files(directory: str | Path) -> list[Path]:
     """Every segment (closed or open) under `directory`, oldest first (by start time)."""
     folder = Path(directory) / SEGMENTS
-    files = [p for p in folder.glob("w*") if p.name.endswith((CLOSED_SUFFIX, OPEN_SUFFIX))]
-    return sorted(files, key=lambda p: (p.name.split("-")[-2], p.name))
+    named = [(n, p) for p in folder.glob("w*") if (n := parse_segment_name(p.name)) is not None]
+    return [p for n, p in sorted(named, key=lambda np_: (np_[0].start_ns, np_[1].name))]
 
 
 @dataclass(frozen=True)
@@ -132,8 +197,9 @@ def contract_of(table: pa.Table) -> FeatureContract:
     return from_dict(FeatureContract, json.loads(raw), "contract")
 
 
-def contract_metadata(contract: FeatureContract, worker: str) -> dict[bytes, bytes]:
-    return {b"contract": json.dumps(to_dict(contract), sort_keys=True).encode(), b"worker": worker.encode()}
+def contract_metadata(contract: FeatureContract, worker: str, instance: str = "") -> dict[bytes, bytes]:
+    return {b"contract": json.dumps(to_dict(contract), sort_keys=True).encode(), b"worker": worker.encode(),
+            b"instance": instance.encode()}
 
 
 @dataclass(frozen=True)
@@ -157,6 +223,8 @@ class LabelRecord:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise InsightError(name, "an integer >= 0", repr(v))
+            if name != "time_ns" and v > STEP_INDEX_MAX:
+                raise InsightError(name, f"a step index <= {STEP_INDEX_MAX}", v)
         if self.last_step < self.first_step:
             raise InsightError("last_step", f">= first_step ({self.first_step})", self.last_step)
         if not isinstance(self.help, bool):
@@ -175,19 +243,29 @@ def read_labels(directory: str | Path) -> tuple[list[LabelRecord], int]:
                 labels.append(LabelRecord(**json.loads(line)))
             except (ValueError, TypeError):  # a torn or foreign line: skipped and counted
                 bad += 1
+            except InsightError:  # a line no LabelRecord accepts (hand-edited): the same
+                bad += 1
     labels.sort(key=lambda lab: lab.time_ns)
     return labels, bad
 
 
+def import_labels_name(time_ns: int) -> str:
+    """The file `insight label import` appends to: `import-<ns>-<random>.jsonl` (unique across a fleet)."""
+    return f"import-{time_ns}-{secrets.token_hex(4)}.jsonl"
+
+
 @dataclass(frozen=True)
 class Recording:
-    """Every complete row of a recording folder, merged over workers, in time order."""
+    """Every complete row of one or more recording folders, merged over workers, in time order."""
 
     table: pa.Table  # columns SCHEMA, sorted by time_ns
     contracts: tuple[FeatureContract, ...]  # distinct contracts found, oldest first
-    segments: tuple[SegmentScan, ...]
-    labels: tuple[LabelRecord, ...]
+    segments: tuple[SegmentScan, ...]  # the segments read (a duplicate copy not among them)
+    labels: tuple[LabelRecord, ...]  # in time order, each distinct label once
     bad_label_lines: int
+    folders: tuple[str, ...] = ()
+    duplicate_segments: int = 0  # copies of a segment found in another folder, not read twice
+    duplicate_labels: int = 0  # label lines found again (in a copied folder), kept once
 
     @property
     def torn_segments(self) -> int:
@@ -216,40 +294,108 @@ def _scan_live(path: Path) -> tuple[pa.Table | None, SegmentScan] | None:
 
 def read_recording(directory: str | Path) -> Recording:
     """Read and merge every segment and label file of a recording folder (torn tails skipped)."""
-    directory = Path(directory)
-    if not (directory / SEGMENTS).is_dir():
-        raise InsightError("recording", f"a folder with a {SEGMENTS}/ subfolder (insight serve --record)",
-                           str(directory))
+    return read_recordings([directory])
+
+
+def read_recordings(directories: Iterable[str | Path]) -> Recording:
+    """Read the recording folders of one fleet as one recording: every segment and label file of
+    each, a folder named twice read once, a segment or label copied into two folders read once
+    (module docstring); torn tails skipped."""
+    if isinstance(directories, str | Path):  # one folder
+        directories = [directories]
+    folders: list[Path] = []
+    for d in map(Path, directories):
+        if not (d / SEGMENTS).is_dir():
+            raise InsightError("recording", f"a folder with a {SEGMENTS}/ subfolder (insight serve --record)",
+                               str(d))
+        if all(d.resolve() != f.resolve() for f in folders):
+            folders.append(d)
+    if not folders:
+        raise InsightError("recording", "at least one recording folder", "none")
+    # base name -> the copies kept so far: (table or None, scan); one copy per distinct content
+    kept: dict[str, list[tuple[pa.Table | None, SegmentScan]]] = {}
+    order: list[tuple[int, str, int]] = []  # (start_ns, base, copy) in reading order
+    duplicates = 0
+    for folder in folders:
+        for f in segment_files(folder):
+            if (found := _scan_live(f)) is None:
+                continue  # rotated out (deleted) since the listing
+            table, scan = found
+            if table is not None and table.num_rows and table.schema.remove_metadata() != SCHEMA:
+                raise InsightError(f"{f.name}.schema", f"the recording schema {SCHEMA.names}",
+                                   table.schema.names)
+            name = parse_segment_name(Path(scan.path).name)
+            copies = kept.setdefault(name.base, [])
+            for n, (other, _) in enumerate(copies):
+                if _same_head(table, other):
+                    duplicates += 1
+                    if _rows(table) > _rows(other):
+                        copies[n] = (table, scan)
+                    break
+            else:
+                order.append((name.start_ns, name.base, len(copies)))
+                copies.append((table, scan))
     tables, scans, contracts = [], [], []
-    for f in segment_files(directory):
-        if (found := _scan_live(f)) is None:
-            continue  # rotated out (deleted) since the listing
-        table, scan = found
+    for _, base, n in sorted(order, key=lambda o: o[0]):  # stable: folder order among equal starts
+        table, scan = kept[base][n]
         scans.append(scan)
         if table is None or table.num_rows == 0:
             continue
-        if table.schema.remove_metadata() != SCHEMA:
-            raise InsightError(f"{f.name}.schema", f"the recording schema {SCHEMA.names}",
-                               table.schema.names)
         contract = contract_of(table)
         if contract not in contracts:
             contracts.append(contract)
         tables.append(table.replace_schema_metadata(None))
     table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
-    table = table.sort_by([("time_ns", "ascending")])
-    labels, bad = read_labels(directory)
-    return Recording(table, tuple(contracts), tuple(scans), tuple(labels), bad)
+    table = table.sort_by([("time_ns", "ascending")])  # a stable sort
+    labels: dict[LabelRecord, None] = {}  # insertion-ordered set
+    bad = n_labels = 0
+    for folder in folders:
+        found, n_bad = read_labels(folder)
+        bad, n_labels = bad + n_bad, n_labels + len(found)
+        labels.update(dict.fromkeys(found))
+    ordered = sorted(labels, key=lambda lab: lab.time_ns)
+    return Recording(table, tuple(contracts), tuple(scans), tuple(ordered), bad,
+                     tuple(str(f) for f in folders), duplicates, n_labels - len(ordered))
 
 
-def check_label(label: LabelRecord, steps: dict[tuple[str, str], np.ndarray], where: str) -> None:
-    """Raise InsightError (naming `where`) unless `label` fits a recorded episode's step range."""
+def _rows(table: pa.Table | None) -> int:
+    return 0 if table is None else table.num_rows
+
+
+def _same_head(a: pa.Table | None, b: pa.Table | None) -> bool:
+    """One table's rows are the first rows of the other's (two copies of one segment, one of them
+    taken while it grew)."""
+    n = min(_rows(a), _rows(b))
+    if n == 0:
+        return True
+    return a.slice(0, n).replace_schema_metadata(None).equals(b.slice(0, n).replace_schema_metadata(None))
+
+
+def label_misfit(label: LabelRecord,
+                 steps: dict[tuple[str, str], np.ndarray]) -> tuple[str, str, object] | None:
+    """Why `label` does not cover recorded steps of a recorded episode, as (field, expected, got),
+    or None when it does: the episode has recorded steps, first_step and last_step lie in their
+    range, and at least one recorded step lies between them."""
     key = (label.robot_id, label.episode_id)
     if key not in steps:
-        raise InsightError(f"{where}.episode_id", f"an episode recorded for robot {label.robot_id!r}",
-                           f"unknown episode {label.episode_id!r}")
+        return ("episode_id", f"an episode recorded for robot {label.robot_id!r}",
+                f"unknown episode {label.episode_id!r}")
     idx = steps[key]
     lo, hi = int(idx[0]), int(idx[-1])
     for name in ("first_step", "last_step"):
         v = getattr(label, name)
         if not lo <= v <= hi:
-            raise InsightError(f"{where}.{name}", f"a step index in the recorded range {lo}..{hi}", v)
+            return name, f"a step index in the recorded range {lo}..{hi}", v
+    if not ((idx >= label.first_step) & (idx <= label.last_step)).any():
+        return ("first_step..last_step", "an interval holding at least one recorded step",
+                f"{label.first_step}..{label.last_step}")
+    return None
+
+
+def check_label(label: LabelRecord, steps: dict[tuple[str, str], np.ndarray], where: str) -> None:
+    """Raise InsightError (naming `where`) unless `label` covers recorded steps of a recorded
+    episode (`label_misfit`)."""
+    misfit = label_misfit(label, steps)
+    if misfit is not None:
+        field, expected, got = misfit
+        raise InsightError(f"{where}.{field}", expected, got)

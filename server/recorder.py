@@ -19,8 +19,22 @@ marker, fsync, renamed from `.arrows.open` to `.arrows`) every `segment_s` secon
 `segment_bytes` bytes; past `max_bytes` on disk the oldest closed segments are deleted
 (`insight_recorder_rotated_segments_total`).
 
-Strong labels (`label_steps`, the LabelSteps RPC) are appended to `labels/w<worker>.jsonl`,
-validated against the episodes this recorder has seen recently; segments are never rewritten.
+File names unique across a fleet: this recorder's segments are
+`segments/w<worker>-<instance>-<start_ns>-<seq>.arrows[.open]` and its labels file
+`labels/w<worker>-<instance>.jsonl`, where `<worker>` is the `worker_id` the server gives (the
+worker index, "0" for a single process) and `<instance>` is `<host>.<random>`
+(`insight_core.recordings.new_instance`: the host name's first label and 48 random bits drawn when
+this Recorder starts). Two replicas, or two workers, or one worker before and after a restart,
+never write the same name, whether they share one folder or their folders are copied into one;
+the rows' `worker` column and the schema metadata (`worker`, `instance`) say who wrote them.
+
+Strong labels (`label_steps`, the LabelSteps RPC) are appended to this recorder's labels file
+after the checks that need nothing else: ids as a step's (1-128 characters of [A-Za-z0-9_.:-]),
+step indices in 0..2**31-1 with first_step <= last_step, a labeller. Whether the label covers
+recorded steps of a recorded episode is not checked here: with a stateless sidecar the episode's
+steps may have been recorded by another worker or another replica. The join checks it
+(`insight dataset from-recordings`, `insight label import`), reporting a label for an unknown
+episode or for steps outside the recorded ones instead of using it. Segments are never rewritten.
 """
 
 from __future__ import annotations
@@ -49,16 +63,18 @@ from insight_core.recordings import (
     OUTCOMES,
     SCHEMA,
     SEGMENTS,
+    STEP_INDEX_MAX,
     LabelRecord,
     contract_metadata,
+    new_instance,
     segment_files,
     segment_name,
+    source_name,
 )
-from insight_server.errors import UnknownEpisode
+from insight_server.payload import check_id
 
 log = logging.getLogger(__name__)
 DROP_REASONS = ("queue_full", "disk_full", "write_error")
-_KNOWN_EPISODES = 4096  # recent episodes kept to validate LabelSteps (bounded)
 _FEATURES_AT = SCHEMA.get_field_index("features")
 _FEATURES = SCHEMA.field(_FEATURES_AT)
 _SCALARS = [f for f in SCHEMA if f.name != "features"]  # the other columns, in SCHEMA order
@@ -72,7 +88,10 @@ _NO_FEATURES = np.zeros(0, np.float32)
 
 
 class Recorder:
-    """Append-only recording of one worker into `directory` (see the module docstring)."""
+    """Append-only recording of one worker into `directory` (see the module docstring).
+
+    `worker_id` (letters and digits) is the server's worker index; `instance` (drawn here) makes
+    this recorder's file names unique across workers, replicas and restarts."""
 
     def __init__(self, directory: str | Path, max_bytes: int, registry: Any = None, worker_id: str = "0", *,
                  segment_bytes: int | None = None, segment_s: float = 30.0, flush_s: float = 1.0,
@@ -85,6 +104,8 @@ class Recorder:
         self.directory = Path(directory)
         self.max_bytes = max_bytes
         self.worker_id = worker_id
+        self.instance = new_instance()
+        self.source = source_name(worker_id, self.instance)  # file-name prefix and `worker` column
         self.segment_bytes = segment_bytes or min(64 << 20, max(64 << 10, max_bytes // 8))
         self.segment_s, self.flush_s, self.batch_rows = segment_s, flush_s, batch_rows
         self.end_wait_s, self.min_free_bytes = end_wait_s, min_free_bytes
@@ -111,10 +132,8 @@ class Recorder:
         self._wake = threading.Event()  # set for an end row, batch_rows pending rows, or close
         self._wake_rows = batch_rows if flush_s > 0 else 1
         self._stopping = False
-        self._known: collections.OrderedDict[tuple[str, str], list[int]] = collections.OrderedDict()
-        self._known_lock = threading.Lock()
         self._labels_lock = threading.Lock()
-        self._labels_path = self.directory / LABELS / f"w{worker_id}.jsonl"
+        self._labels_path = self.directory / LABELS / f"{self.source}.jsonl"
         self._seq = 0
         self._sink: pa.OSFile | None = None
         self._writer: pa.ipc.RecordBatchStreamWriter | None = None
@@ -136,24 +155,17 @@ class Recorder:
         if len(pending) >= self.queue_size:
             self._drop["queue_full"].inc()
             return
+        if step.step_index > STEP_INDEX_MAX:  # the int32 column cannot hold it (the wire's is uint32)
+            self._drop["write_error"].inc()
+            return
         pending.append(("step", time.time_ns(), step, features, result, digest, contract))
         if len(pending) >= self._wake_rows and not self._wake.is_set():
             self._wake.set()
-        key, i = (step.robot_id, step.episode_id), step.step_index
-        with self._known_lock:
-            lo_hi = self._known.get(key)
-            if lo_hi is None:
-                self._known[key] = [i, i]
-                if len(self._known) > _KNOWN_EPISODES:
-                    self._known.popitem(last=False)
-            else:
-                lo_hi[0], lo_hi[1] = min(lo_hi[0], i), max(lo_hi[1], i)
-                self._known.move_to_end(key)
 
     def record_end(self, robot_id: str, episode_id: str, outcome: str, scored_steps: int) -> bool:
-        """Queue an episode end (`scored_steps`: the steps its session scored, so a reader can tell
-        an episode with lost steps), wake the writer and wait at most end_wait_s until it is
-        written; True if it was."""
+        """Queue an episode end (`scored_steps`: the steps its episode state counts, so a reader
+        can tell an episode with lost steps), wake the writer and wait at most end_wait_s until it
+        is written; True if it was."""
         if outcome not in OUTCOMES:
             raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
         if len(self._pending) >= self.queue_size:
@@ -166,17 +178,13 @@ class Recorder:
 
     def label_steps(self, robot_id: str, episode_id: str, first_step: int, last_step: int, help_: bool,
                     labeller: str) -> LabelRecord:
-        """Append a strong label for recorded steps first_step..last_step of a recent episode."""
+        """Append a strong label for steps first_step..last_step of an episode, after the checks
+        that need no recorded step (module docstring): the join checks it against the recording."""
+        for name, value in (("robot_id", robot_id), ("episode_id", episode_id)):
+            if not isinstance(value, str):
+                raise InsightError(name, "a string", repr(value))
+            check_id(value, name)
         label = LabelRecord(robot_id, episode_id, first_step, last_step, help_, labeller, time.time_ns())
-        with self._known_lock:
-            lo_hi = self._known.get((robot_id, episode_id))
-        if lo_hi is None:
-            raise UnknownEpisode("episode_id", f"an episode recently recorded for robot {robot_id!r}",
-                                 f"unknown episode {episode_id!r}")
-        for name in ("first_step", "last_step"):
-            v = getattr(label, name)
-            if not lo_hi[0] <= v <= lo_hi[1]:
-                raise InsightError(name, f"a step index in the recorded range {lo_hi[0]}..{lo_hi[1]}", v)
         with self._labels_lock, self._labels_path.open("a") as fh:
             fh.write(label.to_line())
         return label
@@ -236,6 +244,10 @@ class Recorder:
             self._drop[reason].inc(n_steps)
             log.warning("recording dropped", extra={"reason": reason, "rows": len(items), "error": str(e)})
             self._abandon_segment()
+        except (pa.ArrowException, ValueError, TypeError, OverflowError) as e:  # a row Arrow refused:
+            self._drop["write_error"].inc(n_steps)  # the writer thread goes on
+            log.warning("recording dropped", extra={"reason": "write_error", "rows": len(items),
+                                                    "error": str(e)[:200]})
         finally:
             for it in items:
                 if it[0] == "end":
@@ -245,7 +257,7 @@ class Recorder:
     def _write(self, items: list[tuple]) -> None:
         if self._writer is None:
             self._open_segment()
-        self._writer.write_batch(_batch(items, self.worker_id))
+        self._writer.write_batch(_batch(items, self.source))
         self.bytes.set(self._closed_bytes + self._sink.tell())
 
     def _open_segment(self) -> None:
@@ -253,10 +265,10 @@ class Recorder:
             raise OSError("no feature contract yet (an end row before any step)")
         self._seq += 1
         self._opened = time.monotonic()
-        self._path = self.directory / SEGMENTS / (segment_name(self.worker_id, time.time_ns(), self._seq)
-                                                  + OPEN_SUFFIX)
+        name = segment_name(self.worker_id, self.instance, time.time_ns(), self._seq)
+        self._path = self.directory / SEGMENTS / (name + OPEN_SUFFIX)
         self._sink = pa.OSFile(str(self._path), "wb")  # unbuffered: each write is a syscall
-        schema = SCHEMA.with_metadata(contract_metadata(self._contract, self.worker_id))
+        schema = SCHEMA.with_metadata(contract_metadata(self._contract, self.worker_id, self.instance))
         self._writer = pa.ipc.new_stream(self._sink, schema)
 
     def _close_segment(self) -> None:
