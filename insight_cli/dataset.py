@@ -29,8 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("--out", required=True, help="folder to write the .npz files into")
     exp.set_defaults(func=_export)
 
-    rec = cmds.add_parser("from-recordings", help="build a dataset from a sidecar recording (--record DIR)")
-    rec.add_argument("dir", help="recording folder")
+    rec = cmds.add_parser("from-recordings", help="build a dataset from sidecar recordings (--record DIR)")
+    rec.add_argument("dir", nargs="+", help="recording folder(s); several folders of one fleet (replicas, "
+                                            "workers) are joined into one recording")
     rec.add_argument("--out", required=True, help="dataset folder to create")
     rec.add_argument("--split", default="recorded", help="setting tag of the episodes")
     rec.add_argument("--policy-id", default="", help="the robot policy that produced the rollouts")
@@ -92,22 +93,33 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _from_recordings(args: argparse.Namespace) -> int:
-    from insight_core.recordings import read_recording
+    from insight_core.recordings import read_recordings
     from insight_core.research.datasets import write_dataset
     from insight_core.research.from_recordings import dataset_from_recording, write_decisions
 
-    ds, summary, decisions = dataset_from_recording(read_recording(args.dir), args.split, args.policy_id)
+    rec = read_recordings(args.dir)
+    ds, summary, decisions = dataset_from_recording(rec, args.split, args.policy_id)
     if not ds.episodes:
         raise InsightError("dir", "a recording with at least one complete episode",
                            f"none ({json.dumps(summary.as_dict())})")
     write_dataset(args.out, ds, overwrite=args.overwrite)
     write_decisions(args.out, decisions)
     s = summary
-    print(f"wrote {args.out}: {s.episodes_kept} of {s.episodes_seen} recorded episodes, {s.steps_kept} steps "
-          f"(labels: {s.episodes_strong} strong, {s.episodes_partial} partial, {s.episodes_weak} weak)")
-    print(f"left out: {s.dropped_no_end} without EndEpisode, {s.dropped_steps_missing} with lost steps; "
-          f"{s.retries_deduplicated} retried steps deduplicated, {s.conflicting_duplicates} conflicting; "
-          f"{s.torn_segments} torn segment tails skipped; {s.labels_unmatched} labels unmatched")
+    where = f"{s.folders} recording folders" if s.folders > 1 else "the recording"
+    print(f"wrote {args.out}: {s.episodes_kept} of {s.episodes_seen} recorded episodes in {where}, "
+          f"{s.steps_kept} steps (labels: {s.episodes_strong} strong, {s.episodes_partial} partial, "
+          f"{s.episodes_weak} weak)")
+    print(f"left out: {s.dropped_no_end} without EndEpisode, {s.dropped_steps_missing} with lost steps, "
+          f"{s.dropped_steps_extra} with more steps than their end counts; {s.retries_deduplicated} "
+          f"retried steps deduplicated, {s.conflicting_duplicates} conflicting (first kept); "
+          f"{s.torn_segments} torn segment tails skipped; {s.labels_unmatched} labels not used "
+          f"({s.labels_unknown_episode} unknown episode, {s.labels_out_of_range} outside the recorded steps, "
+          f"{s.labels_episode_left_out} of episodes left out)")
+    for line in s.labels_not_used:
+        print(f"label not used: {line}")
+    unnamed = s.labels_unknown_episode + s.labels_out_of_range - len(s.labels_not_used)
+    if unnamed:
+        print(f"label not used: ... and {unnamed} more (counted in the summary)")
     print(json.dumps(summary.as_dict()))
     return 0
 

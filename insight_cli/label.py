@@ -1,9 +1,13 @@
-"""`insight label import FILE.csv --recording DIR`: strong labels for recorded steps, offline.
+"""`insight label import FILE.csv --recording DIR [--recording DIR ...]`: strong labels, offline.
 
 One CSV row per interval, header `robot_id,episode_id,first_step,last_step,help[,labeller]`
 (`help`: 1/0, true/false, yes/no; steps inclusive). Every row is checked against the recording
-first (unknown episodes, steps outside the recorded range); nothing is written unless all rows
-pass. Accepted rows are appended as a new file under DIR/labels/ (the recording is never rewritten).
+first (unknown episodes, steps outside the recorded range, an interval holding no recorded step);
+nothing is written unless all rows pass. With several `--recording` folders (the replicas and
+workers of one fleet), the check is against all of them joined: an episode's steps may lie in
+any. Accepted rows are appended as a new file `labels/import-<ns>-<random>.jsonl` of the first
+folder (the recording is never rewritten); `insight dataset from-recordings` over the same
+folders finds them there.
 """
 
 from __future__ import annotations
@@ -24,7 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cmds = p.add_subparsers(dest="label_command", required=True, metavar="ACTION")
     imp = cmds.add_parser("import", help="append labelled step intervals from a CSV file")
     imp.add_argument("csv", help="CSV, one row per interval: robot_id,episode_id,first_step,last_step,help")
-    imp.add_argument("--recording", required=True, help="recording folder (insight serve --record DIR)")
+    imp.add_argument("--recording", required=True, action="append",
+                     help="recording folder (insight serve --record DIR); repeat for every folder of a "
+                          "fleet: rows are checked against all, written into the first")
     imp.add_argument("--labeller", default=None, help="who labelled, where the file has no labeller column")
     imp.set_defaults(func=_import)
 
@@ -60,18 +66,19 @@ def read_label_csv(path: Path, default_labeller: str, time_ns: int) -> list:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from insight_core.recordings import LABELS, check_label, read_recording
+    from insight_core.recordings import LABELS, check_label, import_labels_name, read_recordings
 
     path = Path(args.csv)
     if not path.is_file():
         raise InsightError("csv", "a readable CSV file", args.csv)
-    rec = read_recording(args.recording)
+    rec = read_recordings(args.recording)
     now = time.time_ns()
     labels = read_label_csv(path, args.labeller or f"import:{path.name}", now)
     steps = rec.episode_steps()
     for n, lab in enumerate(labels):
         check_label(lab, steps, f"{path.name} line {n + 2}")  # line 1 is the header
-    out = Path(args.recording) / LABELS / f"import-{now}.jsonl"
+    out = Path(args.recording[0]) / LABELS / import_labels_name(now)
+    out.parent.mkdir(exist_ok=True)
     with out.open("x") as fh:
         fh.writelines(lab.to_line() for lab in labels)
     print(f"appended {len(labels)} labelled intervals ({sum(b.last_step - b.first_step + 1 for b in labels)} "
