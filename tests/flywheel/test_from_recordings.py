@@ -22,11 +22,10 @@ def recorded(checkpoint, tmp_path, steps):
         rc.episode("r1", f"e{e}", steps[e:e + 5], "failure" if e % 2 else "success")
     rc.episode("r2", "running", steps[:3], outcome=None)  # never ended: left out
     rc.step("r1", "e-retry", 0, steps[0])
-    rc.step("r1", "e-retry", 0, steps[0])  # an idempotent retry: answered from the session, not recorded
+    rc.step("r1", "e-retry", 0, steps[0], retry=True)  # an idempotent retry: scored and recorded again
     rc.step("r1", "e-retry", 1, steps[1])
-    rc.core.end_episode("r1", "e-retry", "failure")
-    rc.recorder.close()
-    rc.core.close()
+    rc.end("r1", "e-retry", "failure")
+    rc.close()
     return tmp_path / "rec"
 
 
@@ -43,6 +42,7 @@ def test_labels_import_then_dataset_from_recordings(recorded, tmp_path, capsys):
     assert main(["dataset", "from-recordings", str(recorded), "--out", str(out)]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes_kept"] == 7 and summary["dropped_no_end"] == 1
+    assert summary["retries_deduplicated"] == 1 and summary["folders"] == 1
     assert (summary["episodes_strong"], summary["episodes_partial"], summary["episodes_weak"]) == (1, 1, 5)
     ds = read_dataset(out)
     eps = {ep.episode_id: ep for ep in ds.episodes}

@@ -23,7 +23,7 @@ import pytest
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_core.contract import FeatureContract
-from insight_core.recordings import OPEN_SUFFIX, read_recording
+from insight_core.recordings import OPEN_SUFFIX, parse_segment_name, read_recording
 from insight_core.research.datasets import write_dataset
 from insight_core.research.from_recordings import dataset_from_recording
 from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
@@ -104,7 +104,7 @@ def test_kill_9_keeps_every_ended_episode_and_skips_the_torn_tail(tmp_path, chec
     # (then fsync) and its rename; or one holding no complete batch yet, when the kill fell
     # between a rotation and the new segment's first write. None rotated out (sequence numbers 1..n)
     def seq(s):
-        return int(Path(s.path).name.split("-")[2].split(".")[0])
+        return parse_segment_name(Path(s.path).name).seq
 
     open_segments = [s for s in rec.segments if s.path.endswith(OPEN_SUFFIX)]
     assert len(open_segments) == 1 and seq(open_segments[0]) == max(seq(s) for s in rec.segments)

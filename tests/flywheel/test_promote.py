@@ -36,7 +36,7 @@ def held_out(checkpoint, tmp_path, steps) -> Path:
     rc = recording_core(checkpoint, tmp_path / "rec")
     for e in range(6):
         results = [rc.step("r1", f"e{e}", i, x) for i, x in enumerate(steps[4 * e:4 * e + 4])]
-        rc.core.end_episode("r1", f"e{e}", "failure" if any(r.help for r in results) else "success")
+        rc.end("r1", f"e{e}", "failure" if any(r.help for r in results) else "success")
         for r in results:
             rc.core.label_steps("r1", f"e{e}", r.step_index, r.step_index, r.help, "oracle")
     rc.recorder.close()

@@ -10,21 +10,23 @@ import pytest
 from insight_core.errors import InsightError
 from insight_core.recordings import (
     CLOSED_SUFFIX,
+    LABELS,
     OPEN_SUFFIX,
+    parse_segment_name,
     read_recording,
     scan_segment,
     segment_files,
     segment_name,
 )
 from insight_core.research.from_recordings import dataset_from_recording
-from insight_server.errors import UnknownEpisode
+from insight_server.episode_state import StateKeys
 
 from .conftest import recording_core
 
 
 def test_a_step_row_holds_the_payload_features_and_the_decision(recording, steps):
     results = [recording.step("r1", "e1", i, steps[i]) for i in range(3)]
-    recording.core.end_episode("r1", "e1", "failure")
+    recording.end("r1", "e1", "failure")
     recording.recorder.close()
     rec = read_recording(recording.directory)
     t = rec.table.to_pylist()
@@ -36,6 +38,7 @@ def test_a_step_row_holds_the_payload_features_and_the_decision(recording, steps
                                           res.model_version)
         assert row["form"] == "features" and row["task"] == "pick" and row["time_ns"] > 0
     assert t[-1]["outcome"] == "failure" and t[-1]["scored_steps"] == 3
+    assert {r["worker"] for r in t} == {recording.recorder.source}  # w0-<host>.<random>
     assert rec.contracts == (recording.core.models.current.contract,)
     assert recording.value("insight_recorded_steps_total") == 3
     assert recording.value("insight_recorder_bytes") > 0
@@ -43,20 +46,22 @@ def test_a_step_row_holds_the_payload_features_and_the_decision(recording, steps
 
 
 def test_workers_write_their_own_segments_and_the_reader_merges_them(checkpoint, tmp_path, steps):
-    """Worker 1 is a restarted sidecar that gets a retry of step 1 (same payload), a conflicting
-    step 1 of another episode, and the rest: the merged reading keeps one of each step."""
-    a, b = (recording_core(checkpoint, tmp_path / "rec", worker=w) for w in ("0", "1"))
+    """Worker 1 (same state keys: any worker scores any step) gets a retry of step 1 (same
+    payload, same state), a repeated step 1 of another episode with another payload (a stateless
+    sidecar cannot refuse it), and the rest: the merged reading keeps one of each step."""
+    keys = StateKeys(b"k" * 32)
+    a = recording_core(checkpoint, tmp_path / "rec", worker="0", keys=keys)
+    b = recording_core(checkpoint, tmp_path / "rec", worker="1", keys=keys, episodes=a.episodes)
     for e in ("dup", "conflict"):
         a.step("r1", e, 0, steps[0])
         a.step("r1", e, 1, steps[1])
-    b.step("r1", "dup", 1, steps[1])
-    b.step("r1", "conflict", 1, steps[7])
+    b.step("r1", "dup", 1, steps[1], retry=True)
+    b.step("r1", "conflict", 1, steps[7], retry=True)
     for e in ("dup", "conflict"):
         b.step("r1", e, 2, steps[2])
-        b.core.end_episode("r1", e, "success")
+        b.end("r1", e, "success")
     for x in (a, b):
-        x.recorder.close()
-        x.core.close()
+        x.close()
     assert {p.name.split("-")[0] for p in segment_files(tmp_path / "rec")} == {"w0", "w1"}
     rec = read_recording(tmp_path / "rec")
     assert {k: v.tolist() for k, v in rec.episode_steps().items()} == {("r1", "dup"): [0, 1, 2],
@@ -103,19 +108,50 @@ def test_a_full_queue_drops_and_counts_without_blocking(checkpoint, tmp_path, st
     rc.core.close()
 
 
-def test_label_steps_validated_against_what_was_recorded(recording, steps):
+def test_label_steps_checks_what_needs_no_recording_and_appends(recording, steps):
+    """LabelSteps cannot know the episodes (another worker or replica may have recorded them):
+    a label for an unknown episode or for steps past the recorded ones is appended, and the join
+    reports it (test_fleet_recordings); only what is wrong on its own is refused."""
     recording.episode("r1", "e1", steps[:5])
     lab = recording.core.label_steps("r1", "e1", 1, 3, True, "operator-7")
     assert (lab.first_step, lab.last_step, lab.help, lab.labeller) == (1, 3, True, "operator-7")
-    with pytest.raises(UnknownEpisode, match="episode_id: expected an episode recently recorded"):
-        recording.core.label_steps("r1", "nope", 0, 1, True, "op")
-    in_range = r"last_step: expected a step index in the recorded range 0\.\.4, got 9"
-    with pytest.raises(InsightError, match=in_range):
-        recording.core.label_steps("r1", "e1", 2, 9, False, "op")
-    with pytest.raises(InsightError, match="labeller: expected a non-empty string"):
-        recording.core.label_steps("r1", "e1", 2, 3, False, "")
+    elsewhere = [recording.core.label_steps("r1", "nope", 0, 1, True, "op"),
+                 recording.core.label_steps("r1", "e1", 2, 9, False, "op")]
+    for args, error in [
+        (("r1", "e1", 2, 3, False, ""), "labeller: expected a non-empty string"),
+        (("r1", "e1", 3, 1, False, "op"), r"last_step: expected >= first_step \(3\), got 1"),
+        (("r1", "e1", 0, 2**31, False, "op"), "last_step: expected a step index <= 2147483647"),
+        (("r1/x", "e1", 0, 1, False, "op"), r"robot_id: expected 1-128 characters of \[A-Za-z0-9_.:-\]"),
+        (("r1", "", 0, 1, False, "op"), "episode_id: expected 1-128 characters"),
+        (("r1", "e1", 0, 1, "yes", "op"), "help: expected true or false"),
+    ]:
+        with pytest.raises(InsightError, match=error):
+            recording.core.label_steps(*args)
     recording.recorder.close()
-    assert read_recording(recording.directory).labels == (lab,)
+    assert read_recording(recording.directory).labels == (lab, *elsewhere)
+    [labels_file] = (recording.directory / LABELS).iterdir()
+    assert labels_file.name == f"{recording.recorder.source}.jsonl"
+    _, summary, _ = dataset_from_recording(read_recording(recording.directory))
+    assert (summary.labels_applied, summary.labels_unknown_episode, summary.labels_out_of_range) == (1, 1, 1)
+
+
+def test_file_names_are_unique_per_recorder_and_parse_back(checkpoint, tmp_path, steps):
+    """Two recorders with the same worker id (two replicas' worker 0) in one folder: distinct
+    segment and labels files, each name parsed back to its worker, instance, start and sequence."""
+    a, b = (recording_core(checkpoint, tmp_path / "rec", worker="0") for _ in range(2))
+    assert a.recorder.instance != b.recorder.instance and a.recorder.source.startswith("w0-")
+    for n, rc in enumerate((a, b)):
+        rc.episode("r1", f"e{n}", steps[:2])
+        rc.core.label_steps("r1", f"e{n}", 0, 1, True, "op")
+        rc.close()
+    names = [parse_segment_name(p.name) for p in segment_files(tmp_path / "rec")]
+    assert sorted(n.instance for n in names) == sorted((a.recorder.instance, b.recorder.instance))
+    assert all(n.worker == "0" and n.seq == 1 for n in names)
+    assert len({p.name for p in (tmp_path / "rec" / LABELS).iterdir()}) == 2
+    assert parse_segment_name("w3-00000000000000000007-000002.arrows.open").instance == ""  # older name
+    assert parse_segment_name("notes.txt") is None
+    _, summary, _ = dataset_from_recording(read_recording(tmp_path / "rec"))
+    assert (summary.episodes_kept, summary.labels_applied, summary.episodes_strong) == (2, 2, 2)
 
 
 def _segment_with_batches(tmp_path, checkpoint, steps):
@@ -156,8 +192,9 @@ def test_an_empty_segment_left_by_a_kill_after_rotation_is_read_as_empty(tmp_pat
     file: the reader keeps every earlier row and reports the empty segment, with no error."""
     path = _segment_with_batches(tmp_path, checkpoint, steps)
     rows = read_recording(tmp_path / "rec").table.num_rows
-    worker, start, seq = path.name.removesuffix(CLOSED_SUFFIX).split("-")
-    empty = path.with_name(segment_name(worker.removeprefix("w"), int(start) + 1, int(seq) + 1) + OPEN_SUFFIX)
+    name = parse_segment_name(path.name)
+    empty = path.with_name(segment_name(name.worker, name.instance, name.start_ns + 1, name.seq + 1)
+                           + OPEN_SUFFIX)
     empty.touch()
     rec = read_recording(tmp_path / "rec")
     assert rec.table.num_rows == rows
