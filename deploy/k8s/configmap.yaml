@@ -24,3 +24,8 @@ data:
   # Zenoh over zenoh's own TLS, to the fleet's routers (see SCALING.md).
   INSIGHT_ZENOH_ENDPOINT: "tls/0.0.0.0:7447"
   INSIGHT_ZENOH_CONNECT: "tls/zenoh-router:7447"
+  # Queries (insight/<robot>/score) are answered by one pod, whichever; but every pod whose
+  # INSIGHT_ZENOH_ROBOTS matches scores each step a robot publishes (insight/<robot>/steps). All
+  # pods of this Deployment share this value: robots that publish get one Deployment per robot
+  # chunk (an overlay setting, e.g., "site-a-$*"), see SCALING.md.
+  INSIGHT_ZENOH_ROBOTS: "*"

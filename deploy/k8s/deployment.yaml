@@ -31,6 +31,14 @@ spec:
         - name: sidecar
           image: insight-sidecar:0.1.0
           imagePullPolicy: IfNotPresent
+          # Flags of the image's entry point (`insight serve`) that every replica must share; the
+          # rest comes from the ConfigMap. The state key signs each episode's state, which each
+          # reply carries and the episode's next step brings back: with one key for all replicas
+          # any replica scores any step, so no call needs to stick to a pod (SCALING.md). While
+          # the key is rotated, add "--state-previous-key-file", "/etc/insight/state/previous.key".
+          # A connection is closed (GOAWAY) after 30 s, calls in flight finishing, so robots
+          # reconnect and re-resolve and a pod the autoscaler adds gets its share.
+          args: ["--state-key-file", "/etc/insight/state/state.key", "--max-connection-age-s", "30"]
           envFrom:
             - configMapRef:
                 name: insight-sidecar
@@ -97,6 +105,9 @@ spec:
             - name: tokens
               mountPath: /etc/insight/tokens
               readOnly: true
+            - name: state-key
+              mountPath: /etc/insight/state
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir: {}
@@ -109,4 +120,11 @@ spec:
         - name: tokens
           secret:
             secretName: insight-sidecar-tokens
+            defaultMode: 0440
+        # Opaque Secret with the key state.key: at least 32 random bytes, one for the whole fleet
+        # (kubectl create secret generic insight-sidecar-state-key
+        # --from-file=state.key=<(head -c 32 /dev/urandom)), and previous.key while rotating.
+        - name: state-key
+          secret:
+            secretName: insight-sidecar-state-key
             defaultMode: 0440

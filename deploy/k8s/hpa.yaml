@@ -17,7 +17,9 @@ spec:
           type: Utilization
           averageUtilization: 60
   behavior:
-    # Scaling in moves robots between replicas (their episodes restart): do it slowly.
+    # A removed pod drains (NOT_SERVING, calls in flight finish) and its robots' next steps go
+    # to the other pods with their episodes' state: scaling in loses nothing, but is still slow,
+    # so a dip in load does not churn pods (each new pod loads torch and the model).
     scaleDown:
       stabilizationWindowSeconds: 600
       policies:

@@ -114,10 +114,11 @@ def test_deployment_probes_use_grpc_health_over_tls() -> None:
         cmd = container[probe]["exec"]["command"]  # kubelet's grpc probe cannot speak TLS
         assert cmd[:3] == ["python", "-m", "insight_server.probe"] and "--ca" in cmd and "--cert" in cmd
     mounts = {m["name"]: m for m in container["volumeMounts"]}
-    assert mounts["tls"]["readOnly"] and mounts["tokens"]["readOnly"]
+    assert mounts["tls"]["readOnly"] and mounts["tokens"]["readOnly"] and mounts["state-key"]["readOnly"]
     secrets = {v["name"]: v["secret"]["secretName"] for v in deploy["spec"]["template"]["spec"]["volumes"]
                if "secret" in v}
-    assert secrets == {"tls": "insight-sidecar-tls", "tokens": "insight-sidecar-tokens"}
+    assert secrets == {"tls": "insight-sidecar-tls", "tokens": "insight-sidecar-tokens",
+                       "state-key": "insight-sidecar-state-key"}
     # readable by the non-root user: group-readable, the pod's fsGroup owns the files
     assert deploy["spec"]["template"]["spec"]["securityContext"]["fsGroup"] == 10001
     assert all(v["secret"]["defaultMode"] == 0o440 for v in deploy["spec"]["template"]["spec"]["volumes"]
@@ -186,6 +187,72 @@ def test_exposed_listeners_are_protected() -> None:
     assert listeners["grpc"].tls and listeners["grpc"].authenticated
     assert listeners["zenoh"].tls and listeners["zenoh"].authenticated
     check_serve_exposure(config)
+
+
+def _serve_config(args: list[str], env: dict[str, str]):
+    """The ServeConfig `insight serve ARGS` builds under `env`, parsed by the command's own parser."""
+    import argparse
+    import dataclasses
+
+    from insight_cli.serve import add_parser
+    from insight_server.config import ServeConfig, load_config, parse_text
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    parsed = parser.parse_args(["serve", *args])
+    flags = {}
+    for f in dataclasses.fields(ServeConfig):
+        value = getattr(parsed, f.name)
+        flags[f.name] = (value if value is None or isinstance(value, bool)
+                         else parse_text(f.name, value, f.name))
+    return load_config(env=env, flags=flags)
+
+
+def test_state_key_secret_is_mounted_and_passed_and_connections_age() -> None:
+    """Every pod signs and opens episode states with the key of one Secret, mounted read-only
+    and passed as --state-key-file; --max-connection-age-s makes robots reconnect and re-resolve."""
+    from insight_server.security import check_serve_exposure
+
+    (deploy,) = _k8s("deployment.yaml")
+    (cm,) = _k8s("configmap.yaml")
+    pod = deploy["spec"]["template"]["spec"]
+    container = pod["containers"][0]
+    config = _serve_config(container["args"], cm["data"])
+    mount = next(m for m in container["volumeMounts"] if m["name"] == "state-key")
+    assert mount["readOnly"] and config.state_key_file.startswith(mount["mountPath"] + "/")
+    volume = next(v for v in pod["volumes"] if v["name"] == "state-key")
+    assert volume["secret"] == {"secretName": "insight-sidecar-state-key", "defaultMode": 0o440}
+    assert config.state_previous_key_file is None  # only while a key is being rotated
+    assert 0 < config.max_connection_age_s <= 300
+    check_serve_exposure(config)  # the flags change nothing of the exposure check
+    assert deploy["spec"]["replicas"] >= 2
+    (hpa,) = _k8s("hpa.yaml")
+    assert hpa["spec"]["scaleTargetRef"]["name"] == deploy["metadata"]["name"]
+
+
+def test_serve_help_lists_the_scale_out_flags() -> None:
+    done = run(sys.executable, "-m", "insight_cli.main", "serve", "--help")
+    assert done.returncode == 0, done.stderr
+    for flag in ("--state-key-file", "--state-previous-key-file", "--max-connection-age-s",
+                 "--zenoh-robots", "--workers"):
+        assert flag in done.stdout, flag
+
+
+NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+
+
+@pytest.mark.skipif(NGINX is None, reason="nginx not installed (Debian package `nginx`)")
+def test_nginx_grpc_proxy_config_is_accepted_by_nginx(tmp_path) -> None:
+    """deploy/nginx/grpc-proxy.conf, rendered by deploy/nginx/render.py, passes `nginx -t`."""
+    done = run(sys.executable, str(DEPLOY / "nginx" / "render.py"), "--listen", "127.0.0.1:18080",
+               "127.0.0.1:50051", "127.0.0.1:50052")
+    assert done.returncode == 0, done.stderr
+    assert not [line for line in done.stdout.splitlines() if "@" in line.split("#")[0]]  # all filled
+    (tmp_path / "nginx.conf").write_text(done.stdout)
+    checked = run(NGINX, "-t", "-p", f"{tmp_path}/", "-c", "nginx.conf", "-e", "error.log")
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert "grpc_pass grpc://insight_sidecars;" in done.stdout
+    assert done.stdout.count("server 127.0.0.1:5005") == 2
 
 
 def test_public_service_carries_no_metrics_and_the_network_policy_limits_who_reaches_what() -> None:
