@@ -17,10 +17,8 @@ import grpc.aio
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
     HelpDecision,
+    StepDecider,
     check_deadline,
-    check_fail_safe,
-    from_failure,
-    from_reply,
     pick_deadline,
 )
 from insight_client.grpc_client import (
@@ -28,6 +26,7 @@ from insight_client.grpc_client import (
     auth_metadata,
     channel_credentials,
     channel_options,
+    end_request,
     status_of,
 )
 from insight_client.proto.insight.v1 import help_pb2 as pb
@@ -41,10 +40,11 @@ class AsyncHelpClient:
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
                  client_cert: str | None = None, client_key: str | None = None,
-                 token: str | None = None):
-        """Security arguments as `HelpClient`'s."""
+                 token: str | None = None, strict: bool = False):
+        """Security arguments and `strict` as `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
-        self.fail_safe = check_fail_safe(fail_safe)
+        self.decider = StepDecider(fail_safe, strict)
+        self.fail_safe = self.decider.fail_safe
         options = channel_options(max_message_bytes, reconnect_max_s)
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)
@@ -56,16 +56,34 @@ class AsyncHelpClient:
 
     async def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         start = time.monotonic()
+        self.decider.prepare(request)
         try:
             reply = await self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s),
                                               metadata=self.metadata)
         except grpc.RpcError as e:
-            return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
-        return from_reply(reply, time.monotonic() - start)
+            return self.decider.failed(request, *status_of(e), time.monotonic() - start)
+        return self.decider.answered(request, reply, time.monotonic() - start)
 
     def open_stream(self, deadline_s: float | None = None) -> AsyncHelpStream:
-        return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe,
+        return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.decider,
                                self.metadata)
+
+    async def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> pb.StartEpisodeReply:
+        reply = await self.stub.StartEpisode(pb.StartEpisodeRequest(
+            robot_id=robot_id, episode_id=episode_id, task=task), timeout=self.deadline_s,
+            metadata=self.metadata)
+        self.decider.episodes.started(robot_id, episode_id, reply.episode_state)
+        return reply
+
+    async def end_episode(self, robot_id: str, episode_id: str, outcome: str = "unknown",
+                          episode_state: bytes | None = None) -> pb.EpisodeSummary:
+        """End the episode with its last state (the one this client kept, unless given)."""
+        request = end_request(robot_id, episode_id, outcome,
+                              self.decider.episodes.last(robot_id, episode_id) if episode_state is None
+                              else episode_state)
+        summary = await self.stub.EndEpisode(request, timeout=self.deadline_s, metadata=self.metadata)
+        self.decider.episodes.forget(robot_id, episode_id)
+        return summary
 
     async def score(self, request: pb.StepRequest) -> pb.StepReply:
         """The plain RPC (raises grpc.aio.AioRpcError)."""
@@ -84,9 +102,9 @@ class AsyncHelpClient:
 class AsyncHelpStream:
     """One StreamSteps call with a per-step deadline; not for concurrent use."""
 
-    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, fail_safe: str,
+    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, decider: StepDecider,
                  metadata: tuple[tuple[str, str], ...] = ()):
-        self._stub, self.deadline_s, self.fail_safe = stub, deadline_s, fail_safe
+        self._stub, self.deadline_s, self.decider = stub, deadline_s, decider
         self._metadata = metadata
         self._call: grpc.aio.StreamStreamCall | None = None
         self.opened = 0  # streams opened so far (1 + reconnects)
@@ -99,6 +117,7 @@ class AsyncHelpStream:
             self.opened += 1
         call = self._call
         key = (request.robot_id, request.episode_id, request.step_index)
+        self.decider.prepare(request)
         try:
             async with asyncio.timeout(budget):
                 await call.write(request)
@@ -108,7 +127,7 @@ class AsyncHelpStream:
                         code, message = "UNAVAILABLE", "the server closed the stream"
                         break
                     if (reply.robot_id, reply.episode_id, reply.step_index) == key:
-                        return from_reply(reply, time.monotonic() - start)
+                        return self.decider.answered(request, reply, time.monotonic() - start)
         except TimeoutError:
             code, message = "DEADLINE_EXCEEDED", f"no reply on the stream within {budget:.3f} s"
         except grpc.RpcError as e:
@@ -116,7 +135,7 @@ class AsyncHelpStream:
         except grpc.aio.UsageError as e:  # the call had already ended
             code, message = "UNAVAILABLE", str(e)
         self.close()
-        return from_failure(request, self.fail_safe, code, message, time.monotonic() - start)
+        return self.decider.failed(request, code, message, time.monotonic() - start)
 
     def close(self) -> None:
         if self._call is not None:

@@ -7,17 +7,28 @@ client's `FailSafe` policy decides instead: `ask_for_help` (default: withhold th
 `proceed` (by explicit choice). Such a decision says so: `scored=False`, `reason="fail_safe"`,
 `source="client"`, no probability, and the status that caused it in `error`.
 
-A request the sidecar *refused* as malformed (INVALID_ARGUMENT, out-of-order step, ...) is a bug
-in the caller, not an outage: it raises `RequestRejected` instead of being hidden by a fail-safe.
+A request the sidecar *refused* (INVALID_ARGUMENT, UNAUTHENTICATED, FAILED_PRECONDITION, an
+episode_state it cannot read, ...) is never a reason to proceed either: the decision is help with
+`reason="rejected"`, `scored=False`, `source="sidecar"` and the status in `error`, logged once per
+cause and counted in the client's `Rejections`. With `strict=True` (for development) a refusal
+raises `RequestRejected` instead.
+
+`decide()` therefore never raises for anything the sidecar answers, or fails to answer.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
+from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
+from insight_client.episodes import EpisodeStates
 from insight_client.proto.insight.v1 import help_pb2 as pb
+
+log = logging.getLogger(__name__)
 
 FailSafe = Literal["ask_for_help", "proceed"]
 FAIL_SAFES: tuple[str, ...] = ("ask_for_help", "proceed")
@@ -34,11 +45,32 @@ _REASONS = {pb.REASON_MODEL: "model", pb.REASON_DECODE_FAILURE: "decode_failure"
 
 
 class RequestRejected(ValueError):
-    """The sidecar refused the request as malformed (a caller bug; never hidden by the fail-safe)."""
+    """The sidecar refused the request (raised by `decide` only with `strict=True`)."""
 
     def __init__(self, code: str, message: str):
         self.code, self.message = code, message
         super().__init__(f"{code}: {message}")
+
+
+class Rejections:
+    """A client's tally of refused steps by (status code, field), each cause logged once."""
+
+    def __init__(self) -> None:
+        self.counts: Counter[tuple[str, str]] = Counter()
+        self._lock = threading.Lock()
+
+    def note(self, code: str, message: str) -> None:
+        cause = (code, message.split(":", 1)[0])  # the field the message names
+        with self._lock:
+            self.counts[cause] += 1
+            first = self.counts[cause] == 1
+        if first:
+            log.warning("the sidecar refused a step: asking for help (logged once per cause)",
+                        extra={"code": code, "error": message})
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
 
 
 def check_fail_safe(fail_safe: str) -> str:
@@ -64,15 +96,15 @@ class HelpDecision:
 
     help: bool  # ask for help: withhold this action chunk
     scored: bool  # True: the sidecar's model (or its decode-failure rule) decided; False: a fail-safe
-    reason: str  # "model" | "decode_failure" | "fail_safe"
-    source: str  # "sidecar" (a reply arrived) | "client" (the client's fail-safe: no reply)
+    reason: str  # "model" | "decode_failure" | "fail_safe" | "rejected" (the sidecar refused the step)
+    source: str  # "sidecar" (a reply or a refusal arrived) | "client" (the client's fail-safe: no reply)
     robot_id: str  # echo of the request
     episode_id: str  # echo of the request
     step_index: int  # echo of the request
     probability: float | None = None  # help probability; None when not scored
     logit: float | None = None  # the model's logit; None when not scored
     model_version: str = ""  # version of the model that scored; "" from the client's fail-safe
-    error: str = ""  # why the fail-safe decided ("DEADLINE_EXCEEDED: ..."); "" when answered
+    error: str = ""  # why the fail-safe decided or the sidecar refused ("DEADLINE_EXCEEDED: ...")
     latency_s: float = 0.0  # client-side wall time of the call
     reply: pb.StepReply | None = None  # the raw reply, when one arrived
 
@@ -110,13 +142,45 @@ def from_reply(reply: pb.StepReply, latency_s: float) -> HelpDecision:
 
 
 def from_failure(request: pb.StepRequest, fail_safe: str, code: str, message: str,
-                 latency_s: float) -> HelpDecision:
-    """The fail-safe's decision for an unanswered step; raises `RequestRejected` for a refusal."""
+                 latency_s: float, rejections: Rejections | None = None,
+                 strict: bool = False) -> HelpDecision:
+    """The fail-safe's decision for an unanswered step; help (reason `rejected`) for a refusal, or
+    `RequestRejected` raised with `strict`."""
     if code not in UNANSWERED_CODES:
-        raise RequestRejected(code, message)
+        if strict:
+            raise RequestRejected(code, message)
+        if rejections is not None:
+            rejections.note(code, message)
+        return HelpDecision(
+            help=True, scored=False, reason="rejected", source="sidecar", robot_id=request.robot_id,
+            episode_id=request.episode_id, step_index=request.step_index, error=f"{code}: {message}",
+            latency_s=latency_s)
     return HelpDecision(
         # a step whose tokens failed to decode asks for help whatever the policy says
         help=fail_safe == "ask_for_help" or request.decode_failed,
         scored=False, reason="fail_safe", source="client",
         robot_id=request.robot_id, episode_id=request.episode_id, step_index=request.step_index,
         error=f"{code}: {message}", latency_s=latency_s)
+
+
+class StepDecider:
+    """What every client does around one step, written once: send the episode's state
+    (`prepare`), turn the reply (`answered`) or the failure (`failed`) into one `HelpDecision`,
+    and keep the state the next step sends. A client's streams share its decider."""
+
+    def __init__(self, fail_safe: str = "ask_for_help", strict: bool = False,
+                 episodes: EpisodeStates | None = None):
+        self.fail_safe = check_fail_safe(fail_safe)
+        self.strict = bool(strict)  # raise RequestRejected for a refusal (development)
+        self.episodes = episodes or EpisodeStates()
+        self.rejections = Rejections()
+
+    def prepare(self, request: pb.StepRequest) -> None:
+        self.episodes.fill(request)
+
+    def answered(self, request: pb.StepRequest, reply: pb.StepReply, latency_s: float) -> HelpDecision:
+        self.episodes.learn(request, reply)
+        return from_reply(reply, latency_s)
+
+    def failed(self, request: pb.StepRequest, code: str, message: str, latency_s: float) -> HelpDecision:
+        return from_failure(request, self.fail_safe, code, message, latency_s, self.rejections, self.strict)

@@ -7,6 +7,9 @@ Two layers on one channel:
 - `score`, `stream`, `start_episode`, `end_episode`, `model_info`, `reload_model` are the plain
   RPCs (raise `grpc.RpcError`), for tools and tests.
 
+Both carry the episode's state for the caller (`insight_client.episodes`): a step goes out with
+the state of the episode's previous reply, and `end_episode` sends the last one.
+
 The channel reconnects on its own after the sidecar restarts; its reconnect backoff is capped at
 `reconnect_max_s` so a restarted sidecar is found again within about that long. Calls never wait
 for a connection beyond their deadline (`wait_for_ready` is off).
@@ -14,6 +17,8 @@ for a connection beyond their deadline (`wait_for_ready` is off).
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Iterable, Iterator
 
@@ -22,10 +27,8 @@ import grpc
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
     HelpDecision,
+    StepDecider,
     check_deadline,
-    check_fail_safe,
-    from_failure,
-    from_reply,
     pick_deadline,
 )
 from insight_client.grpc_stream import HelpStream
@@ -45,6 +48,13 @@ def channel_options(max_message_bytes: int, reconnect_max_s: float) -> list[tupl
             ("grpc.initial_reconnect_backoff_ms", min(100, backoff_ms)),
             ("grpc.min_reconnect_backoff_ms", min(100, backoff_ms)),
             ("grpc.max_reconnect_backoff_ms", backoff_ms)]
+
+
+def end_request(robot_id: str, episode_id: str, outcome: str, episode_state: bytes) -> pb.EndEpisodeRequest:
+    if outcome not in OUTCOMES:
+        raise ValueError(f"outcome: expected one of {list(OUTCOMES)}, got {outcome!r}")
+    return pb.EndEpisodeRequest(robot_id=robot_id, episode_id=episode_id, outcome=OUTCOMES[outcome],
+                                episode_state=episode_state)
 
 
 def _read_pem(path: str | None, field: str) -> bytes | None:
@@ -107,16 +117,19 @@ class HelpClient:
     connects over TLS, verifying the sidecar by `root_cert` (PEM path; default the system roots);
     `client_cert` and `client_key` for mutual TLS; `token` is sent as `authorization: Bearer` on
     every call (the AdminService token, for `reload_model`, is a separate client's `token`).
+    `strict=True` raises `RequestRejected` from `decide` for a step the sidecar refused (instead
+    of a help decision with reason `rejected`); for development.
     """
 
     def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
                  client_cert: str | None = None, client_key: str | None = None,
-                 token: str | None = None):
+                 token: str | None = None, strict: bool = False):
         self.address = address
         self.deadline_s = check_deadline(deadline_s)
-        self.fail_safe = check_fail_safe(fail_safe)
+        self.decider = StepDecider(fail_safe, strict)
+        self.fail_safe = self.decider.fail_safe
         options = channel_options(max_message_bytes, reconnect_max_s)
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)
@@ -137,15 +150,16 @@ class HelpClient:
     def decide(self, request: pb.StepRequest, deadline_s: float | None = None) -> HelpDecision:
         """Score one step within the deadline; the fail-safe decides if the sidecar cannot."""
         start = time.monotonic()
+        self.decider.prepare(request)
         try:
             reply = self.stub.ScoreStep(request, timeout=pick_deadline(self.deadline_s, deadline_s))
         except grpc.RpcError as e:
-            return from_failure(request, self.fail_safe, *status_of(e), time.monotonic() - start)
-        return from_reply(reply, time.monotonic() - start)
+            return self.decider.failed(request, *status_of(e), time.monotonic() - start)
+        return self.decider.answered(request, reply, time.monotonic() - start)
 
     def open_stream(self, deadline_s: float | None = None) -> HelpStream:
         """A long-lived StreamSteps call with a per-step deadline (`insight_client.grpc_stream`)."""
-        return HelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.fail_safe)
+        return HelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.decider)
 
     # -- plain RPCs: raise grpc.RpcError --
 
@@ -153,23 +167,50 @@ class HelpClient:
         grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
 
     def score(self, request: pb.StepRequest) -> pb.StepReply:
-        return self.stub.ScoreStep(request, timeout=self.deadline_s)
+        self.decider.prepare(request)
+        reply = self.stub.ScoreStep(request, timeout=self.deadline_s)
+        self.decider.episodes.learn(request, reply)
+        return reply
 
     def stream(self, requests: Iterable[pb.StepRequest],
                timeout_s: float | None = None) -> Iterator[pb.StepReply]:
-        """Replies of a StreamSteps call, one per request, in order (`timeout_s` for the whole call)."""
-        return self.stub.StreamSteps(iter(requests), timeout=timeout_s)
+        """Replies of a StreamSteps call, one per request, in order (`timeout_s` for the whole
+        call). Lockstep: a request goes out once the previous one's reply (and state) is back."""
+        sent: queue.SimpleQueue = queue.SimpleQueue()
+        answered, ended = threading.Semaphore(0), threading.Event()
+
+        def outgoing() -> Iterator[pb.StepRequest]:
+            for i, request in enumerate(requests):
+                while i and not answered.acquire(timeout=0.1):  # the previous reply, its state kept
+                    if ended.is_set():
+                        return
+                self.decider.prepare(request)
+                sent.put(request)
+                yield request
+
+        try:
+            for reply in self.stub.StreamSteps(outgoing(), timeout=timeout_s):
+                self.decider.episodes.learn(sent.get(), reply)
+                answered.release()
+                yield reply
+        finally:
+            ended.set()
 
     def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> pb.StartEpisodeReply:
-        return self.stub.StartEpisode(pb.StartEpisodeRequest(robot_id=robot_id, episode_id=episode_id,
-                                                             task=task), timeout=self.deadline_s)
+        reply = self.stub.StartEpisode(pb.StartEpisodeRequest(robot_id=robot_id, episode_id=episode_id,
+                                                              task=task), timeout=self.deadline_s)
+        self.decider.episodes.started(robot_id, episode_id, reply.episode_state)
+        return reply
 
-    def end_episode(self, robot_id: str, episode_id: str, outcome: str = "unknown") -> pb.EpisodeSummary:
-        if outcome not in OUTCOMES:
-            raise ValueError(f"outcome: expected one of {list(OUTCOMES)}, got {outcome!r}")
-        return self.stub.EndEpisode(pb.EndEpisodeRequest(robot_id=robot_id, episode_id=episode_id,
-                                                         outcome=OUTCOMES[outcome]),
-                                    timeout=self.deadline_s)
+    def end_episode(self, robot_id: str, episode_id: str, outcome: str = "unknown",
+                    episode_state: bytes | None = None) -> pb.EpisodeSummary:
+        """End the episode with its last state (the one this client kept, unless given)."""
+        request = end_request(robot_id, episode_id, outcome,
+                              self.decider.episodes.last(robot_id, episode_id) if episode_state is None
+                              else episode_state)
+        summary = self.stub.EndEpisode(request, timeout=self.deadline_s)
+        self.decider.episodes.forget(robot_id, episode_id)
+        return summary
 
     def model_info(self) -> pb.ModelInfo:
         return self.stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=self.deadline_s)

@@ -15,7 +15,7 @@ import time
 
 import grpc
 
-from insight_client.decision import HelpDecision, from_failure, from_reply, pick_deadline
+from insight_client.decision import HelpDecision, StepDecider, pick_deadline
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 
@@ -47,8 +47,8 @@ class _Call:
 class HelpStream:
     """`with client.open_stream() as s: decision = s.decide(request)`; not for concurrent use."""
 
-    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, fail_safe: str):
-        self._stub, self.deadline_s, self.fail_safe = stub, deadline_s, fail_safe
+    def __init__(self, stub: pb_grpc.HelpServiceStub, deadline_s: float, decider: StepDecider):
+        self._stub, self.deadline_s, self.decider = stub, deadline_s, decider
         self._call: _Call | None = None
         self.opened = 0  # streams opened so far (1 + reconnects)
 
@@ -59,6 +59,7 @@ class HelpStream:
             self._call = _Call(self._stub)
             self.opened += 1
         call = self._call
+        self.decider.prepare(request)
         call.requests.put(request)
         key = (request.robot_id, request.episode_id, request.step_index)
         while True:
@@ -66,17 +67,17 @@ class HelpStream:
                 item = call.replies.get(timeout=max(0.0, end - time.monotonic()))
             except queue.Empty:
                 self._drop()
-                return from_failure(request, self.fail_safe, "DEADLINE_EXCEEDED",
-                                    f"no reply on the stream within {end - start:.3f} s",
-                                    time.monotonic() - start)
+                return self.decider.failed(request, "DEADLINE_EXCEEDED",
+                                           f"no reply on the stream within {end - start:.3f} s",
+                                           time.monotonic() - start)
             if isinstance(item, pb.StepReply):
                 if (item.robot_id, item.episode_id, item.step_index) == key:
-                    return from_reply(item, time.monotonic() - start)
+                    return self.decider.answered(request, item, time.monotonic() - start)
                 continue  # a late answer to an earlier step
             self._drop()
             code, message = ((item.code().name, item.details() or "") if isinstance(item, grpc.RpcError)
                              else ("UNAVAILABLE", "the server closed the stream"))
-            return from_failure(request, self.fail_safe, code, message, time.monotonic() - start)
+            return self.decider.failed(request, code, message, time.monotonic() - start)
 
     def _drop(self) -> None:
         if self._call is not None:

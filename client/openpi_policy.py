@@ -35,10 +35,10 @@ TOKEN_KEYS = (*OPENPI_KEYS, *TOP_K_KEYS, "decode_failed")
 OBS_KEYS = ("insight_robot_id", "insight_episode_id", "insight_task")
 HELP_FIELDS = ("insight_help", "insight_scored", "insight_reason", "insight_probability",
                "insight_model_version", "insight_step_index", "insight_episode_id", "insight_error",
-               "insight_score_ms")
+               "insight_score_ms", "insight_episode_state")
 
 
-class Decider(Protocol):
+class DecidingClient(Protocol):
     """What the wrapper needs of a client: `HelpClient`, `ZenohHelpClient`."""
 
     def decide(self, request: pb.StepRequest) -> HelpDecision: ...
@@ -64,13 +64,15 @@ def help_fields(d: HelpDecision, score_ms: float) -> dict[str, Any]:
     return {"insight_help": bool(d.help), "insight_scored": bool(d.scored), "insight_reason": d.reason,
             "insight_probability": float("nan") if d.probability is None else float(d.probability),
             "insight_model_version": d.model_version, "insight_step_index": int(d.step_index),
-            "insight_episode_id": d.episode_id, "insight_error": d.error, "insight_score_ms": score_ms}
+            "insight_episode_id": d.episode_id, "insight_error": d.error, "insight_score_ms": score_ms,
+            # the episode's state after this step: what the robot's EndEpisode sends
+            "insight_episode_state": d.reply.episode_state if d.reply is not None else b""}
 
 
 class HelpGatedPolicy:
     """`HelpGatedPolicy(policy, HelpClient(addr), robot_id="arm-1")`: same interface as `policy`."""
 
-    def __init__(self, policy: Any, client: Decider, robot_id: str = "robot",
+    def __init__(self, policy: Any, client: DecidingClient, robot_id: str = "robot",
                  tokens: Callable[[], Mapping[str, Any]] | None = None,
                  metadata: Mapping[str, Any] | None = None):
         self._policy, self._client, self._tokens = policy, client, tokens

@@ -5,6 +5,9 @@ sidecar or from the fail-safe policy (`insight_client.decision`), like `HelpClie
 The plain calls: `score` sends a StepRequest as a query to `insight/<robot_id>/score`; `publish` puts one on
 `insight/<robot_id>/steps` and `replies(robot_id)` yields what the sidecar publishes on
 `insight/<robot_id>/help`. Answers are ZenohReply messages; an error becomes `ZenohCallError`.
+Every call carries the episode's state for the caller (`insight_client.episodes`): `decide`,
+`score` and `publish` send the state of the episode's previous reply, and `decide`, `score` and
+the `replies` queues keep the state each reply brings.
 """
 
 from __future__ import annotations
@@ -20,10 +23,8 @@ from typing import Any
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
     HelpDecision,
+    StepDecider,
     check_deadline,
-    check_fail_safe,
-    from_failure,
-    from_reply,
     pick_deadline,
 )
 from insight_client.proto.insight.v1 import help_pb2 as pb
@@ -115,11 +116,14 @@ class ZenohHelpClient:
     """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
 
     def __init__(self, endpoint: str, deadline_s: float = DEFAULT_DEADLINE_S,
-                 fail_safe: str = "ask_for_help", prefix: str = "insight", tls: ZenohTls | None = None):
+                 fail_safe: str = "ask_for_help", prefix: str = "insight", tls: ZenohTls | None = None,
+                 strict: bool = False):
         """`tls` for a `tls/host:port` endpoint: the CA to verify the sidecar by, and for mutual
-        TLS this robot's certificate and key (`ZenohTls(ca, cert, key, mtls=True)`)."""
+        TLS this robot's certificate and key (`ZenohTls(ca, cert, key, mtls=True)`); `strict` as
+        `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
-        self.fail_safe = check_fail_safe(fail_safe)
+        self.decider = StepDecider(fail_safe, strict)
+        self.fail_safe = self.decider.fail_safe
         self.prefix = prefix
         # a peer keeps retrying its connect endpoint: a sidecar that starts later is found
         self.session = _zenoh().open(zenoh_config([], [endpoint], tls))
@@ -134,19 +138,19 @@ class ZenohHelpClient:
         """Score one step within the deadline; the fail-safe decides if the sidecar cannot."""
         start = time.monotonic()
         key = f"{self.prefix}/{request.robot_id}/score"
+        self.decider.prepare(request)
         try:
             data = self._get(key, request.SerializeToString(), pick_deadline(self.deadline_s, deadline_s))
             reply = pb.ZenohReply.FromString(data)
         except ZenohCallError as e:
-            return from_failure(request, self.fail_safe, e.code, e.message, time.monotonic() - start)
+            return self.decider.failed(request, e.code, e.message, time.monotonic() - start)
         except Exception as e:  # a closed or broken session: still one decision per step
             log.warning("zenoh query failed", exc_info=e)
-            return from_failure(request, self.fail_safe, "UNAVAILABLE", f"zenoh: {e}",
-                                time.monotonic() - start)
+            return self.decider.failed(request, "UNAVAILABLE", f"zenoh: {e}", time.monotonic() - start)
         if reply.WhichOneof("result") == "error":
-            return from_failure(request, self.fail_safe, reply.error.code, reply.error.message,
-                                time.monotonic() - start)
-        return from_reply(reply.reply, time.monotonic() - start)
+            return self.decider.failed(request, reply.error.code, reply.error.message,
+                                       time.monotonic() - start)
+        return self.decider.answered(request, reply.reply, time.monotonic() - start)
 
     def _get(self, key: str, payload: bytes | None, timeout_s: float | None = None) -> bytes:
         timeout_s = timeout_s or self.deadline_s
@@ -172,18 +176,28 @@ class ZenohHelpClient:
             time.sleep(0.05)
 
     def score(self, request: pb.StepRequest) -> pb.StepReply:
+        self.decider.prepare(request)
         data = self._get(f"{self.prefix}/{request.robot_id}/score", request.SerializeToString())
-        return unwrap(pb.ZenohReply.FromString(data))
+        reply = unwrap(pb.ZenohReply.FromString(data))
+        self.decider.episodes.learn(request, reply)
+        return reply
 
     def publish(self, request: pb.StepRequest) -> None:
+        """Publish a step; its reply arrives on the queue of `replies(robot_id)` (declare it first)."""
+        self.decider.prepare(request)
         self.session.put(f"{self.prefix}/{request.robot_id}/steps", request.SerializeToString())
 
     def replies(self, robot_id: str) -> queue.Queue:
         """A queue receiving the ZenohReply messages published for `robot_id`."""
         q: queue.Queue = queue.Queue(maxsize=1024)
-        self._subscribers.append(self.session.declare_subscriber(
-            f"{self.prefix}/{robot_id}/help",
-            lambda s: q.put_nowait(pb.ZenohReply.FromString(s.payload.to_bytes()))))
+
+        def on_sample(sample: Any) -> None:
+            reply = pb.ZenohReply.FromString(sample.payload.to_bytes())
+            if reply.WhichOneof("result") == "reply":
+                self.decider.episodes.learn(None, reply.reply)
+            q.put_nowait(reply)
+
+        self._subscribers.append(self.session.declare_subscriber(f"{self.prefix}/{robot_id}/help", on_sample))
         return q
 
     def close(self) -> None:

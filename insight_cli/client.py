@@ -92,7 +92,7 @@ def reply_json(step: int, key: str, r: object) -> str:
         "threshold": r.threshold, "model_version": r.model_version, "approximate": r.approximate,
         "episode_flags": ep.flags,
         "first_help_step": ep.first_help_step if ep.HasField("first_help_step") else None,
-        "server_seconds": r.server_seconds, "replayed": r.replayed,
+        "server_seconds": r.server_seconds,
     })
 
 

@@ -5,7 +5,7 @@ broadcast over the step's tokens, the previous step's mean token features, the m
 steps' means (both zeros at an episode's first step) and 1 where there is a previous step: each
 token gets 3F + 1 input channels instead of F. On the default benchmark the previous step's
 features carry signal that a step's own do not (docs/results/README.md, "Context across steps").
-Torch-free: training, evaluation and the sidecar's sessions build the inputs here, and nowhere
+Torch-free: training, evaluation and the sidecar's episode states build the inputs here, and nowhere
 else.
 """
 
@@ -25,15 +25,21 @@ def input_width(context: str, n_features: int) -> int:
 
 class StepContext:
     """The running context of one episode: `inputs(x)` is a step's model input (T, 3F + 1) from
-    the steps observed so far; `observe(x)` then adds the step. The sidecar keeps one per
-    session; `with_step_context` runs one over a recorded episode."""
+    the steps observed so far; `observe(x)` then adds the step. The sidecar restores one from
+    each step's episode state; `with_step_context` runs one over a recorded episode."""
 
     __slots__ = ("_prev", "_total", "_steps")
 
-    def __init__(self) -> None:
-        self._prev: np.ndarray | None = None  # (F,) float64: the previous step's mean
-        self._total: np.ndarray | None = None  # (F,) float64: the sum of earlier steps' means
-        self._steps = 0
+    def __init__(self, prev: np.ndarray | None = None, total: np.ndarray | None = None,
+                 steps: int = 0) -> None:
+        """An empty context, or one restored from `means()` of an earlier one."""
+        self._prev = prev  # (F,) float64: the previous step's mean
+        self._total = total  # (F,) float64: the sum of earlier steps' means
+        self._steps = steps
+
+    def means(self) -> tuple[np.ndarray | None, np.ndarray | None, int]:
+        """(previous step's mean, sum of the steps' means, steps observed): what restores it."""
+        return self._prev, self._total, self._steps
 
     def inputs(self, x: np.ndarray) -> np.ndarray:
         f = x.shape[1]

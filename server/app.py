@@ -6,9 +6,10 @@ insight_server.worker_main` style: this module run as `__main__`), each a full s
 same gRPC port through SO_REUSEPORT, so that the kernel spreads connections across them and a
 robot's channel stays on one worker. The parent serves one /metrics for all (prometheus_client
 multiprocess mode), runs no model, forwards SIGTERM, and broadcasts reloads: a ReloadModel RPC
-on any worker (or SIGHUP) reloads every worker before it returns. Each robot's gRPC calls are
-served by one owner worker whatever connection they come over (`insight_server.routing`).
-Zenoh runs in worker 0 only, so that each query and each published step is answered once.
+on any worker (or SIGHUP) reloads every worker before it returns. The workers share nothing else:
+an episode's state travels with its steps (`insight_server.episode_state`), so any worker scores
+any step, whichever connection it came over. Zenoh runs in worker 0 only, so that each query and
+each published step is answered once by this sidecar.
 
 Before anything binds, the parent checks the gRPC port with a plain bind (no SO_REUSEPORT): a
 port another server holds refuses the start with a one-line error (exit 2).
@@ -25,7 +26,6 @@ import dataclasses
 import json
 import logging
 import os
-import secrets
 import shutil
 import signal
 import socket
@@ -41,7 +41,6 @@ from insight_core.errors import InsightError
 from insight_server.config import DISABLED, ServeConfig
 
 log = logging.getLogger(__name__)
-SWEEP_INTERVAL_S = 5.0
 WATCHDOG_MARGIN_S = 3.0  # beyond drain + grace: the batcher, Zenoh and /metrics close
 WORKER_START_TIMEOUT_S = 120.0
 WORKER_ENV = "INSIGHT_WORKER_SPEC"
@@ -71,11 +70,12 @@ class Sidecar:
     """One process's serving stack; `stop()` shuts it down gracefully (idempotent)."""
 
     def __init__(self, config: ServeConfig, model_path: str | Path, registry=None,
-                 reload: Callable | None = None, router=None):
+                 reload: Callable | None = None, worker: int = 0):
         import torch
         from prometheus_client import CollectorRegistry
 
         from insight_server import security
+        from insight_server.episode_state import load_keys
         from insight_server.grpc_server import build_grpc_server
         from insight_server.metrics import Metrics
         from insight_server.metrics_http import start_metrics_server
@@ -90,7 +90,8 @@ class Sidecar:
         scorer = load(model_path)
         self.scorer = scorer
         self.core = ScoringCore(ModelHolder(scorer, model_path, self.metrics, loader=load), self.metrics,
-                                config.core_config())
+                                config.core_config(),
+                                load_keys(config.state_key_file, config.state_previous_key_file))
         self.grpc = None
         self.grpc_port: int | None = None
         self.zenoh = None
@@ -102,7 +103,7 @@ class Sidecar:
                 from insight_server.recorder import Recorder
 
                 self.core.recorder = Recorder(config.record, config.record_max_bytes, self.registry,
-                                              str(router.index if router is not None else 0))
+                                              str(worker))
             if config.metrics_address != DISABLED:
                 host, port = _host_port(config.metrics_address)
                 self._http, _ = start_metrics_server(port, addr=host, registry=self.registry)
@@ -112,28 +113,19 @@ class Sidecar:
 
                 self.zenoh = ZenohBridge(self.core, [config.zenoh_endpoint], config.zenoh_connect,
                                          max_message_bytes=config.max_message_bytes,
-                                         tls=security.zenoh_tls(config),
-                                         router=router)
+                                         tls=security.zenoh_tls(config), robots=config.zenoh_robots)
             if config.grpc_address != DISABLED:
-                scoring_tokens = security.read_tokens(config.auth_token_file)
-                if scoring_tokens is not None and router is not None:  # Zenoh's relays carry the internal one
-                    scoring_tokens = (*scoring_tokens, router.token)
                 auth = security.AuthInterceptor(
-                    scoring_tokens,
+                    security.read_tokens(config.auth_token_file),
                     security.read_tokens(config.admin_token_file, "admin_token_file"),
                     admin_allowed=security.is_loopback(config.grpc_address),
                     on_reject=lambda reason: self.metrics.rejected.labels(reason).inc())
                 self.grpc, self.grpc_port = build_grpc_server(
                     self.core, config.grpc_options(), server_credentials=security.server_credentials(config),
-                    interceptors=[auth], reload=reload, router=router)
+                    interceptors=[auth], reload=reload)
         except BaseException:
             self.stop()
             raise
-        threading.Thread(target=self._sweep, name="insight-sweep", daemon=True).start()
-
-    def _sweep(self) -> None:
-        while not self._stopped.wait(SWEEP_INTERVAL_S):
-            self.core.sweep()
 
     def stop(self) -> None:
         if self._stopped.is_set():
@@ -225,10 +217,13 @@ def run(config: ServeConfig, model_path: str | Path) -> int:
 
 def _preflight(config: ServeConfig, model_path: str | Path) -> None:
     """What would otherwise fail inside a worker, as one-line errors before anything starts: the
-    checkpoint folder, and the metrics and Zenoh ports (gRPC's is checked by `run`)."""
+    checkpoint folder, the state keys (the generated one is made here, once, for every worker),
+    and the metrics and Zenoh ports (gRPC's is checked by `run`)."""
     from insight_core.checkpoint import read_meta
     from insight_core.errors import CheckpointError
+    from insight_server.episode_state import load_keys
 
+    load_keys(config.state_key_file, config.state_previous_key_file)
     try:
         read_meta(model_path)
     except CheckpointError as e:
@@ -372,14 +367,8 @@ class _Supervisor:
         from prometheus_client.multiprocess import MultiProcessCollector, mark_process_dead
 
         from insight_server.metrics_http import start_metrics_server
-        from insight_server.routing import create_claims
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
-        sockets = tempfile.mkdtemp(prefix="insight-workers-")  # 0700: the workers' private hops
-        self.worker_addresses = [f"unix:{sockets}/worker-{i}.sock" for i in range(self.n)]
-        self.claims = os.path.join(sockets, "claims")  # which worker owns each robot
-        create_claims(self.claims)
-        self.token = secrets.token_urlsafe(32)  # the workers' internal scoring token (relays)
         Signals(self.stop.set, self.reload_all, _deadline_s(self.config) + WATCHDOG_MARGIN_S,
                 on_force=self._kill_workers)
         http = None
@@ -427,7 +416,6 @@ class _Supervisor:
                 http.shutdown()
                 http.server_close()
             shutil.rmtree(metrics_dir, ignore_errors=True)
-            shutil.rmtree(sockets, ignore_errors=True)
             log.info("sidecar stopped")
 
     def _kill_workers(self) -> None:
@@ -453,8 +441,7 @@ class _Supervisor:
             overrides["zenoh_endpoint"] = DISABLED  # one Zenoh owner: each message answered once
         config = dataclasses.replace(self.config, **overrides)
         spec = {"config": dataclasses.asdict(config), "model": self.model_path, "index": i,
-                "fd": child_sock.fileno(), "workers": self.worker_addresses,
-                "claims": self.claims, "token": self.token}
+                "fd": child_sock.fileno()}
         env = {**os.environ, WORKER_ENV: json.dumps(spec), "PROMETHEUS_MULTIPROC_DIR": metrics_dir}
         proc = subprocess.Popen([sys.executable, "-m", "insight_server.app"], env=env,
                                 pass_fds=(child_sock.fileno(),))
@@ -495,10 +482,7 @@ def _worker_main() -> int:
             return ReloadResult(False, holder[0].core.models.current.version if holder else "", str(e))
         return ReloadResult(r["reloaded"], r["version"], r["error"])
 
-    from insight_server.routing import Router
-
-    sidecar = Sidecar(config, spec["model"], reload=reload_all,
-                      router=Router(spec["index"], spec["workers"], spec["claims"], spec["token"]))
+    sidecar = Sidecar(config, spec["model"], reload=reload_all, worker=spec["index"])
     holder.append(sidecar)
     channel.send({"op": "ready", "grpc_port": sidecar.grpc_port, "version": sidecar.scorer.version,
                   "kind": sidecar.scorer.kind, "pid": os.getpid()})

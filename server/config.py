@@ -27,7 +27,7 @@ ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:
                             r"(6553[0-5]|655[0-2]\d|65[0-4]\d\d|6[0-4]\d{3}|[1-5]?\d{1,4})(#.*)?")
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
-MAX_WORKERS = 254  # insight_server.routing stores a robot's owner as worker index + 1 in one byte
+MAX_WORKERS = 254  # worker processes of one sidecar (far beyond any machine's useful count)
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -51,6 +51,8 @@ class ServeConfig:
                                   "RESOURCE_EXHAUSTED")
     keepalive_time_s: float = _f(30.0, "gRPC keepalive ping interval, seconds")
     keepalive_timeout_s: float = _f(10.0, "gRPC keepalive ping timeout, seconds")
+    max_connection_age_s: float = _f(0.0, "close each gRPC connection after this long, seconds, so "
+                                     "clients re-resolve and new replicas get load (0: never)")
     max_batch: int = _f(16, "most steps per model forward pass")
     max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
     max_queue_per_robot: int = _f(8, "most waiting steps of one robot (fairness); beyond: the same")
@@ -59,11 +61,13 @@ class ServeConfig:
                             "up to 1 s after it, so a robot's next step finds it warm (0: off)")
     inline_gap_s: float = _f(0.002, "a step arriving this long after the previous one, with the model "
                              "idle, is scored on the event loop without the hand-off (0: never)")
-    max_sessions: int = _f(4096, "open episodes; the least recently used is evicted beyond")
-    session_memory_bytes: int = _f(64 * 2**20, "accounted bytes of all open sessions (ids, task, "
-                                   "retry window); the least recently used is evicted beyond")
-    session_idle_s: float = _f(300.0, "an episode without steps for this long expires, seconds")
-    retry_window: int = _f(8, "replies kept per episode for idempotent retries")
+    state_key_file: str | None = _f(None, "file whose bytes (at least 32) sign episode states; every "
+                                    "worker and replica of a fleet shares it (default: a key generated "
+                                    "once into ~/.local/state/insight/state.key)")
+    state_previous_key_file: str | None = _f(None, "the key before a rotation: states it signed are "
+                                             "still accepted")
+    zenoh_robots: str = _f("*", "Zenoh key expression for the robot chunk of insight/<robot>/steps "
+                           "this replica serves (e.g. 'site-a-$*'); disjoint ones split a fleet")
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
     request_timeout_s: float = _f(1.0, "longest a step waits for the model, s (a shorter deadline wins)")
     torch_threads: int = _f(1, "torch intra-op threads of the model (1: steady latency on few cores)")
@@ -118,6 +122,9 @@ class ServeConfig:
             raise InsightError("zenoh_endpoint", f"PROTOCOL/host:port with PROTOCOL one of "
                                f"{list(ZENOH_LINKS)} and a port in 0..65535, or {DISABLED!r}",
                                self.zenoh_endpoint)
+        if not self.zenoh_robots or "/" in self.zenoh_robots:
+            raise InsightError("zenoh_robots", "a key expression for one chunk (no '/'), such as '*' "
+                               "or 'site-a-$*'", repr(self.zenoh_robots))
         self.core_config()
         self.grpc_options()
 
@@ -135,7 +142,8 @@ class ServeConfig:
             address=self.grpc_address if self.grpc_address != DISABLED else "127.0.0.1:0",
             max_message_bytes=self.max_message_bytes, max_concurrent_rpcs=self.max_concurrent_rpcs,
             keepalive_time_s=self.keepalive_time_s, keepalive_timeout_s=self.keepalive_timeout_s,
-            reflection=self.reflection, so_reuseport=self.worker_count() > 1)
+            max_connection_age_s=self.max_connection_age_s, reflection=self.reflection,
+            so_reuseport=self.worker_count() > 1)
 
     def worker_count(self) -> int:
         """Worker processes to run (`workers`, with 0 meaning one per usable CPU core: the CPUs

@@ -15,23 +15,27 @@ log = logging.getLogger(__name__)
 
 
 class OutOfOrderStep(InsightError):
-    """A step index at or below the last answered one that is not a stored retry."""
+    """A step index at or below the last one its episode_state has seen."""
 
 
-class DuplicateStep(InsightError):
-    """A step index already answered, with a different payload."""
+class StateMissing(InsightError):
+    """A step after step 0 (or an EndEpisode) without the episode_state of the previous reply."""
 
 
-class UnknownEpisode(InsightError):
-    """No open session for this robot and episode."""
+class StateInvalid(InsightError):
+    """An episode_state that is not one a sidecar signed: edited, truncated, forged, another version."""
+
+
+class StateUnknownKey(InsightError):
+    """An episode_state signed with a key this sidecar does not hold (neither current nor previous)."""
+
+
+class StateForeign(InsightError):
+    """A valid episode_state of another robot or episode."""
 
 
 class MessageTooLarge(InsightError):
     """A message over the configured size limit (gRPC's own limit answers the same status)."""
-
-
-class SessionTooLarge(MessageTooLarge):
-    """One session alone would exceed the session memory budget."""
 
 
 class Malformed(InsightError):
@@ -70,8 +74,10 @@ class Failure:
 # Most specific class first: (exception class, status code, reject reason).
 _TABLE: tuple[tuple[type[BaseException], str, str], ...] = (
     (OutOfOrderStep, "FAILED_PRECONDITION", "out_of_order"),
-    (DuplicateStep, "ALREADY_EXISTS", "duplicate_step"),
-    (UnknownEpisode, "NOT_FOUND", "unknown_episode"),
+    (StateMissing, "INVALID_ARGUMENT", "state_missing"),
+    (StateInvalid, "INVALID_ARGUMENT", "state_invalid"),
+    (StateUnknownKey, "INVALID_ARGUMENT", "state_unknown_key"),
+    (StateForeign, "INVALID_ARGUMENT", "state_foreign"),
     (MessageTooLarge, "RESOURCE_EXHAUSTED", "too_large"),
     (ContractMismatch, "INVALID_ARGUMENT", "contract"),
     (Malformed, "INVALID_ARGUMENT", "malformed"),

@@ -105,9 +105,10 @@ class Recorder:
         self.help = 0
         self.episodes: collections.Counter[str] = collections.Counter()
 
-    def reply(self, sent: float, reply: pb.StepReply) -> None:
+    def reply(self, sent: float, reply: pb.StepReply) -> pb.StepReply:
         self.latencies.append(time.perf_counter() - sent)
         self.help += reply.help
+        return reply
 
     def error(self, code: str) -> None:
         self.errors[code] += 1
@@ -125,11 +126,12 @@ class _Unary:
     def __init__(self, stub, timeout_s: float):
         self.stub, self.timeout_s = stub, timeout_s
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
         try:
-            rec.reply(sent, await self.stub.ScoreStep(req, timeout=self.timeout_s))
+            return rec.reply(sent, await self.stub.ScoreStep(req, timeout=self.timeout_s))
         except grpc.aio.AioRpcError as e:
             rec.error(e.code().name)
+            return None
 
     async def close(self) -> None:
         pass
@@ -167,7 +169,7 @@ class _Stream:
             if not fut.done():
                 fut.set_exception(_StreamEnded(code))
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
         if self.call is None:
             # The stream's own deadline only bounds a hung sidecar; steps are timed one by one.
             self.call = self.stub.StreamSteps(timeout=self.stream_deadline_s)
@@ -177,7 +179,7 @@ class _Stream:
         self.pending.append(fut)
         try:
             await self.call.write(req)
-            rec.reply(sent, await asyncio.wait_for(asyncio.shield(fut), self.timeout_s))
+            return rec.reply(sent, await asyncio.wait_for(asyncio.shield(fut), self.timeout_s))
         except TimeoutError:
             fut.cancel()  # its reply, when it comes, is dropped
             rec.error("DEADLINE_EXCEEDED")
@@ -187,6 +189,7 @@ class _Stream:
             fut.cancel()
             rec.error("UNAVAILABLE")
             self.call = None
+        return None
 
     async def close(self) -> None:
         if self.call is not None:
@@ -201,7 +204,7 @@ class _Zenoh:
     def __init__(self, session, timeout_s: float):
         self.session, self.timeout_s = session, timeout_s
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
         import zenoh
 
         loop = asyncio.get_running_loop()
@@ -223,12 +226,12 @@ class _Zenoh:
         raw = await done
         if not raw:
             rec.error("DEADLINE_EXCEEDED" if raw is None else "UNKNOWN")
-            return
+            return None
         answer = pb.ZenohReply.FromString(raw)
         if answer.WhichOneof("result") == "error":
             rec.error(answer.error.code)
-        else:
-            rec.reply(sent, answer.reply)
+            return None
+        return rec.reply(sent, answer.reply)
 
     async def close(self) -> None:
         pass
@@ -264,6 +267,7 @@ async def _robot(
                 cfg.timeout_s,
             )
         rec.episodes["started"] += 1
+        state = b""  # the episode's state: each reply's, sent back with the next step
         for template in templates:
             now = time.perf_counter()
             if now < due:
@@ -273,16 +277,20 @@ async def _robot(
             req = pb.StepRequest()
             req.CopyFrom(template)
             req.robot_id, req.episode_id, req.task = robot_id, episode_id, episode.task
+            req.episode_state = state
             rec.offered += 1
             sent = time.perf_counter()
             due = max(due, sent) + period
-            await sender.send(req, sent, rec)
+            reply = await sender.send(req, sent, rec)
+            if reply is not None:
+                state = reply.episode_state
         if control is not None:
             summary = await _control(
                 control,
                 "EndEpisode",
                 pb.EndEpisodeRequest(
-                    robot_id=robot_id, episode_id=episode_id, outcome=OUTCOMES[episode.outcome]
+                    robot_id=robot_id, episode_id=episode_id, outcome=OUTCOMES[episode.outcome],
+                    episode_state=state,
                 ),
                 rec,
                 cfg.timeout_s,

@@ -35,7 +35,6 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.errors import DeadlineExceeded, Malformed
 from insight_server.models import ReloadResult
-from insight_server.routing import FORWARDED, RELAY_MARGIN_S, Router
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)
@@ -54,6 +53,7 @@ class GrpcOptions:
     keepalive_time_s: float = 30.0  # server pings an idle connection this often
     keepalive_timeout_s: float = 10.0  # and drops it when a ping is not answered in time
     min_client_ping_s: float = 5.0  # clients may ping this often without being told off
+    max_connection_age_s: float = 0.0  # close a connection after this long, so clients re-resolve (0: never)
     reflection: bool = False  # serve grpc.reflection (service discovery for grpcurl & co.)
     so_reuseport: bool = False  # share the port with sibling worker processes
 
@@ -66,6 +66,9 @@ class GrpcOptions:
             v = getattr(self, name)
             if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
                 raise InsightError(name, "a number > 0", v)
+        v = self.max_connection_age_s
+        if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 2**31 / 1000:
+            raise InsightError("max_connection_age_s", "a number of seconds >= 0 (0: never)", v)
 
     def channel_options(self) -> list[tuple[str, Any]]:
         return [
@@ -77,7 +80,12 @@ class GrpcOptions:
             ("grpc.http2.min_recv_ping_interval_without_data_ms", int(self.min_client_ping_s * 1000)),
             ("grpc.http2.max_pings_without_data", 0),
             ("grpc.so_reuseport", int(self.so_reuseport)),
-        ]
+        ] + ([] if not self.max_connection_age_s else [
+            # GOAWAY after this age (a client reconnects, to a pod the autoscaler added, say), and
+            # calls in flight (a robot's open stream) get as long again to finish
+            ("grpc.max_connection_age_ms", int(self.max_connection_age_s * 1000)),
+            ("grpc.max_connection_age_grace_ms", int(self.max_connection_age_s * 1000)),
+        ])
 
 
 class _EveryNSeconds:
@@ -98,11 +106,9 @@ class _EveryNSeconds:
 class HelpServicer:
     """Both services' methods as coroutines over raw request bytes."""
 
-    def __init__(self, core: ScoringCore, reload: Callable[[], ReloadResult] | None = None,
-                 router: Router | None = None):
+    def __init__(self, core: ScoringCore, reload: Callable[[], ReloadResult] | None = None):
         self.core = core
         self.reload_fn = reload or core.reload
-        self.router = router
         self._malformed_log = _EveryNSeconds()
 
     def parse(self, cls: type, data: bytes) -> Any:
@@ -119,48 +125,16 @@ class HelpServicer:
         f = self.core.failure(exc)  # every failure becomes a status with a message, never a traceback
         await context.abort(getattr(grpc.StatusCode, f.code), f.message)
 
-    def _owner(self, robot_id: str) -> grpc.aio.Channel | None:
-        """The channel to the worker that owns this robot; None when it is this one."""
-        return None if self.router is None else self.router.channel(robot_id)
-
-    async def _relay(self, channel: grpc.aio.Channel, method: str, data: bytes, context,
-                     transport: str, reply_type: type) -> Any:
-        """The owner's answer to the same bytes, or its status (counted there, not here)."""
-        remaining = context.time_remaining()
-        budget = self.core.config.request_timeout_s + RELAY_MARGIN_S  # a stream's deadline covers the stream
-        try:
-            raw = await channel.unary_unary(method)(
-                data, timeout=budget if remaining is None else min(remaining, budget),
-                metadata=Router.metadata(context, transport))
-        except grpc.aio.AioRpcError as e:
-            await context.abort(e.code(), e.details() or "")
-        return reply_type.FromString(raw)
-
-    @staticmethod
-    def _transport(context, default: str) -> str:
-        """The transport a forwarded step first came in on (the metrics label), else `default`."""
-        for key, value in context.invocation_metadata() or ():
-            if key == FORWARDED:
-                return value
-        return default
-
     async def _score(self, data: bytes, context: grpc.aio.ServicerContext, transport: str) -> pb.StepReply:
         t0 = time.perf_counter()
-        owner = None
         try:
             request = self.parse(pb.StepRequest, data)
-            owner = self._owner(request.robot_id)
-            if owner is not None:
-                return await self._relay(owner, "/insight.v1.HelpService/ScoreStep", data, context,
-                                         transport, pb.StepReply)
-            result = await self.core.score_step_async(wire.step_from_proto(request),
-                                                      self._transport(context, transport), t0,
+            result = await self.core.score_step_async(wire.step_from_proto(request), transport, t0,
                                                       context.time_remaining())
             return wire.reply_to_proto(result)
         except asyncio.CancelledError:  # the client cancelled, or its deadline passed: counted
-            if owner is None:  # (a relayed step is counted by its owner, which sees it too)
-                self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the "
-                                                   "reply, got a cancelled call"))
+            self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the "
+                                               "reply, got a cancelled call"))
             raise
         except grpc.aio.AbortError:
             raise
@@ -177,7 +151,7 @@ class HelpServicer:
             yield await self._score(data, context, "grpc_stream")
 
     async def _call(self, context, fn: Callable[[], Any]) -> Any:
-        # In a thread: these take an episode's lock, which a scoring coroutine may hold.
+        # In a thread: an EndEpisode waits (bounded) for the recorder's end row.
         try:
             return await asyncio.to_thread(fn)
         except Exception as e:
@@ -191,25 +165,18 @@ class HelpServicer:
 
     async def StartEpisode(self, data: bytes, context):
         request = await self._parsed(context, pb.StartEpisodeRequest, data)
-        owner = self._owner(request.robot_id)
-        if owner is not None:
-            return await self._relay(owner, "/insight.v1.HelpService/StartEpisode", data, context,
-                                     "grpc", pb.StartEpisodeReply)
 
         def start() -> pb.StartEpisodeReply:
-            state = self.core.start_episode(request.robot_id, request.episode_id, request.task)
-            return pb.StartEpisodeReply(episode=wire.episode_to_proto(state),
+            state, sealed = self.core.start_episode(request.robot_id, request.episode_id, request.task)
+            return pb.StartEpisodeReply(episode=wire.episode_to_proto(state), episode_state=sealed,
                                         model_version=self.core.models.current.version)
         return await self._call(context, start)
 
     async def EndEpisode(self, data: bytes, context):
         request = await self._parsed(context, pb.EndEpisodeRequest, data)
-        owner = self._owner(request.robot_id)
-        if owner is not None:
-            return await self._relay(owner, "/insight.v1.HelpService/EndEpisode", data, context,
-                                     "grpc", pb.EpisodeSummary)
         return await self._call(context, lambda: wire.summary_to_proto(self.core.end_episode(
-            request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome))))
+            request.robot_id, request.episode_id, wire.outcome_from_proto(request.outcome),
+            request.episode_state)))
 
     async def GetModelInfo(self, data: bytes, context):
         def info() -> pb.ModelInfo:
@@ -219,10 +186,6 @@ class HelpServicer:
 
     async def LabelSteps(self, data: bytes, context):
         request = await self._parsed(context, pb.LabelStepsRequest, data)
-        owner = self._owner(request.robot_id)  # the worker that recorded the episode
-        if owner is not None:
-            return await self._relay(owner, "/insight.v1.LabelService/LabelSteps", data, context,
-                                     "grpc", pb.LabelStepsReply)
 
         def label() -> pb.LabelStepsReply:
             r = request
@@ -297,13 +260,11 @@ class GrpcServer:
 def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
                       server_credentials: grpc.ServerCredentials | None = None,
                       interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
-                      reload: Callable[[], ReloadResult] | None = None,
-                      router: Router | None = None) -> tuple[GrpcServer, int]:
+                      reload: Callable[[], ReloadResult] | None = None) -> tuple[GrpcServer, int]:
     """Build, bind and start the server on a new event-loop thread; returns it and the bound port.
 
     `server_credentials` None listens in plaintext; `interceptors` run around every call;
-    `reload` replaces `core.reload` for ReloadModel (several workers reload together); `router`
-    sends other workers' robots to their owner and listens on this worker's private socket."""
+    `reload` replaces `core.reload` for ReloadModel (several workers reload together)."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, name="insight-grpc-loop", daemon=True)
     thread.start()
@@ -311,7 +272,7 @@ def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
     async def start() -> tuple[grpc.aio.Server, health.aio.HealthServicer, int]:
         server = grpc.aio.server(options=options.channel_options(), interceptors=tuple(interceptors),
                                  maximum_concurrent_rpcs=options.max_concurrent_rpcs)
-        server.add_generic_rpc_handlers(_handlers(HelpServicer(core, reload, router)))
+        server.add_generic_rpc_handlers(_handlers(HelpServicer(core, reload)))
         health_servicer = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
         if options.reflection:
@@ -326,9 +287,6 @@ def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
         if port == 0:
             raise InsightError("grpc_address", "an address this process can bind (is the port free?)",
                                options.address)
-        if router is not None and server.add_insecure_port(router.addresses[router.index]) == 0:
-            raise InsightError("worker socket", "a Unix socket this worker can bind",
-                               router.addresses[router.index])
         await server.start()
         for name in ("", *SERVICES):
             await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)

@@ -47,8 +47,8 @@ class Metrics:
             ["outcome"], buckets=STEP_BUCKETS, **r)
         self.episode_triggers = Histogram("insight_episode_triggers", "Flags per ended episode",
                                           ["outcome"], buckets=TRIGGER_BUCKETS, **r)
-        self.active_episodes = Gauge("insight_active_episodes", "Open episode sessions",
-                                     multiprocess_mode="livesum", **r)
+        self.episodes_started = Counter("insight_episodes_started", "Episodes whose first step was "
+                                        "scored (started minus ended: episodes open or abandoned)", **r)
         self.queue_depth = Gauge("insight_queue_depth", "Steps waiting for the model",
                                  multiprocess_mode="livesum", **r)
         self.rejected = Counter("insight_requests_rejected", "Refused requests, by reason",

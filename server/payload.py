@@ -1,7 +1,7 @@
 """A decoded step, transport-independent: identity, payload form and its arrays -> features.
 
 The transports decode their wire messages into `StepInput` (shapes already checked); everything
-after that (features, batching, sessions) is shared. Feature math is `insight_core.features`.
+after that (features, batching, episode states) is shared. Feature math is `insight_core.features`.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ class StepInput:
     decode_failed: bool  # the action tokens failed to decode: help regardless of the model
     form: str  # one of FORMS
     arrays: Mapping[str, np.ndarray]  # the form's arrays by name, float32, shapes as sent
+    episode_state: bytes = b""  # the previous reply's sealed state (empty at step 0)
 
     def __post_init__(self) -> None:
         check_id(self.robot_id, "robot_id")
@@ -72,7 +73,7 @@ class StepInput:
             raise InsightError(self.form, f"only the arrays {list(required + optional)}", extra)
 
     def digest(self) -> bytes:
-        """Identity of the payload, to tell an idempotent retry from a conflicting duplicate."""
+        """Identity of the payload (recordings tell an idempotent retry from a conflicting repeat by it)."""
         h = hashlib.blake2b(digest_size=16)
         h.update(f"{self.form}|{self.decode_failed}".encode())
         for name in sorted(self.arrays):

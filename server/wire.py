@@ -13,9 +13,9 @@ import numpy as np
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
 from insight_core.scoring import Scorer
+from insight_server.episode_state import EpisodeState
 from insight_server.payload import FORMS, StepInput
 from insight_server.service import EpisodeEnd, StepResult
-from insight_server.sessions import EpisodeState
 
 _DTYPES = {pb.DTYPE_FLOAT32: np.dtype("<f4")}
 # Array ranks per (form, array name).
@@ -56,7 +56,7 @@ def step_from_proto(req: pb.StepRequest) -> StepInput:
         if body.HasField(name):
             arrays[name] = decode_array(getattr(body, name), f"{form}.{name}", _RANK[name])
     return StepInput(req.robot_id, req.episode_id, req.step_index, req.task, req.decode_failed,
-                     form, arrays)
+                     form, arrays, req.episode_state)
 
 
 def episode_to_proto(state: EpisodeState) -> pb.EpisodeState:
@@ -74,7 +74,8 @@ def reply_to_proto(r: StepResult) -> pb.StepReply:
         probability=r.probability, logit=r.logit, help=r.help, reason=REASON[r.reason],
         threshold=r.threshold, threshold_applies_to=SPACE[r.threshold_applies_to],
         model_version=r.model_version, approximate=r.approximate,
-        episode=episode_to_proto(r.episode), server_seconds=r.server_seconds, replayed=r.replayed)
+        episode=episode_to_proto(r.episode), server_seconds=r.server_seconds,
+        episode_state=r.episode_state)
 
 
 def summary_to_proto(end: EpisodeEnd) -> pb.EpisodeSummary:

@@ -1,9 +1,13 @@
 """The Zenoh transport: the same StepRequest over a queryable and a subscriber.
 
 - queryable `insight/*/score`: each query carries a StepRequest and is answered with a
-  ZenohReply (a StepReply, or an Error with the gRPC status name and the message);
-- subscriber `insight/*/steps`: each sample is a StepRequest; its ZenohReply is published on
-  `insight/<robot_id>/help`.
+  ZenohReply (a StepReply, or an Error with the gRPC status name and the message). Declared
+  complete, so a query goes to one replica (the nearest) when several serve the mesh;
+- subscriber `insight/<robots>/steps` (`robots` a key expression for the robot chunk, `*` by
+  default, `--zenoh-robots`): each sample is a StepRequest; its ZenohReply is published on
+  `insight/<robot_id>/help`. Every replica's subscriber gets every matching sample, so replicas on
+  one mesh split the fleet by disjoint `robots` expressions and each step is scored once.
+Any replica can score any step: the episode's state travels in the request (`episode_state`).
 Peer mode; listens only on the configured endpoint (loopback by default), multicast scouting
 off, optional router endpoints to connect to; `insight/health` answers SERVING / NOT_SERVING.
 Work leaves Zenoh's callback threads at once: queries go to a small pool, samples to one ordered
@@ -34,10 +38,7 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.errors import Malformed, MessageTooLarge, Overloaded
 from insight_server.payload import check_id
-from insight_server.routing import RELAY_MARGIN_S, Router
 from insight_server.service import ScoringCore
-
-RELAY_METHOD = "/insight.v1.HelpService/ScoreStep"  # what a relayed Zenoh step is, to its owner
 
 log = logging.getLogger(__name__)
 
@@ -69,21 +70,27 @@ class ZenohBridge:
     def __init__(self, core: ScoringCore, listen: Sequence[str], connect: Sequence[str] = (),
                  prefix: str = "insight", max_message_bytes: int = 4 * 1024 * 1024,
                  workers: int = 4, capacity: int = 64, tls: ZenohTls | None = None,
-                 router: Router | None = None):
-        """`router` (several workers): a step of a robot that another worker owns is relayed there."""
+                 robots: str = "*"):
+        """`robots`: the key expression of the robot chunk whose published steps this serves."""
         import zenoh
 
         self.core = core
-        self.router = router
         self.prefix = prefix
         self.max_message_bytes = max_message_bytes
         self._queries = _Lane(workers, capacity, "insight-zenoh-query")
         self._samples = _Lane(1, capacity, "insight-zenoh-steps")
         self.session = zenoh.open(zenoh_config(listen, connect, tls, prefix))
-        self._queryable = self.session.declare_queryable(f"{prefix}/*/score", self._on_query)
-        self._subscriber = self.session.declare_subscriber(f"{prefix}/*/steps", self._on_sample)
+        self._queryable = self.session.declare_queryable(f"{prefix}/*/score", self._on_query, complete=True)
+        try:
+            steps = zenoh.KeyExpr(f"{prefix}/{robots}/steps")
+        except Exception as e:  # zenoh's own validation error
+            self.session.close()
+            raise InsightError("zenoh_robots", "a key expression for one chunk, such as '*' or "
+                               "'site-a-$*'", f"{robots!r} ({e})") from None
+        self._subscriber = self.session.declare_subscriber(steps, self._on_sample)
         self._health = self.session.declare_queryable(f"{prefix}/health", self._on_health)
-        log.info("Zenoh listening", extra={"listen": list(listen), "connect": list(connect)})
+        log.info("Zenoh listening", extra={"listen": list(listen), "connect": list(connect),
+                                           "robots": robots})
 
     def _on_health(self, query: Any) -> None:
         query.reply(query.key_expr, b"NOT_SERVING" if self.core.draining else b"SERVING")
@@ -160,23 +167,10 @@ class ZenohBridge:
                 raise InsightError("robot_id", f"{key_robot!r} (the key's robot segment)",
                                    repr(req.robot_id))
             ids = {"robot_id": req.robot_id, "episode_id": req.episode_id, "step_index": req.step_index}
-            if self.router is not None and (owner := self.router.elsewhere(req.robot_id)) is not None:
-                return self._relayed(owner, data, transport, ids)
             result = self.core.score_step(wire.step_from_proto(req), transport, t0)
             return pb.ZenohReply(reply=wire.reply_to_proto(result), **ids)
         except Exception as e:  # every failure is answered as an Error, never a traceback
             return self._error(e, req)
-
-    def _relayed(self, owner: int, data: bytes, transport: str, ids: dict) -> pb.ZenohReply:
-        """The owner worker's answer, or its status as an Error (counted there, not here)."""
-        import grpc
-
-        try:
-            budget = self.core.config.request_timeout_s + RELAY_MARGIN_S
-            raw = self.router.call(owner, RELAY_METHOD, data, transport, budget)
-        except grpc.RpcError as e:
-            return pb.ZenohReply(error=pb.Error(code=e.code().name, message=e.details() or ""), **ids)
-        return pb.ZenohReply(reply=pb.StepReply.FromString(raw), **ids)
 
     def stop(self) -> None:
         """Stop taking messages, finish the ones in hand, close the session."""

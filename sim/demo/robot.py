@@ -34,12 +34,14 @@ def run_episode(policy: Any, env: Any, spec: Any, operator: Any, episode_id: str
     asked: list[int] = []  # policy steps that asked for help
     labels: list[int] = []  # per policy step: the label of its chunk if the policy's chunk ran, else -1
     fail_safe = decode_failed = 0
+    state = b""  # the episode's state after its last scored step (for EndEpisode)
     while t < budget and not success:
         reply = policy.infer({"state": np.asarray(obs, np.float32), "task_id": spec.task_id,
                               "insight_robot_id": robot_id, "insight_episode_id": episode_id,
                               "insight_task": spec.env_name})
         step = len(labels)
         help_ = bool(reply["insight_help"])
+        state = reply["insight_episode_state"] or state
         fail_safe += not bool(reply["insight_scored"])
         decode_failed += reply["insight_reason"] == "decode_failure"
         if help_:
@@ -57,7 +59,7 @@ def run_episode(policy: Any, env: Any, spec: Any, operator: Any, episode_id: str
         "operator_chunks": sum(lab < 0 for lab in labels),
         "label_help_steps": sum(lab for _, lab in ran),  # executed policy chunks without progress
         "label_help_and_asked": sum(lab for s, lab in ran if s in asked),  # observe mode only
-        "fail_safe_steps": fail_safe, "decode_failures": decode_failed,
+        "fail_safe_steps": fail_safe, "decode_failures": decode_failed, "episode_state": state,
     }
 
 
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             episode = f"demo-{uuid.uuid4().hex[:8]}"
             row = run_episode(policy, envs(spec.env_name), spec, expert_policy(spec.env_name), episode,
                               args.mode, args.budget, robot)
-            summary = sidecar.end_episode(robot, episode, row["outcome"])
+            summary = sidecar.end_episode(robot, episode, row["outcome"], row.pop("episode_state"))
             row.update(setting=args.setting, mode=args.mode, sidecar_flags=summary.episode.flags)
             print(json.dumps(row), flush=True)
     return 0

@@ -19,6 +19,7 @@ from insight_core.scoring import Scorer
 from insight_server.grpc_server import GrpcOptions, GrpcServer, build_grpc_server
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
+from insight_server.episode_state import StateKeys
 from insight_server.service import CoreConfig, ScoringCore
 
 N_STEPS = 12
@@ -98,10 +99,11 @@ class Served:
 
 
 def serve(scorer: Scorer, path: Path | None = None, config: CoreConfig | None = None,
-          zenoh: bool = False, options: GrpcOptions | None = None) -> Served:
+          zenoh: bool = False, options: GrpcOptions | None = None, keys: StateKeys | None = None) -> Served:
+    """A real in-process sidecar; `keys` shared by two of them make them replicas of one fleet."""
     registry = CollectorRegistry()
     metrics = Metrics(registry)
-    core = ScoringCore(ModelHolder(scorer, path, metrics), metrics, config or CoreConfig())
+    core = ScoringCore(ModelHolder(scorer, path, metrics), metrics, config or CoreConfig(), keys)
     server, port = build_grpc_server(core, options or GrpcOptions(address="127.0.0.1:0", reflection=True))
     served = Served(core, registry, server, port)
     if zenoh:

@@ -137,39 +137,39 @@ def test_oversized_and_undecodable_over_zenoh(served):
     assert reply.error.code == "INVALID_ARGUMENT" and "StepRequest" in reply.error.message
 
 
-def _rejected(served, c: HelpClient, req: pb.StepRequest, reason: str) -> tuple[str, str]:
+def _rejected(served, call, req, reason: str) -> tuple[str, str]:
     before = served.counter("insight_requests_rejected_total", reason=reason)
     with pytest.raises(grpc.RpcError) as err:
-        c.score(req)
+        call(req, timeout=1.0)
     assert served.counter("insight_requests_rejected_total", reason=reason) == before + 1
     return err.value.code().name, err.value.details()
 
 
 def test_step_order_and_episodes(served):
     ep = uuid.uuid4().hex
-    other = OK * np.array([1.0, 1.0, 2.0, 1.0], np.float32)
     with HelpClient(served.address, deadline_s=1.0) as c:
         for i in (0, 1, 2):
             c.score(features_request(OK, "order-robot", ep, i))
-        # index 1 again with a different payload
-        code, msg = _rejected(served, c, features_request(other, "order-robot", ep, 1), "duplicate_step")
-        assert code == "ALREADY_EXISTS" and "step_index: expected a new index" in msg
-        for i in range(3, 12):
-            c.score(features_request(OK, "order-robot", ep, i))
-        # index 0 < last (11) and no longer a stored retry (the window keeps the last 8)
-        code, msg = _rejected(served, c, features_request(OK, "order-robot", ep, 0), "out_of_order")
-        assert code == "FAILED_PRECONDITION" and "step_index: expected > 11" in msg
-        before = served.counter("insight_requests_rejected_total", reason="unknown_episode")
-        with pytest.raises(grpc.RpcError) as err:
-            c.end_episode("order-robot", "never-started", "failure")
-        assert err.value.code() == grpc.StatusCode.NOT_FOUND
-        assert "episode: expected an open" in err.value.details()
-        assert served.counter("insight_requests_rejected_total", reason="unknown_episode") == before + 1
+        latest = c.decider.episodes.last("order-robot", ep)
+        # index 1 with the state after index 2: a step of the past (a retry resends its old state)
+        stale = features_request(OK, "order-robot", ep, 1)
+        stale.episode_state = latest
+        code, msg = _rejected(served, c.stub.ScoreStep, stale, "out_of_order")
+        assert code == "FAILED_PRECONDITION" and "step_index: expected > 2" in msg
+        # a later step without any state: never a silent fresh start
+        code, msg = _rejected(served, c.stub.ScoreStep, features_request(OK, "order-robot", ep, 3),
+                              "state_missing")
+        assert code == "INVALID_ARGUMENT" and msg.startswith("episode_state: expected")
+        # an EndEpisode without the last state
+        code, msg = _rejected(served, c.stub.EndEpisode, pb.EndEpisodeRequest(
+            robot_id="order-robot", episode_id="never-started", outcome=pb.OUTCOME_FAILURE), "state_missing")
+        assert code == "INVALID_ARGUMENT" and msg.startswith("episode_state: expected")
         # an Outcome value this server does not know
         with pytest.raises(grpc.RpcError) as err:
-            c.stub.EndEpisode(pb.EndEpisodeRequest(robot_id="order-robot", episode_id=ep, outcome=9),
-                              timeout=1)
+            c.stub.EndEpisode(pb.EndEpisodeRequest(robot_id="order-robot", episode_id=ep, outcome=9,
+                                                   episode_state=latest), timeout=1)
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "outcome" in err.value.details()
+        assert c.end_episode("order-robot", ep, "failure").episode.steps == 3  # nothing was lost
 
 
 def test_still_serving_after_bad_inputs(served):

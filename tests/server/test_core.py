@@ -1,5 +1,5 @@
 """The scoring core under load and failure, on real servers: micro-batching, the bounded queue,
-deadlines, fail-safe, hot reload, graceful shutdown; and the session table's bookkeeping."""
+deadlines, fail-safe, hot reload, graceful shutdown; the weak model's running pool."""
 
 from __future__ import annotations
 
@@ -23,7 +23,6 @@ from insight_core.checkpoint import META_FILE
 from insight_core.models import pad_steps, pool_episode
 from insight_core.scoring import Scorer
 from insight_server.service import CoreConfig
-from insight_server.sessions import SessionTable
 
 from .conftest import make_steps, serve, write_checkpoint
 
@@ -226,21 +225,6 @@ def test_graceful_shutdown_finishes_in_flight(checkpoint):
         gated.gate.set()
         c.close()
         s.core.close()
-
-
-def test_sessions_expire_and_evict():
-    now = [0.0]
-    closed: list = []
-    table = SessionTable(max_sessions=2, idle_s=10.0, retry_window=4,
-                         on_close=lambda s, outcome: closed.append((s.episode_id, outcome)),
-                         clock=lambda: now[0])
-    table.open("r", "a")
-    table.open("r", "b")
-    table.open("r", "c")  # full: the least recently used ("a") is evicted
-    assert closed == [("a", "evicted")] and len(table) == 2
-    now[0] = 11.0
-    table.sweep()
-    assert sorted(closed[1:]) == [("b", "expired"), ("c", "expired")] and len(table) == 0
 
 
 def test_weak_model_running_pool_matches_episode_forward(tmp_path):

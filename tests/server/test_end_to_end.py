@@ -138,8 +138,8 @@ def test_retry_returns_the_same_answer(served, steps):
     with HelpClient(served.address, deadline_s=1.0) as c:
         first = c.score(features_request(steps[1], "robot-4", "retry", 0))
         again = c.score(features_request(steps[1], "robot-4", "retry", 0))
-    assert again.replayed and not first.replayed
     assert (again.logit, again.help, again.episode.steps) == (first.logit, first.help, 1)
+    assert again.episode_state == first.episode_state  # answered afresh, identically
 
 
 def test_reflection_lists_the_services(served):

@@ -247,20 +247,24 @@ def _model_info_fresh(address: str) -> str:
 @pytest.mark.slow
 def test_an_episode_over_many_connections_stays_whole_with_workers(checkpoint):
     """A policy server scores the steps, the robot ends the episode: different connections, so
-    possibly different workers; the robot's owner keeps the whole episode."""
+    possibly different workers; the state each step carries keeps the episode whole."""
     with spawn_sidecar(checkpoint, "--workers", "2") as sidecar:
-        for r in range(6):  # robots hash to both owners
+        for r in range(6):
             robot = f"many-{r}"
             with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:
-                c.start_episode(robot, "e")
+                state = c.start_episode(robot, "e").episode_state
+            logits = []
             for i in range(4):
                 with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:  # a new connection each
-                    assert c.score(features_request(_step(i), robot, "e", i)).episode.steps == i + 1
+                    req = features_request(_step(i), robot, "e", i)
+                    req.episode_state = state
+                    reply = c.score(req)
+                    assert reply.episode.steps == i + 1
+                    state, _ = reply.episode_state, logits.append(reply.logit)
             with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S) as c:
-                with pytest.raises(grpc.RpcError) as err:  # the owner remembers step 1's payload
-                    c.score(features_request(_step(9), robot, "e", 1))
-                assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS
-                assert c.end_episode(robot, "e", "success").episode.steps == 4
+                assert c.end_episode(robot, "e", "success", episode_state=state).episode.steps == 4
+        offline = Scorer.from_checkpoint(checkpoint).score([_step(i) for i in range(4)]).logits
+        np.testing.assert_allclose(logits, offline, rtol=0, atol=1e-5)
 
 
 @pytest.mark.slow
@@ -285,14 +289,18 @@ async def _robot(address: str, robot: str, steps: int, out: dict) -> None:
     """A control loop on one stream: step i+1 goes out after step i's reply."""
     async with grpc.aio.insecure_channel(address) as ch:
         call = pb_grpc.HelpServiceStub(ch).StreamSteps(timeout=60)
+        state = b""
         try:
             for i in range(steps):
-                await call.write(features_request(_step(i), robot, "e", i))
+                req = features_request(_step(i), robot, "e", i)
+                req.episode_state = state
+                await call.write(req)
                 out["sent"] += 1
                 reply = await call.read()
                 if reply is grpc.aio.EOF:
                     break
                 out["replies"] += 1
+                state = reply.episode_state
         except grpc.aio.AioRpcError as e:
             out["errors"][e.code().name] = out["errors"].get(e.code().name, 0) + 1
         except asyncio.InvalidStateError:  # the server ended the call between our write and read
@@ -344,10 +352,10 @@ def _scrape(port: int) -> dict[tuple[str, str], float]:
 
 
 @pytest.mark.slow
-def test_zenoh_steps_reach_the_owner_of_an_episode_started_over_grpc(tmp_path, checkpoint):
-    """Each robot starts and ends its episode over its own gRPC connection (either worker, its
-    owner from then on) and sends its steps over Zenoh (worker 0): the steps are relayed to the
-    owner, with the internal token where scoring needs one, so every episode stays whole."""
+def test_an_episode_started_over_grpc_scored_over_zenoh_and_ended_over_grpc_stays_whole(tmp_path,
+                                                                                         checkpoint):
+    """Each robot starts and ends its episode over its own gRPC connection (either worker) and
+    sends its steps over Zenoh (worker 0): the state that travels keeps every episode whole."""
     pytest.importorskip("zenoh")
     from insight_client.zenoh_client import ZenohHelpClient
 
@@ -363,9 +371,9 @@ def test_zenoh_steps_reach_the_owner_of_an_episode_started_over_grpc(tmp_path, c
             with HelpClient(sidecar.grpc_address, deadline_s=PROMPT_S, token=token) as c:  # a new connection
                 c.start_episode(robot, "e")
                 replies = [z.score(features_request(_step(i), robot, "e", i)) for i in range(3)]
-                summary = c.end_episode(robot, "e", "failure")
+                summary = c.end_episode(robot, "e", "failure", episode_state=replies[-1].episode_state)
             assert [rep.episode.steps for rep in replies] == [1, 2, 3]
-            assert summary.episode.steps == 3  # one session, at the owner
+            assert summary.episode.steps == 3
 
 
 def test_zenoh_with_workers_scores_each_step_once(checkpoint):
@@ -379,10 +387,11 @@ def test_zenoh_with_workers_scores_each_step_once(checkpoint):
             z.wait_ready(PROMPT_S * 2)
             replies = [z.score(features_request(_step(i), "zq", "e", i)) for i in range(n)]
             published = z.replies("zp")
-            for i in range(n):
+            answers = []
+            for i in range(n):  # a control loop: the next step goes out with the last reply's state
                 z.publish(features_request(_step(i), "zp", "e", i))
-            answers = [published.get(timeout=PROMPT_S) for _ in range(n)]
-            time.sleep(0.5)  # a second owner would have answered by now
+                answers.append(published.get(timeout=PROMPT_S))
+            time.sleep(0.5)  # a second worker would have answered by now
             assert published.empty()
         assert [r.step_index for r in replies] == list(range(n))  # in order, none refused
         assert len(answers) == n

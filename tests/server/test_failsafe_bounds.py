@@ -1,4 +1,4 @@
-"""Resource bounds, each with its error: ids and task, sessions in bytes, checkpoint sizes before
+"""Resource bounds, each with its error: ids and task, the episode state's size, checkpoint sizes before
 allocation, status-message length; and a model version that changes with anything that changes
 decisions."""
 
@@ -16,38 +16,21 @@ from insight_core.checkpoint import MAX_MODEL_BYTES, META_FILE, model_version, r
 from insight_core.errors import CheckpointError, InsightError
 from insight_core.scoring import Scorer
 from insight_server import wire
-from insight_server.errors import MAX_MESSAGE_CHARS, SessionTooLarge, classify
+from insight_server.errors import MAX_MESSAGE_CHARS, StateInvalid, classify
 from insight_server.payload import MAX_TASK_BYTES
-from insight_server.sessions import REPLY_BYTES, SESSION_BYTES, SessionTable, session_bytes
 
 from .conftest import write_checkpoint
 
 
-def _table(max_sessions: int = 100, max_bytes: int | None = None, closed: list | None = None):
-    out = [] if closed is None else closed
-    return SessionTable(max_sessions, 1e9, 4, lambda s, why: out.append((s.episode_id, why)),
-                        max_bytes=max_bytes)
+def test_a_state_over_its_bound_is_refused_before_any_parsing():
+    from insight_server.episode_state import MAX_STATE_BYTES, StateKeys
 
-
-def test_sessions_are_accounted_in_bytes_and_evicted_beyond_the_budget():
-    closed: list = []
-    one = session_bytes("r", "e0", "x" * 1000, 4)
-    assert one == SESSION_BYTES + 4 * REPLY_BYTES + 1003
-    table = _table(max_bytes=3 * one, closed=closed)
-    for i in range(5):
-        table.open("r", f"e{i}", "x" * 1000)
-    assert len(table) == 3 and table.nbytes == 3 * one
-    assert closed == [("e0", "evicted"), ("e1", "evicted")]
-    table.end("r", "e4")
-    assert table.nbytes == 2 * one
-
-
-def test_one_session_over_the_budget_is_refused():
-    table = _table(max_bytes=session_bytes("r", "e", "", 4) + 10)
-    with pytest.raises(SessionTooLarge) as info:
-        table.open("r", "e", "y" * 100)
+    keys = StateKeys(b"k" * 32)
+    with pytest.raises(StateInvalid) as info:
+        keys.open(b"\x01" * (MAX_STATE_BYTES + 1), "r", "e", 1)
     f = classify(info.value)
-    assert (f.code, f.reason) == ("RESOURCE_EXHAUSTED", "too_large") and "session_memory_bytes" in f.message
+    assert (f.code, f.reason) == ("INVALID_ARGUMENT", "state_invalid")
+    assert f.message.startswith("episode_state: expected") and f"{MAX_STATE_BYTES + 1} bytes" in f.message
 
 
 @pytest.mark.parametrize(("field", "change", "expected"), [

@@ -65,25 +65,30 @@ def test_tokens_recording_and_labels_across_two_workers(tmp_path, checkpoint, st
             for robot in ROBOTS:
                 with grpc.insecure_channel(sc.grpc_address, options=OWN_CONNECTION) as own:
                     robot_stub = pb_grpc.HelpServiceStub(own)
+                    state = b""
                     for i in range(3):
-                        r = robot_stub.ScoreStep(features_request(steps[i], robot_id=robot, episode_id="e0",
-                                                                  step_index=i),
-                                                 timeout=10, metadata=_auth(TOKEN))
+                        req = features_request(steps[i], robot_id=robot, episode_id="e0", step_index=i)
+                        req.episode_state = state
+                        r = robot_stub.ScoreStep(req, timeout=10, metadata=_auth(TOKEN))
                         assert np.isfinite(r.probability) and r.model_version
-                help_stub.EndEpisode(pb.EndEpisodeRequest(robot_id=robot, episode_id="e0",
-                                                          outcome=pb.OUTCOME_FAILURE),
-                                     timeout=10, metadata=_auth(TOKEN))
+                        state = r.episode_state
+                # over another connection, to whichever worker: the state says it all
+                summary = help_stub.EndEpisode(pb.EndEpisodeRequest(robot_id=robot, episode_id="e0",
+                                                                    outcome=pb.OUTCOME_FAILURE,
+                                                                    episode_state=state),
+                                               timeout=10, metadata=_auth(TOKEN))
+                assert summary.episode.steps == 3
                 reply = label_stub.LabelSteps(pb.LabelStepsRequest(
                     robot_id=robot, episode_id="e0", first_step=1, last_step=2, help=True,
                     labeller="operator-7"), timeout=10, metadata=_auth(ADMIN))
                 assert reply.steps_labelled == 2
-            with pytest.raises(grpc.RpcError) as out_of_range:
+            with pytest.raises(grpc.RpcError) as backwards:  # steps are matched when recordings are joined
                 label_stub.LabelSteps(pb.LabelStepsRequest(robot_id="robot-0", episode_id="e0",
-                                                           first_step=0, last_step=9, help=True,
+                                                           first_step=2, last_step=1, help=True,
                                                            labeller="operator-7"),
                                       timeout=10, metadata=_auth(ADMIN))
-            assert out_of_range.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-            assert "last_step" in out_of_range.value.details()
+            assert backwards.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "last_step" in backwards.value.details()
         assert _counter(sc.metrics_port, "insight_requests_rejected_total", reason="unauthenticated") >= 2
     recording = read_recording(rec)  # the sidecar has stopped: every segment closed
     episodes = recording.episode_steps()

@@ -82,7 +82,7 @@ class TopKLogits(_message.Message):
     def __init__(self, logits: _Optional[_Union[FloatArray, _Mapping]] = ..., chosen_logit: _Optional[_Union[FloatArray, _Mapping]] = ...) -> None: ...
 
 class StepRequest(_message.Message):
-    __slots__ = ("robot_id", "episode_id", "step_index", "task", "decode_failed", "features", "top_k", "top_k_only")
+    __slots__ = ("robot_id", "episode_id", "step_index", "task", "decode_failed", "features", "top_k", "top_k_only", "episode_state")
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -91,6 +91,7 @@ class StepRequest(_message.Message):
     FEATURES_FIELD_NUMBER: _ClassVar[int]
     TOP_K_FIELD_NUMBER: _ClassVar[int]
     TOP_K_ONLY_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_STATE_FIELD_NUMBER: _ClassVar[int]
     robot_id: str
     episode_id: str
     step_index: int
@@ -99,7 +100,8 @@ class StepRequest(_message.Message):
     features: Features
     top_k: TopKStats
     top_k_only: TopKLogits
-    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., task: _Optional[str] = ..., decode_failed: _Optional[bool] = ..., features: _Optional[_Union[Features, _Mapping]] = ..., top_k: _Optional[_Union[TopKStats, _Mapping]] = ..., top_k_only: _Optional[_Union[TopKLogits, _Mapping]] = ...) -> None: ...
+    episode_state: bytes
+    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., task: _Optional[str] = ..., decode_failed: _Optional[bool] = ..., features: _Optional[_Union[Features, _Mapping]] = ..., top_k: _Optional[_Union[TopKStats, _Mapping]] = ..., top_k_only: _Optional[_Union[TopKLogits, _Mapping]] = ..., episode_state: _Optional[bytes] = ...) -> None: ...
 
 class EpisodeState(_message.Message):
     __slots__ = ("steps", "flags", "first_help_step", "pooled_logit")
@@ -114,7 +116,7 @@ class EpisodeState(_message.Message):
     def __init__(self, steps: _Optional[int] = ..., flags: _Optional[int] = ..., first_help_step: _Optional[int] = ..., pooled_logit: _Optional[float] = ...) -> None: ...
 
 class StepReply(_message.Message):
-    __slots__ = ("robot_id", "episode_id", "step_index", "probability", "logit", "help", "reason", "threshold", "threshold_applies_to", "model_version", "approximate", "episode", "server_seconds", "replayed")
+    __slots__ = ("robot_id", "episode_id", "step_index", "probability", "logit", "help", "reason", "threshold", "threshold_applies_to", "model_version", "approximate", "episode", "server_seconds", "episode_state")
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -128,7 +130,7 @@ class StepReply(_message.Message):
     APPROXIMATE_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     SERVER_SECONDS_FIELD_NUMBER: _ClassVar[int]
-    REPLAYED_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_STATE_FIELD_NUMBER: _ClassVar[int]
     robot_id: str
     episode_id: str
     step_index: int
@@ -142,8 +144,8 @@ class StepReply(_message.Message):
     approximate: bool
     episode: EpisodeState
     server_seconds: float
-    replayed: bool
-    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., probability: _Optional[float] = ..., logit: _Optional[float] = ..., help: _Optional[bool] = ..., reason: _Optional[_Union[Reason, str]] = ..., threshold: _Optional[float] = ..., threshold_applies_to: _Optional[_Union[ThresholdSpace, str]] = ..., model_version: _Optional[str] = ..., approximate: _Optional[bool] = ..., episode: _Optional[_Union[EpisodeState, _Mapping]] = ..., server_seconds: _Optional[float] = ..., replayed: _Optional[bool] = ...) -> None: ...
+    episode_state: bytes
+    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., probability: _Optional[float] = ..., logit: _Optional[float] = ..., help: _Optional[bool] = ..., reason: _Optional[_Union[Reason, str]] = ..., threshold: _Optional[float] = ..., threshold_applies_to: _Optional[_Union[ThresholdSpace, str]] = ..., model_version: _Optional[str] = ..., approximate: _Optional[bool] = ..., episode: _Optional[_Union[EpisodeState, _Mapping]] = ..., server_seconds: _Optional[float] = ..., episode_state: _Optional[bytes] = ...) -> None: ...
 
 class StartEpisodeRequest(_message.Message):
     __slots__ = ("robot_id", "episode_id", "task")
@@ -156,22 +158,26 @@ class StartEpisodeRequest(_message.Message):
     def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., task: _Optional[str] = ...) -> None: ...
 
 class StartEpisodeReply(_message.Message):
-    __slots__ = ("episode", "model_version")
+    __slots__ = ("episode", "model_version", "episode_state")
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_STATE_FIELD_NUMBER: _ClassVar[int]
     episode: EpisodeState
     model_version: str
-    def __init__(self, episode: _Optional[_Union[EpisodeState, _Mapping]] = ..., model_version: _Optional[str] = ...) -> None: ...
+    episode_state: bytes
+    def __init__(self, episode: _Optional[_Union[EpisodeState, _Mapping]] = ..., model_version: _Optional[str] = ..., episode_state: _Optional[bytes] = ...) -> None: ...
 
 class EndEpisodeRequest(_message.Message):
-    __slots__ = ("robot_id", "episode_id", "outcome")
+    __slots__ = ("robot_id", "episode_id", "outcome", "episode_state")
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     OUTCOME_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_STATE_FIELD_NUMBER: _ClassVar[int]
     robot_id: str
     episode_id: str
     outcome: Outcome
-    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., outcome: _Optional[_Union[Outcome, str]] = ...) -> None: ...
+    episode_state: bytes
+    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., outcome: _Optional[_Union[Outcome, str]] = ..., episode_state: _Optional[bytes] = ...) -> None: ...
 
 class EpisodeSummary(_message.Message):
     __slots__ = ("robot_id", "episode_id", "outcome", "episode")
