@@ -120,7 +120,7 @@ async def idle_streams(address: str, n: int = 1000, probes: int = 100) -> dict:
                     h.append(time.perf_counter() - t)
                 except grpc.aio.AioRpcError:
                     errors += 1
-                req.step_index = i
+                req.episode_id = f"e{i}"  # each probe a first step: it needs no episode state
                 t = time.perf_counter()
                 try:
                     await stub.ScoreStep(req, timeout=5)

@@ -106,6 +106,8 @@ def hostile_step(rng: np.random.Generator) -> pb.StepRequest:
         arr.dtype = pick((pb.DTYPE_FLOAT32, 0, 99))
         req.features.values.CopyFrom(arr)
     req.step_index = int(rng.integers(0, 3))
+    if rng.random() < 0.2:  # a forged, truncated or oversized episode state
+        req.episode_state = rng.integers(0, 256, int(rng.integers(0, 400)), dtype=np.uint8).tobytes()
     req.decode_failed = bool(rng.random() < 0.1)
     if rng.random() < 0.05:
         req.task = "t" * int(rng.integers(4000, 5000))

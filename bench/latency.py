@@ -95,9 +95,7 @@ def open_loop(send, n: int, rate_hz: float) -> tuple[list[float], list[float]]:
 
 
 def request(steps: list, i: int, episode: str):
-    """Step i's StepRequest: the exact top-K payload a robot sends; one robot per transport (with
-    several workers a robot is owned by the worker that saw it first: a robot sharing its id
-    across transports would measure a relay hop, docs/serving-engine.md)."""
+    """Step i's StepRequest: the exact top-K payload a robot sends; one robot per transport."""
     lg, lse, ent = steps[i % len(steps)]
     return top_k_request(lg, lse, ent, f"bench-{episode}", episode, i)
 

@@ -16,6 +16,7 @@ import grpc.aio
 
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
+    DecidingClient,
     HelpDecision,
     StepDecider,
     check_deadline,
@@ -33,7 +34,7 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 
 
-class AsyncHelpClient:
+class AsyncHelpClient(DecidingClient):
     """`async with AsyncHelpClient("127.0.0.1:50051") as c: d = await c.decide(request)`."""
 
     def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
@@ -44,7 +45,6 @@ class AsyncHelpClient:
         """Security arguments and `strict` as `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
         self.decider = StepDecider(fail_safe, strict)
-        self.fail_safe = self.decider.fail_safe
         options = channel_options(max_message_bytes, reconnect_max_s)
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)

@@ -184,3 +184,17 @@ class StepDecider:
 
     def failed(self, request: pb.StepRequest, code: str, message: str, latency_s: float) -> HelpDecision:
         return from_failure(request, self.fail_safe, code, message, latency_s, self.rejections, self.strict)
+
+
+class DecidingClient:
+    """Base of the clients: `fail_safe` is their decider's, settable at run time."""
+
+    decider: StepDecider
+
+    @property
+    def fail_safe(self) -> str:
+        return self.decider.fail_safe
+
+    @fail_safe.setter
+    def fail_safe(self, value: str) -> None:
+        self.decider.fail_safe = check_fail_safe(value)

@@ -26,6 +26,7 @@ import grpc
 
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
+    DecidingClient,
     HelpDecision,
     StepDecider,
     check_deadline,
@@ -110,7 +111,7 @@ def status_of(err: grpc.RpcError) -> tuple[str, str]:
     return err.code().name, err.details() or ""
 
 
-class HelpClient:
+class HelpClient(DecidingClient):
     """`HelpClient("127.0.0.1:50051", deadline_s=0.05, fail_safe="ask_for_help")`; a context manager.
 
     Security (the sidecar's --tls-* and --auth-token-file): `tls=True` (implied by `root_cert`)
@@ -129,7 +130,6 @@ class HelpClient:
         self.address = address
         self.deadline_s = check_deadline(deadline_s)
         self.decider = StepDecider(fail_safe, strict)
-        self.fail_safe = self.decider.fail_safe
         options = channel_options(max_message_bytes, reconnect_max_s)
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)

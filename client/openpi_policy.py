@@ -38,7 +38,7 @@ HELP_FIELDS = ("insight_help", "insight_scored", "insight_reason", "insight_prob
                "insight_score_ms", "insight_episode_state")
 
 
-class DecidingClient(Protocol):
+class Decides(Protocol):
     """What the wrapper needs of a client: `HelpClient`, `ZenohHelpClient`."""
 
     def decide(self, request: pb.StepRequest) -> HelpDecision: ...
@@ -72,7 +72,7 @@ def help_fields(d: HelpDecision, score_ms: float) -> dict[str, Any]:
 class HelpGatedPolicy:
     """`HelpGatedPolicy(policy, HelpClient(addr), robot_id="arm-1")`: same interface as `policy`."""
 
-    def __init__(self, policy: Any, client: DecidingClient, robot_id: str = "robot",
+    def __init__(self, policy: Any, client: Decides, robot_id: str = "robot",
                  tokens: Callable[[], Mapping[str, Any]] | None = None,
                  metadata: Mapping[str, Any] | None = None):
         self._policy, self._client, self._tokens = policy, client, tokens
@@ -95,7 +95,7 @@ class HelpGatedPolicy:
         robot = str(obs.pop("insight_robot_id", self.robot_id))
         episode = obs.pop("insight_episode_id", None)
         task = str(obs.pop("insight_task", ""))
-        # The episode changes only once a step of it was answered: a refused id changes nothing.
+        # The episode changes only once a step of it was not refused: a refused id changes nothing.
         episode_id, step = self._episode, self._step
         if episode is not None and str(episode) != self._episode:
             episode_id, step = str(episode), 0
@@ -110,7 +110,8 @@ class HelpGatedPolicy:
         scored_at = time.monotonic()
         decision = self._client.decide(request)
         out.update(help_fields(decision, (time.monotonic() - scored_at) * 1e3))
-        self._episode, self._step = episode_id, step + 1
+        if decision.reason != "rejected":  # a refused step (a bad id, say) is not part of the episode
+            self._episode, self._step = episode_id, step + 1
         return out
 
     def reset(self) -> None:

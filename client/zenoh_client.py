@@ -22,6 +22,7 @@ from typing import Any
 
 from insight_client.decision import (
     DEFAULT_DEADLINE_S,
+    DecidingClient,
     HelpDecision,
     StepDecider,
     check_deadline,
@@ -112,7 +113,7 @@ def unwrap(reply: pb.ZenohReply) -> pb.StepReply:
     return reply.reply
 
 
-class ZenohHelpClient:
+class ZenohHelpClient(DecidingClient):
     """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
 
     def __init__(self, endpoint: str, deadline_s: float = DEFAULT_DEADLINE_S,
@@ -123,7 +124,6 @@ class ZenohHelpClient:
         `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
         self.decider = StepDecider(fail_safe, strict)
-        self.fail_safe = self.decider.fail_safe
         self.prefix = prefix
         # a peer keeps retrying its connect endpoint: a sidecar that starts later is found
         self.session = _zenoh().open(zenoh_config([], [endpoint], tls))

@@ -85,7 +85,7 @@ def test_healthy_sidecar_scores_and_rejections_raise(sidecar, steps):
         c.wait_ready(10)
         req = _req(steps[2], robot="healthy")
         d = c.decide(req)
-        raw = c.score(req)  # the same step again: the stored reply (an idempotent retry)
+        raw = c.score(req)  # the same step again, with the state it was first sent with: the same reply
         assert d.scored and d.source == "sidecar" and d.reason == "model" and not d.error
         assert d.help == raw.help and d.probability == pytest.approx(raw.probability)
         assert d.model_version == raw.model_version != ""
@@ -95,8 +95,18 @@ def test_healthy_sidecar_scores_and_rejections_raise(sidecar, steps):
             assert s.opened == 1 and [g.step_index for g in got] == list(range(len(steps)))
             assert all(g.scored for g in got) and {g.help for g in got} == {True, False}
         bad = features_request(np.full((5, 4), np.nan, np.float32), "healthy", "bad", 0)
-        with pytest.raises(RequestRejected, match="INVALID_ARGUMENT: features.values: expected no NaN"):
-            c.decide(bad)
+        refused = c.decide(bad)  # a refusal is help, never proceed, and never an exception
+        assert (refused.help, refused.scored) == (True, False)
+        assert (refused.reason, refused.source) == ("rejected", "sidecar")
+        assert refused.error.startswith("INVALID_ARGUMENT: features.values: expected no NaN")
+        assert c.decider.rejections.counts[("INVALID_ARGUMENT", "features.values")] == 1
+        c.decide(bad)
+        assert c.decider.rejections.total == 2  # counted every time, logged once per cause
+        with c.open_stream() as stream:  # the stream's refusal: help too
+            assert stream.decide(bad).reason == "rejected"
+    strict = HelpClient(proc.grpc_address, deadline_s=5.0, strict=True)  # development: raise
+    with strict, pytest.raises(RequestRejected, match="INVALID_ARGUMENT: features.values: expected no NaN"):
+        strict.decide(bad)
 
 
 def test_healthy_sidecar_asyncio_unary_and_stream(sidecar, steps):
@@ -109,8 +119,14 @@ def test_healthy_sidecar_asyncio_unary_and_stream(sidecar, steps):
             ep = uuid.uuid4().hex
             got = [await stream.decide(features_request(x, "aio-stream", ep, i)) for i, x in enumerate(steps)]
             stream.close()
-            with pytest.raises(RequestRejected, match="INVALID_ARGUMENT"):
-                await ac.decide(features_request(np.full((5, 4), np.nan, np.float32), "aio", "bad", 0))
+            bad = features_request(np.full((5, 4), np.nan, np.float32), "aio", "bad", 0)
+            refused = [await ac.decide(bad), await ac.open_stream().decide(bad)]
+            assert all(d.help and d.reason == "rejected" and d.error.startswith("INVALID_ARGUMENT")
+                       for d in refused)
+            assert ac.decider.rejections.total == 2
+            async with AsyncHelpClient(proc.grpc_address, deadline_s=5.0, strict=True) as strict:
+                with pytest.raises(RequestRejected, match="INVALID_ARGUMENT"):
+                    await strict.decide(bad)
             return unary + got, stream.opened
 
     got, opened = asyncio.run(run())

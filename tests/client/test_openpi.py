@@ -52,6 +52,20 @@ def test_gated_policy_adds_scalars_and_drops_token_arrays(sidecar, form):
     assert "insight_help_fields" in policy.metadata and policy.metadata["action_horizon"] == 10
 
 
+def test_gated_policy_answers_help_when_the_sidecar_refuses(sidecar):
+    """A refusal reaches the robot as help (reason rejected), never as a closed socket or proceed;
+    and the reply carries the episode's state for the robot's EndEpisode."""
+    with HelpClient(sidecar[0].grpc_address, deadline_s=5.0) as c:
+        policy = HelpGatedPolicy(make(), c, robot_id="gate")
+        refused = policy.infer({**OBS, "insight_robot_id": "not/an/id"})
+        ok = policy.infer({**OBS, "insight_episode_id": "ep-end"})
+        summary = c.end_episode("gate", "ep-end", "success", episode_state=ok["insight_episode_state"])
+    assert refused["insight_help"] and not refused["insight_scored"]
+    assert refused["insight_reason"] == "rejected"
+    assert refused["insight_error"].startswith("INVALID_ARGUMENT: robot_id")
+    assert refused["insight_episode_state"] == b"" and summary.episode.steps == 1
+
+
 def test_gated_policy_over_zenoh(sidecar):
     pytest.importorskip("zenoh")
     from insight_client.zenoh_client import ZenohHelpClient

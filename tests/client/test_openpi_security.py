@@ -137,9 +137,12 @@ def test_a_bad_frame_on_one_connection_never_affects_another(decider):
             a.recv(), b.recv()
             b.send(packb({**OBS, "insight_episode_id": "ep-b"}))
             assert unpackb(b.recv())["insight_step_index"] == 0
-            a.send(packb({**OBS, "insight_episode_id": "bad/id"}))  # refused by the sidecar
-            err = a.recv()
-            assert isinstance(err, str) and "episode_id" in err
+            a.send(packb({**OBS, "insight_episode_id": "bad/id"}))  # refused by the sidecar: help
+            refused = unpackb(a.recv())
+            assert refused["insight_help"] and refused["insight_reason"] == "rejected"
+            assert "episode_id" in refused["insight_error"]
+            a.send(packb(OBS))  # the refused id changed nothing: a's own episode, at step 0
+            assert unpackb(a.recv())["insight_step_index"] == 0
             b.send(packb(OBS))  # same connection, no id: continues its own episode
             reply = unpackb(b.recv())
             assert reply["insight_scored"] and reply["insight_episode_id"] == "ep-b"

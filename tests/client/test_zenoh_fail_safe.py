@@ -30,8 +30,14 @@ def test_zenoh_healthy_then_slow(sidecar, steps):
         z.wait_ready(10)
         d = z.decide(_req(steps[0], "zh"), deadline_s=2.0)
         assert d.scored and d.source == "sidecar" and d.probability is not None and d.model_version
+        bad = features_request(np.full((3, 4), np.nan, np.float32), "zh", "bad", 0)
+        refused = z.decide(bad, deadline_s=2.0)  # a refusal is help, never an exception
+        assert refused.help and refused.reason == "rejected" and refused.error.startswith("INVALID_ARGUMENT")
+        assert z.decider.rejections.total == 1
+        z.decider.strict = True
         with pytest.raises(RequestRejected, match="INVALID_ARGUMENT"):
-            z.decide(features_request(np.full((3, 4), np.nan, np.float32), "zh", "bad", 0), deadline_s=2.0)
+            z.decide(bad, deadline_s=2.0)
+        z.decider.strict = False
         with stopped(proc):
             for policy_help, policy in ((True, "ask_for_help"), (False, "proceed")):
                 z.fail_safe = policy

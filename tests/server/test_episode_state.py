@@ -49,24 +49,27 @@ def _flip(blob: bytes, at: int) -> bytes:
     return blob[:at] + bytes([blob[at] ^ 1]) + blob[at + 1:]
 
 
-# (case, bytes for robot "r" episode "e" at step 3, the error class, words in its message)
+# (case, bad bytes for robot "r" episode "e" at step 3 from a good state `b` signed by `k`, the
+# error class, words in its message)
 BAD = [
-    ("missing", lambda b: b"", StateMissing, "only step 0 starts an episode without one"),
-    ("forged", lambda b: secrets.token_bytes(len(b)), StateInvalid, ""),  # version byte random too
-    ("edited count", lambda b: _flip(b, 21), StateInvalid, "signature does not match"),
-    ("edited signature", lambda b: _flip(b, len(b) - 1), StateInvalid, "signature does not match"),
-    ("truncated", lambda b: b[:-5], StateInvalid, "signature does not match"),
-    ("too short", lambda b: b[:20], StateInvalid, "bytes"),
-    ("other version", lambda b: bytes([9]) + b[1:], StateInvalid, "version 9"),
-    ("other key", lambda b: StateKeys(b"x" * 32).seal(_state(), "r", "e"), StateUnknownKey, "key id"),
-    ("other episode", lambda b: StateKeys(KEY).seal(_state(), "r", "e2"), StateForeign, "another episode"),
-    ("other robot", lambda b: StateKeys(KEY).seal(_state(), "r2", "e"), StateForeign, "another episode"),
+    ("missing", lambda b, k: b"", StateMissing, "only step 0 starts an episode without one"),
+    ("forged", lambda b, k: bytes([1]) + secrets.token_bytes(len(b) - 1), StateUnknownKey, "key id"),
+    ("forged with the key id", lambda b, k: b[:5] + secrets.token_bytes(len(b) - 5), StateInvalid,
+     "signature does not match"),
+    ("edited count", lambda b, k: _flip(b, 21), StateInvalid, "signature does not match"),
+    ("edited signature", lambda b, k: _flip(b, len(b) - 1), StateInvalid, "signature does not match"),
+    ("truncated", lambda b, k: b[:-5], StateInvalid, "signature does not match"),
+    ("too short", lambda b, k: b[:20], StateInvalid, "bytes"),
+    ("other version", lambda b, k: bytes([9]) + b[1:], StateInvalid, "version 9"),
+    ("other key", lambda b, k: StateKeys(b"x" * 32).seal(_state(), "r", "e"), StateUnknownKey, "key id"),
+    ("other episode", lambda b, k: k.seal(_state(), "r", "e2"), StateForeign, "another episode"),
+    ("other robot", lambda b, k: k.seal(_state(), "r2", "e"), StateForeign, "another episode"),
 ]
 
 
 @pytest.mark.parametrize(("case", "make", "error", "words"), BAD, ids=[b[0] for b in BAD])
 def test_a_bad_state_is_refused_naming_episode_state(case, make, error, words):
-    blob = make(StateKeys(KEY).seal(_state(), "r", "e"))
+    blob = make(StateKeys(KEY).seal(_state(), "r", "e"), StateKeys(KEY))
     with pytest.raises(error) as info:
         StateKeys(KEY).open(blob, "r", "e", 3)
     assert str(info.value).startswith("episode_state: expected") and words in str(info.value)
@@ -142,9 +145,10 @@ def test_bad_states_over_grpc_are_refused_counted_and_the_episode_goes_on(served
     steps = make_steps(3, seed=4)
     with HelpClient(served.address, deadline_s=10.0) as c:
         first = c.stub.ScoreStep(features_request(steps[0], "r", "e", 0), timeout=10.0)
+        assert first.episode.steps == 1
         for case, make, error, _ in BAD:
             req = features_request(steps[1], "r", "e", 1)
-            req.episode_state = make(first.episode_state)
+            req.episode_state = make(first.episode_state, served.core.keys)
             reason = REASONS[error]
             before = served.counter("insight_requests_rejected_total", reason=reason)
             with pytest.raises(grpc.RpcError) as info:

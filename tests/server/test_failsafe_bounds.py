@@ -117,15 +117,15 @@ def test_float_array_helper_still_roundtrips():
 
 def test_huge_shape_over_grpc_is_a_refusal_not_resource_exhausted(served):
     """The issue's case: a 300 KB status message overflowed gRPC's metadata limit, so the client
-    saw RESOURCE_EXHAUSTED and took its fail-safe instead of raising the refusal."""
-    from insight_client.decision import RequestRejected
+    saw RESOURCE_EXHAUSTED and took its fail-safe instead of the refusal."""
     from insight_client.grpc_client import HelpClient
 
     req = pb.StepRequest(robot_id="r", episode_id="e-huge")
     req.features.values.CopyFrom(pb.FloatArray(shape=[1] * 100_000, dtype=pb.DTYPE_FLOAT32, data=b""))
-    with HelpClient(served.address, deadline_s=5.0) as c, pytest.raises(RequestRejected) as info:
-        c.decide(req)
-    assert info.value.code == "INVALID_ARGUMENT" and "100000 dimensions" in info.value.message
+    with HelpClient(served.address, deadline_s=5.0) as c:
+        d = c.decide(req)
+    assert d.help and d.reason == "rejected" and d.source == "sidecar"
+    assert d.error.startswith("INVALID_ARGUMENT") and "100000 dimensions" in d.error
 
 
 def test_oversized_reload_fails_counted_and_the_old_model_keeps_serving(tmp_path):

@@ -150,7 +150,7 @@ def test_extreme_in_contract_inputs_score_finite(core):
     assert math.isfinite(reply.logit)
     z = np.full((9, 30), -MAX_ABS_LOGIT)
     z[:, 0] = MAX_ABS_LOGIT
-    reply = core.step(top_k_only_request(z, "corner", "e", 1, chosen_logit=np.full(9, -MAX_ABS_LOGIT)))
+    reply = core.step(top_k_only_request(z, "corner", "e2", 0, chosen_logit=np.full(9, -MAX_ABS_LOGIT)))
     assert math.isfinite(reply.logit)
 
 

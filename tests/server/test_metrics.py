@@ -24,7 +24,7 @@ FAMILIES = {
     "insight_score_duration_seconds": "histogram", "insight_model_duration_seconds": "histogram",
     "insight_batch_size": "histogram", "insight_episodes": "counter",
     "insight_time_to_first_help_steps": "histogram", "insight_episode_triggers": "histogram",
-    "insight_active_episodes": "gauge", "insight_queue_depth": "gauge",
+    "insight_episodes_started": "counter", "insight_queue_depth": "gauge",
     "insight_requests_rejected": "counter", "insight_serving": "gauge",
     "insight_model_reloads": "counter",
     # prometheus_client's Info: exposed as the gauge insight_model_info{version, kind} = 1
@@ -87,7 +87,7 @@ def test_values_follow_the_episode(scraped):
     assert v[("insight_score_duration_seconds_count", (("transport", "grpc"),))] == n
     assert v[("insight_batch_size_sum", ())] == n  # each step scored once, alone or batched
     assert v[("insight_model_duration_seconds_count", ())] == v[("insight_batch_size_count", ())]
-    assert v[("insight_active_episodes", ())] == 0
+    assert v[("insight_episodes_started_total", ())] == 1
     assert v[("insight_queue_depth", ())] == 0
     assert v[("insight_serving", ())] == 1
     info = [k for k in v if k[0] == "insight_model_info"]

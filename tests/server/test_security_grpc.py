@@ -230,7 +230,7 @@ def _status(fn) -> str:
         return "OK"
     except grpc.RpcError as e:
         return e.code().name
-    except RequestRejected as e:  # decide(): a refusal is surfaced, never hidden by the fail-safe
+    except RequestRejected as e:  # decide() with strict=True: a refusal raised, never hidden
         return f"rejected {e.code}"
 
 
@@ -243,7 +243,7 @@ def test_the_clients_carry_tls_and_the_token(pki):
     def sync_calls(port: int) -> list[str]:
         out = []
         for token in (TOKEN, None):
-            with HelpClient(f"127.0.0.1:{port}", deadline_s=5, token=token, **tls) as c:
+            with HelpClient(f"127.0.0.1:{port}", deadline_s=5, token=token, strict=True, **tls) as c:
                 out += [_status(lambda: c.score(req)), _status(lambda: list(c.stream([req], timeout_s=5))),
                         _status(lambda: c.decide(req))]
         return out
@@ -251,7 +251,8 @@ def test_the_clients_carry_tls_and_the_token(pki):
     async def async_calls(port: int) -> list[str]:
         out = []
         for token in (TOKEN, "wrong-token-0123456789"):
-            async with AsyncHelpClient(f"127.0.0.1:{port}", deadline_s=5, token=token, **tls) as c:
+            async with AsyncHelpClient(f"127.0.0.1:{port}", deadline_s=5, token=token, strict=True,
+                                       **tls) as c:
                 try:
                     await c.score(req)
                     out.append("OK")
@@ -311,7 +312,9 @@ def test_wired_into_the_real_server(pki, tmp_path):
         with HelpClient(f"127.0.0.1:{port}", deadline_s=5, token=ADMIN, **tls) as admin:
             assert admin.reload_model().reloaded
         with HelpClient(f"127.0.0.1:{port}", deadline_s=5, **tls) as anon:
-            assert _status(lambda: anon.decide(req)) == "rejected UNAUTHENTICATED"
+            refused = anon.decide(req)  # without the token: help, reason rejected, never proceed
+            assert refused.help and refused.reason == "rejected"
+            assert refused.error.startswith("UNAUTHENTICATED")
         with HelpClient(f"127.0.0.1:{port}", deadline_s=2, token=TOKEN, root_cert=str(pki.ca)) as no_cert:
             assert no_cert.decide(req).error.startswith("UNAVAILABLE")  # mTLS: the fail-safe decides
         counted = registry.get_sample_value("insight_requests_rejected_total", {"reason": "unauthenticated"})

@@ -1,5 +1,5 @@
 """`insight serve` itself with the pieces that plug into it: tokens (scoring and admin), TLS,
-`--record DIR` across two worker processes, and LabelSteps routed to the robot's owner worker.
+`--record DIR` across two worker processes, and LabelSteps taken by whichever worker.
 Real processes on 127.0.0.1 port 0; throwaway certificates made at test time.
 """
 
@@ -25,9 +25,9 @@ from tests.server.certs import make_pki
 
 TOKEN = "scoring-token-0123456789abcdef"
 ADMIN = "admin-token-0123456789abcdef"
-# Each robot scores over its own connection, which the kernel gives to either worker (the robot's
-# owner from then on): with 20, both workers own some (all on one: p = 2 * 2**-20). Episode ends
-# and labels go over one shared connection, so those of the other worker's robots are relayed.
+# Each robot scores over its own connection, which the kernel gives to either worker: with 20,
+# both workers score some (all on one: p = 2 * 2**-20). Episode ends and labels go over one shared
+# connection, to one worker, whichever scored the steps: the episode's state comes with the end.
 ROBOTS = [f"robot-{i}" for i in range(20)]
 OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
 
