@@ -21,7 +21,9 @@ load in every run. Runs, in order:
 - `added_replica`: the survivor alone behind nginx, a third replica started during the run and
   added to the upstream list (render + `nginx -s reload`): its share of the steps scored after.
 
-The state's cost: `StateKeys.seal`, `StateKeys.open` and `EpisodeState.after` (what a step adds
+The scoring core's own path per step, in-process for each engine (`ScoringCore.score_step`, no
+gRPC and no load generator: the comparison least disturbed by a shared machine). The state's
+cost: `StateKeys.seal`, `StateKeys.open` and `EpisodeState.after` (what a step adds
 to scoring: open the state that came with it, compute the next, seal it) timed with timeit on a
 context model's state (4 features, 10 steps in), beside the sidecar's own per-step time
 (insight_score_duration_seconds, received to reply built) of the one-replica runs. Sidecars, nginx
@@ -98,6 +100,58 @@ def state_cost(number: int = 20000, repeat: int = 5) -> dict:
     return {"state_bytes": len(blob), "context_features": len(state.prev_mean), "iterations": number,
             "repeat": repeat, "seal_us": seal, "open_us": open_, "after_us": after,
             "per_step_us": seal + open_ + after}
+
+
+# The scoring core's own path per step, in-process (no gRPC, no load generator), for whichever
+# engine is importable: ScoringCore.score_step on 10-step episodes of 30-token feature steps, one
+# thread, keep-warm off; the new engine carries each reply's episode_state to the next step.
+CORE_SCRIPT = r"""
+import inspect, json, time
+import numpy as np, torch
+from prometheus_client import CollectorRegistry
+from insight_core.default_model import default_model_path
+from insight_core.scoring import Scorer
+from insight_server.metrics import Metrics
+from insight_server.models import ModelHolder
+from insight_server.payload import StepInput
+from insight_server.service import CoreConfig, ScoringCore
+torch.set_num_threads(1)
+scorer = Scorer.from_checkpoint(default_model_path(), "eager")
+metrics = Metrics(CollectorRegistry())
+core = ScoringCore(ModelHolder(scorer, default_model_path(), metrics), metrics, CoreConfig(keep_warm_s=0))
+stateless = "episode_state" in inspect.signature(StepInput).parameters
+rng = np.random.default_rng(0)
+steps = [np.stack([rng.gamma(2, .5, 30), rng.uniform(.05, 1, 30), rng.gamma(2, .7, 30),
+                   -rng.gamma(1.5, .8, 30)], 1).astype(np.float32) for _ in range(10)]
+times = []
+for episode in range(60):
+    state = b""
+    for i, x in enumerate(steps):
+        extra = {"episode_state": state} if stateless else {}
+        step = StepInput("robot-1", f"episode-{episode}", i, "", False, "features", {"values": x}, **extra)
+        t = time.perf_counter()
+        result = core.score_step(step, "grpc", t, 1.0)
+        times.append(time.perf_counter() - t)
+        state = result.episode_state if stateless else b""
+core.close()
+ms = np.array(times[100:]) * 1e3
+print(json.dumps({"steps": int(ms.size), "median_ms": float(np.median(ms)), "mean_ms": float(ms.mean())}))
+"""
+
+
+def core_path(tree: Path | None) -> dict:
+    """CORE_SCRIPT's figures for this checkout (None) or the old engine's `tree`."""
+    env, cwd = dict(os.environ), ROOT
+    if tree is not None:
+        links = tree / "links"
+        if not links.exists():
+            links.mkdir()
+            (links / "insight_server").symlink_to(tree / "server")
+            (links / "insight_client").symlink_to(tree / "client")
+        env["PYTHONPATH"], cwd = f"{links}{os.pathsep}{tree}", tree
+    done = subprocess.run([sys.executable, "-c", CORE_SCRIPT], cwd=cwd, env=env, capture_output=True,
+                          text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def old_tree(commit: str, into: Path) -> Path:
@@ -263,6 +317,13 @@ def main(argv: list[str] | None = None) -> int:
         runs: dict = {}
 
         tree = old_tree(args.old_commit, tmp / "old")
+        result["core_path"] = {"old_engine": [], "this_engine": [], "note": (
+            "ScoringCore.score_step in-process, one thread, no gRPC: the old in-memory sessions "
+            "beside the episode state carried in each step; two interleaved rounds each")}
+        for _ in range(2):
+            result["core_path"]["old_engine"].append(core_path(tree))
+            result["core_path"]["this_engine"].append(core_path(None))
+        print(f"core path: {result['core_path']}", file=sys.stderr)
         with spawn_sidecar(None, *FLAGS, v1_tree=tree) as old, spawn_sidecar(None, *flags) as one:
             # The engines interleaved, two rounds each, so that drift in the machine's load
             # shows up as a spread instead of as a difference between them.
