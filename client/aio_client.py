@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Sequence
+from typing import Any
 
 import grpc
 import grpc.aio
@@ -26,7 +28,7 @@ from insight_client.grpc_client import (
     DEFAULT_MAX_MESSAGE_BYTES,
     auth_metadata,
     channel_credentials,
-    channel_options,
+    default_options,
     end_request,
     status_of,
 )
@@ -41,11 +43,12 @@ class AsyncHelpClient(DecidingClient):
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
                  client_cert: str | None = None, client_key: str | None = None,
-                 token: str | None = None, strict: bool = False):
-        """Security arguments and `strict` as `HelpClient`'s."""
+                 token: str | None = None, strict: bool = False,
+                 channel_options: Sequence[tuple[str, Any]] = ()):
+        """Security arguments, `strict` and `channel_options` as `HelpClient`'s."""
         self.deadline_s = check_deadline(deadline_s)
         self.decider = StepDecider(fail_safe, strict)
-        options = channel_options(max_message_bytes, reconnect_max_s)
+        options = [*default_options(max_message_bytes, reconnect_max_s), *channel_options]
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)
             self.channel = grpc.aio.secure_channel(address, creds, options=options)

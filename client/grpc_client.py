@@ -20,7 +20,8 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
 
 import grpc
 
@@ -41,7 +42,7 @@ OUTCOMES = {"success": pb.OUTCOME_SUCCESS, "failure": pb.OUTCOME_FAILURE,
 DEFAULT_MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 
 
-def channel_options(max_message_bytes: int, reconnect_max_s: float) -> list[tuple[str, int]]:
+def default_options(max_message_bytes: int, reconnect_max_s: float) -> list[tuple[str, int]]:
     """Message limits and a short reconnect backoff (shared by the sync and asyncio clients)."""
     backoff_ms = max(1, int(reconnect_max_s * 1000))
     return [("grpc.max_send_message_length", max_message_bytes),
@@ -119,18 +120,21 @@ class HelpClient(DecidingClient):
     `client_cert` and `client_key` for mutual TLS; `token` is sent as `authorization: Bearer` on
     every call (the AdminService token, for `reload_model`, is a separate client's `token`).
     `strict=True` raises `RequestRejected` from `decide` for a step the sidecar refused (instead
-    of a help decision with reason `rejected`); for development.
+    of a help decision with reason `rejected`); for development. `channel_options` are added to
+    the channel's: `[("grpc.lb_policy_name", "round_robin")]` with a `dns:///` target of a
+    headless Service balances every call over the replicas (deploy/SCALING.md).
     """
 
     def __init__(self, address: str, deadline_s: float = DEFAULT_DEADLINE_S,
                  fail_safe: str = "ask_for_help", max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  reconnect_max_s: float = 1.0, *, tls: bool = False, root_cert: str | None = None,
                  client_cert: str | None = None, client_key: str | None = None,
-                 token: str | None = None, strict: bool = False):
+                 token: str | None = None, strict: bool = False,
+                 channel_options: Sequence[tuple[str, Any]] = ()):
         self.address = address
         self.deadline_s = check_deadline(deadline_s)
         self.decider = StepDecider(fail_safe, strict)
-        options = channel_options(max_message_bytes, reconnect_max_s)
+        options = [*default_options(max_message_bytes, reconnect_max_s), *channel_options]
         if tls or root_cert is not None or client_cert is not None:
             creds = channel_credentials(root_cert, client_cert, client_key)
             self.channel = grpc.secure_channel(address, creds, options=options)

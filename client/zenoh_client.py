@@ -114,9 +114,10 @@ def unwrap(reply: pb.ZenohReply) -> pb.StepReply:
 
 
 class ZenohHelpClient(DecidingClient):
-    """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint."""
+    """`ZenohHelpClient("tcp/127.0.0.1:7447")`: a peer connected to the sidecar's endpoint (or
+    to several: a list of endpoints, such as replicas or zenohd routers)."""
 
-    def __init__(self, endpoint: str, deadline_s: float = DEFAULT_DEADLINE_S,
+    def __init__(self, endpoint: str | Sequence[str], deadline_s: float = DEFAULT_DEADLINE_S,
                  fail_safe: str = "ask_for_help", prefix: str = "insight", tls: ZenohTls | None = None,
                  strict: bool = False):
         """`tls` for a `tls/host:port` endpoint: the CA to verify the sidecar by, and for mutual
@@ -126,7 +127,8 @@ class ZenohHelpClient(DecidingClient):
         self.decider = StepDecider(fail_safe, strict)
         self.prefix = prefix
         # a peer keeps retrying its connect endpoint: a sidecar that starts later is found
-        self.session = _zenoh().open(zenoh_config([], [endpoint], tls))
+        endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
+        self.session = _zenoh().open(zenoh_config([], endpoints, tls))
         self._subscribers: list[Any] = []
 
     @property

@@ -258,8 +258,9 @@ async def _robot(
         episode_id = f"{episode.episode_id}-r{r}-c{cycle}"
         if max(due, time.perf_counter()) + len(templates) * period > end:
             return  # the next episode would not finish inside the run
+        started = None
         if control is not None:
-            await _control(
+            started = await _control(
                 control,
                 "StartEpisode",
                 pb.StartEpisodeRequest(robot_id=robot_id, episode_id=episode_id, task=episode.task),
@@ -267,7 +268,9 @@ async def _robot(
                 cfg.timeout_s,
             )
         rec.episodes["started"] += 1
-        state = b""  # the episode's state: each reply's, sent back with the next step
+        # the episode's state: StartEpisode's (it covers a first step whose reply is lost), then
+        # each reply's, sent back with the next step
+        state = b"" if started is None else started.episode_state
         for template in templates:
             now = time.perf_counter()
             if now < due:

@@ -52,11 +52,9 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from insight_client.aio_client import AsyncHelpClient
-from insight_client.decision import HelpDecision, StepDecider
-from insight_client.grpc_client import DEFAULT_MAX_MESSAGE_BYTES, channel_options
+from insight_client.decision import HelpDecision
 from insight_client.proto.insight.v1 import help_pb2 as pb
-from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
-from insight_client.zenoh_client import ZenohHelpClient, zenoh_config
+from insight_client.zenoh_client import ZenohHelpClient
 from insight_core.checkpoint import Threshold, load_checkpoint, save_checkpoint
 from insight_core.default_model import default_model_path
 from insight_core.features import features_from_topk
@@ -342,16 +340,12 @@ class Fleet:
         self._ends_open.set()
         clients = []
         for target, rr in self.routes.values():
-            client = AsyncHelpClient("127.0.0.1:1", deadline_s=DEADLINE_S)  # its channel replaced:
-            await client.channel.close()
-            # the SDK takes no channel options, so neither round_robin nor a connection per
-            # robot can be asked of it (every robot has its own here, as on its own machine)
-            options = [*channel_options(DEFAULT_MAX_MESSAGE_BYTES, 1.0),
-                       ("grpc.use_local_subchannel_pool", 1)]
+            # every robot on a connection of its own, as on its own machine; round_robin: gRPC's
+            # client-side balancing of every call over the replicas
+            options = [("grpc.use_local_subchannel_pool", 1)]
             if rr:
                 options.append(("grpc.lb_policy_name", "round_robin"))
-            client.channel = grpc.aio.insecure_channel(target, options=options)
-            client.stub = pb_grpc.HelpServiceStub(client.channel)
+            client = AsyncHelpClient(target, deadline_s=DEADLINE_S, channel_options=options)
             clients.append(client)
         try:
             await asyncio.wait_for(asyncio.gather(*(c.channel.channel_ready() for c in clients)), 20)
@@ -553,27 +547,13 @@ def test_a_replica_added_mid_run_takes_a_share(pair, model, state_key, reference
 # -- Zenoh --------------------------------------------------------------------------------------
 
 
-class MeshClient(ZenohHelpClient):
-    """`ZenohHelpClient` connected to several sidecar peers (its constructor takes one endpoint)."""
-
-    def __init__(self, endpoints: list[str], deadline_s: float):
-        import zenoh
-
-        self.deadline_s = deadline_s
-        self.decider = StepDecider()
-        self.fail_safe = self.decider.fail_safe
-        self.prefix = "insight"
-        self.session = zenoh.open(zenoh_config([], endpoints))
-        self._subscribers = []
-
-
 def test_zenoh_replicas_split_robots_by_key_expression(model, state_key, references, scorer) -> None:
     endpoints = [f"tcp/127.0.0.1:{free_port()}" for _ in range(2)]
     common = ("--workers", "1", "--robot-label-cap", "16", "--keep-warm-s", "0",
               "--state-key-file", str(state_key))
     chunks = ("site-a-$*", "site-b-$*")
     flag_sets = [(*common, "--zenoh-endpoint", e, "--zenoh-robots", c) for e, c in zip(endpoints, chunks)]
-    with replicas(model, *flag_sets) as pair, MeshClient(endpoints, DEADLINE_S) as client:
+    with replicas(model, *flag_sets) as pair, ZenohHelpClient(endpoints, DEADLINE_S) as client:
         robots = ("site-a-1", "site-b-1")
         queues = {robot: client.replies(robot) for robot in robots}
         for robot in robots:  # both replicas' subscribers known to the robot's session
