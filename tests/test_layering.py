@@ -21,8 +21,9 @@ CORE = ROOT / "insight_core"
 RUNTIME = ("errors", "contract", "context", "features", "features_torch", "model_config", "models",
            "checkpoint", "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
-            "eval_config", "train", "conformal", "metrics", "evalstats", "evaluate", "pipeline", "report",
-            "plots", "synthetic", "from_recordings", "lerobot_io", "promote")
+            "eval_config", "train", "conformal", "baselines", "metrics", "ranking_metrics", "evalstats",
+            "evaluate", "pipeline", "report", "plots", "synthetic", "from_recordings", "lerobot_io",
+            "promote")
 # The robot SDK may use these two runtime modules and nothing else of the project's.
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors")
 # The one server module that may use the research pipeline: the load generator replays datasets.
