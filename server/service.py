@@ -206,14 +206,17 @@ class ScoringCore:
 
     def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> tuple[EpisodeState, bytes]:
         """The empty episode and its sealed state (step 0 may send it, or none)."""
-        check_id(robot_id, "robot_id"), check_id(episode_id, "episode_id"), check_task(task)
+        check_id(robot_id, "robot_id")
+        check_id(episode_id, "episode_id")
+        check_task(task)
         state = EpisodeState()
         return state, self.keys.seal(state, robot_id, episode_id)
 
     def end_episode(self, robot_id: str, episode_id: str, outcome: str = "unknown",
                     episode_state: bytes = b"") -> EpisodeEnd:
         """The episode's summary from its last state; counts its outcome metrics."""
-        check_id(robot_id, "robot_id"), check_id(episode_id, "episode_id")
+        check_id(robot_id, "robot_id")
+        check_id(episode_id, "episode_id")
         if outcome not in OUTCOMES:
             raise InsightError("outcome", f"one of {list(OUTCOMES)}", outcome)
         state = self.keys.open(episode_state, robot_id, episode_id, None)
