@@ -7,6 +7,11 @@ parent: counters and histograms add up, gauges say how they combine (`multiproce
 Latency buckets run from 50 us to 100 ms with boundaries at the 1 ms / 2 ms / 5 ms objectives:
 prometheus_client's defaults start at 5 ms, useless for a millisecond service. Label values are
 bounded: transports, reasons and outcomes are fixed sets; per-robot counts are opt-in with a cap.
+
+Every series with a known label value exists from construction, at 0 (`_known_children`), as
+Prometheus's instrumentation advice asks: a rate over a missing series is "No data", not 0. With
+workers this matters most: in multiprocess mode a labelled child is written to a worker's file only
+once `.labels(...)` was called, so without it a fresh sidecar's /metrics lacked half its families.
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 STEP_BUCKETS = (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 377)
 TRIGGER_BUCKETS = (0, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89)
 OTHER_ROBOTS = "_other"
+# The `transport` label values: grpc_server.py (unary, stream) and zenoh_bridge.py (query, pub/sub).
+TRANSPORTS = ("grpc", "grpc_stream", "zenoh_query", "zenoh_pubsub")
+RELOAD_RESULTS = ("ok", "failure")
 
 
 class Metrics:
@@ -77,6 +85,22 @@ class Metrics:
         self.robot_help = (Counter("insight_robot_help_triggers", f"Steps that asked for help {per_robot}",
                                    ["robot"], **r)
                            if robot_label_cap > 0 else None)
+        for metric, values in self._known_children().items():
+            for value in values:
+                metric.labels(value)  # the child (every bucket of a histogram's) at 0
+
+    def _known_children(self) -> dict:
+        """Each labelled family with one label of a fixed set, and that set."""
+        # Imported here: service.py imports this module (and owns REASONS and OUTCOMES).
+        from insight_core.checkpoint import OUT_OF_RANGE_REASONS
+        from insight_server.errors import REJECT_REASONS
+        from insight_server.service import OUTCOMES, REASONS
+
+        return {self.steps_scored: TRANSPORTS, self.score_duration: TRANSPORTS,
+                self.help_triggers: REASONS, self.rejected: REJECT_REASONS,
+                self.episodes: OUTCOMES, self.time_to_first_help: OUTCOMES,
+                self.episode_triggers: OUTCOMES, self.out_of_range: OUT_OF_RANGE_REASONS,
+                self.reloads: RELOAD_RESULTS}
 
     def set_model(self, version: str, kind: str) -> None:
         if self._model_labels is not None and self._model_labels != (version, kind):

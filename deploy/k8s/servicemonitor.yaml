@@ -7,6 +7,10 @@ metadata:
   labels:
     app.kubernetes.io/name: insight-sidecar
 spec:
+  # The job label: the Service's app.kubernetes.io/name (insight-sidecar), as in the compose and
+  # local scrape configs, so the alerts' job matcher holds everywhere (without it the Operator
+  # names the job after the Service, insight-sidecar-metrics; the alerts match that too).
+  jobLabel: app.kubernetes.io/name
   # Only the metrics Service (the robots' Service does not carry the metrics port).
   selector:
     matchLabels:

@@ -6,6 +6,7 @@ rule_files:
   - rules/insight-recording.yml
   - rules/insight-alerts.yml
 scrape_configs:
+  # The alerts match this job name (rules/insight-alerts.yml, InsightSidecarDown).
   - job_name: insight-sidecar
     static_configs:
       - targets: ["sidecar:9464"]

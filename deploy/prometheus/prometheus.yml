@@ -11,6 +11,7 @@ rule_files:
   - rules/insight-alerts.yml
 
 scrape_configs:
+  # The alerts match this job name (rules/insight-alerts.yml, InsightSidecarDown).
   - job_name: insight-sidecar
     metrics_path: /metrics
     static_configs:

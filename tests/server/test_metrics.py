@@ -98,6 +98,16 @@ def test_values_follow_the_episode(scraped):
     assert v[("insight_score_duration_seconds_bucket", (("le", "0.1"), ("transport", "grpc")))] == n
 
 
+def test_label_values_stay_in_the_known_sets(scraped):
+    """Traffic adds no label value beyond those created at 0 at start (test_metrics_startup.py)."""
+    from .test_metrics_startup import KNOWN
+
+    fams, _ = _samples(scraped[0])
+    for family, (_, label, values) in KNOWN.items():
+        seen = {smp.labels[label] for smp in fams[family].samples if label in smp.labels}
+        assert seen == set(values), (family, seen ^ set(values))
+
+
 @pytest.mark.skipif(shutil.which("promtool") is None, reason="promtool not installed (Debian: prometheus)")
 def test_promtool_check_metrics(scraped):
     out = subprocess.run(["promtool", "check", "metrics"], input=scraped[0], capture_output=True,

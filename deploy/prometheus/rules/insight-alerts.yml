@@ -39,16 +39,38 @@ groups:
             (the HPA) or robots; a large model time (insight_model_duration_seconds) means CPU
             throttling or a bigger model.
       - alert: InsightSidecarDown
-        expr: up{job="insight-sidecar"} == 0
+        # The job is insight-sidecar in the compose and local scrape configs (job_name) and under
+        # the Prometheus Operator (the ServiceMonitor's jobLabel takes the metrics Service's
+        # app.kubernetes.io/name); a ServiceMonitor without jobLabel names the job after the
+        # Service, insight-sidecar-metrics. Both are matched; tests/alerts_test.yml has both label sets.
+        expr: up{job=~"insight-sidecar|insight-sidecar-metrics"} == 0
         for: 1m
         labels:
           severity: critical
         annotations:
-          summary: "Sidecar {{ $labels.instance }} is down"
+          summary: "Sidecar {{ $labels.instance }}{{ with $labels.pod }} (pod {{ . }}){{ end }} is down"
           description: "Prometheus could not scrape {{ $labels.instance }} for a minute."
           runbook: >-
             Robots on this replica are on their fail-safe. Check the pod's events and logs
             (OOM kill, crash loop, failed model load at start).
+      - alert: InsightSidecarAbsent
+        # No sidecar target at all: InsightSidecarDown cannot fire without an `up` series. Under
+        # the Operator: every pod gone (deleted, unschedulable) or the ServiceMonitor not picked
+        # up by the Prometheus resource's serviceMonitorSelector; elsewhere: a scrape config
+        # whose job is named otherwise.
+        expr: absent(up{job=~"insight-sidecar|insight-sidecar-metrics"})
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Prometheus scrapes no INSIGHT sidecar"
+          description: >-
+            No target of job insight-sidecar (or insight-sidecar-metrics) for five minutes: no
+            replica runs, or Prometheus does not discover them.
+          runbook: >-
+            Check the Deployment's pods (kubectl get pods -l app.kubernetes.io/name=insight-sidecar)
+            and Prometheus's targets page; under the Operator, that the Prometheus resource's
+            serviceMonitorSelector and serviceMonitorNamespaceSelector select deploy/k8s/servicemonitor.yaml.
       - alert: InsightSidecarNotServing
         # Up, but its gRPC health service does not report SERVING (no model, or draining).
         expr: insight_serving == 0

@@ -59,11 +59,15 @@ tests:
         alertname: InsightScoreLatencyHigh
         exp_alerts: []
 
-  # A replica stops answering scrapes for 5 minutes.
+  # A replica stops answering scrapes for 5 minutes, as deploy/compose.yaml's Prometheus labels it
+  # (compose-prometheus.yml: job_name insight-sidecar, static target sidecar:9464).
   - interval: 1m
     input_series:
-      - series: 'up{job="insight-sidecar", instance="10.0.0.1:9464"}'
+      - series: 'up{job="insight-sidecar", instance="sidecar:9464"}'
         values: '1 1 0 0 0 0 0 1 1 1'
+      # another job's target down at the same time: not this alert's
+      - series: 'up{job="node", instance="10.0.0.9:9100"}'
+        values: '0x9'
     alert_rule_test:
       - eval_time: 1m
         alertname: InsightSidecarDown
@@ -74,13 +78,113 @@ tests:
           - exp_labels:
               severity: critical
               job: insight-sidecar
-              instance: 10.0.0.1:9464
+              instance: sidecar:9464
             exp_annotations:
-              description: "Prometheus could not scrape 10.0.0.1:9464 for a minute."
+              description: "Prometheus could not scrape sidecar:9464 for a minute."
               runbook: "Robots on this replica are on their fail-safe. Check the pod's events and logs (OOM kill, crash loop, failed model load at start)."
-              summary: "Sidecar 10.0.0.1:9464 is down"
+              summary: "Sidecar sidecar:9464 is down"
       - eval_time: 8m
         alertname: InsightSidecarDown
+        exp_alerts: []
+
+  # The same under the Prometheus Operator (deploy/k8s/servicemonitor.yaml): the job from the
+  # Service's app.kubernetes.io/name (jobLabel), namespace/service/pod/container/endpoint added.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="insight-sidecar", namespace="robots", service="insight-sidecar-metrics", endpoint="metrics", pod="insight-sidecar-5f7c9d8b6-x2k4q", container="sidecar", instance="10.0.3.7:9464"}'
+        values: '1 1 0 0 0 0 0 1 1 1'
+      # another job's target down at the same time: not this alert's
+      - series: 'up{job="node", instance="10.0.0.9:9100"}'
+        values: '0x9'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: InsightSidecarDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-sidecar
+              namespace: robots
+              service: insight-sidecar-metrics
+              endpoint: metrics
+              pod: insight-sidecar-5f7c9d8b6-x2k4q
+              container: sidecar
+              instance: 10.0.3.7:9464
+            exp_annotations:
+              description: "Prometheus could not scrape 10.0.3.7:9464 for a minute."
+              runbook: "Robots on this replica are on their fail-safe. Check the pod's events and logs (OOM kill, crash loop, failed model load at start)."
+              summary: "Sidecar 10.0.3.7:9464 (pod insight-sidecar-5f7c9d8b6-x2k4q) is down"
+      - eval_time: 8m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+
+  # A ServiceMonitor without jobLabel: the Operator names the job after the Service.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="insight-sidecar-metrics", namespace="robots", service="insight-sidecar-metrics", endpoint="metrics", pod="insight-sidecar-5f7c9d8b6-x2k4q", container="sidecar", instance="10.0.3.7:9464"}'
+        values: '1 1 0 0 0 0 0 1 1 1'
+      # another job's target down at the same time: not this alert's
+      - series: 'up{job="node", instance="10.0.0.9:9100"}'
+        values: '0x9'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: InsightSidecarDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-sidecar-metrics
+              namespace: robots
+              service: insight-sidecar-metrics
+              endpoint: metrics
+              pod: insight-sidecar-5f7c9d8b6-x2k4q
+              container: sidecar
+              instance: 10.0.3.7:9464
+            exp_annotations:
+              description: "Prometheus could not scrape 10.0.3.7:9464 for a minute."
+              runbook: "Robots on this replica are on their fail-safe. Check the pod's events and logs (OOM kill, crash loop, failed model load at start)."
+              summary: "Sidecar 10.0.3.7:9464 (pod insight-sidecar-5f7c9d8b6-x2k4q) is down"
+      - eval_time: 8m
+        alertname: InsightSidecarDown
+        exp_alerts: []
+
+  # No sidecar target at all (every pod gone, or the ServiceMonitor not selected): only other
+  # jobs' targets exist. Then replicas appear (Operator labels) and the alert clears.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="node", instance="10.0.0.9:9100"}'
+        values: '1x30'
+      - series: 'up{job="insight-sidecar", namespace="robots", service="insight-sidecar-metrics", endpoint="metrics", pod="insight-sidecar-5f7c9d8b6-x2k4q", container="sidecar", instance="10.0.3.7:9464"}'
+        values: '_x15 1x15'
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: InsightSidecarAbsent
+        exp_alerts: []
+      - eval_time: 10m
+        alertname: InsightSidecarAbsent
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+            exp_annotations:
+              summary: "Prometheus scrapes no INSIGHT sidecar"
+              description: "No target of job insight-sidecar (or insight-sidecar-metrics) for five minutes: no replica runs, or Prometheus does not discover them."
+              runbook: "Check the Deployment's pods (kubectl get pods -l app.kubernetes.io/name=insight-sidecar) and Prometheus's targets page; under the Operator, that the Prometheus resource's serviceMonitorSelector and serviceMonitorNamespaceSelector select deploy/k8s/servicemonitor.yaml."
+      - eval_time: 20m
+        alertname: InsightSidecarAbsent
+        exp_alerts: []
+
+  # The compose fleet's target, scraped throughout: never absent.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="insight-sidecar", instance="sidecar:9464"}'
+        values: '1x30'
+    alert_rule_test:
+      - eval_time: 20m
+        alertname: InsightSidecarAbsent
         exp_alerts: []
 
   # Health NOT_SERVING for 5 minutes (no model loaded), then SERVING.
