@@ -62,6 +62,24 @@ def server_ssl_context(cert: str, key: str, client_ca: str | None = None) -> _ss
     return ctx
 
 
+def _observation(frame: object) -> dict:
+    """One frame's observation; any frame that does not decode is bad input (InsightError, one
+    line naming the field), refused and counted as a bad frame, never logged as a traceback."""
+    if not isinstance(frame, bytes):
+        raise InsightError("observation", "a msgpack map in a binary frame", "a text frame")
+    try:
+        obs = unpackb(frame)
+    except InsightError:
+        raise
+    except Exception as e:  # the codec raises InsightError only; anything else is still the frame's
+        got = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+        raise InsightError("frame", "a msgpack-numpy message", got) from None
+    if not isinstance(obs, dict):
+        raise InsightError("observation", "a msgpack map in a binary frame",
+                           f"a msgpack {type(obs).__name__}")
+    return obs
+
+
 class PolicyServer:
     """`PolicyServer(policy, "127.0.0.1", 8000).run()`; `with server.running() as port:` in a thread."""
 
@@ -107,9 +125,7 @@ class PolicyServer:
                 return
             start = time.monotonic()
             try:
-                obs = unpackb(frame) if isinstance(frame, bytes) else None
-                if not isinstance(obs, dict):
-                    raise ValueError("observation: expected a msgpack map in a binary frame")
+                obs = _observation(frame)
                 action = await asyncio.to_thread(self._infer, policy, obs)
                 timing = {"infer_ms": (time.monotonic() - start) * 1e3}
                 if prev_total_s is not None:
@@ -119,7 +135,8 @@ class PolicyServer:
             except ConnectionClosed:
                 return
             except Exception as e:
-                if isinstance(e, ValueError):  # bad input (InsightError, RequestRejected): no traceback
+                if isinstance(e, ValueError):  # bad input (a frame that does not decode, InsightError,
+                    # RequestRejected): one line, no traceback
                     self.rejected["bad_frame"] += 1
                     n = self.rejected["bad_frame"]
                     if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: bounded log volume under a flood

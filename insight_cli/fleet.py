@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,6 +27,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--allow-remote", action="store_true", help="accept non-loopback addresses")
     p.add_argument("--out", default=None, help="also write the JSON report to this file")
+    p.add_argument(
+        "--slo",
+        action="append",
+        default=[],
+        metavar="METRIC<OP>NUMBER",
+        help="a service-level objective, repeatable: exit 1 when the run misses one "
+        "(e.g. 'errors==0' 'p99_ms<=50' 'answered>=0.99'; OP one of <= >= == < >, quoted in a shell; "
+        "METRIC one of errors, error_rate, answered, late, steps_per_s, p50_ms, p90_ms, p99_ms, "
+        "p999_ms, max_ms, mean_ms)",
+    )
     p.set_defaults(func=_fleet)
 
 
@@ -43,6 +54,7 @@ def _fleet(args: argparse.Namespace) -> int:
             timeout_s=args.timeout,
             control_address=args.control_address,
             allow_remote=args.allow_remote,
+            slo=tuple(args.slo),
         )
     )
     text = json.dumps(report, indent=2)
@@ -50,4 +62,8 @@ def _fleet(args: argparse.Namespace) -> int:
     if args.out:
         with open(args.out, "w") as f:
             f.write(text + "\n")
-    return 0
+    # The verdicts on stderr, one line each (stdout stays the JSON report): what a CI log shows.
+    for o in report["slo"]["objectives"]:
+        verdict = "pass" if o["pass"] else "MISSED"
+        print(f"insight fleet: slo {verdict}: {o['objective']} (measured {o['value']})", file=sys.stderr)
+    return 0 if report["slo"]["pass"] else 1

@@ -10,13 +10,23 @@ StartEpisode and closed with EndEpisode carrying the episode's real outcome. The
 payload is the recorded top-K logits with log-normaliser and entropy (form 2, exact) where the
 dataset has them, else the features (form 1). Bounded: robots, rate and duration are capped
 and only loopback addresses are accepted unless `allow_remote` is set (e.g. inside compose).
+
+Service-level objectives (`slo`, `insight fleet --slo`) make a run a CI gate, as ghz's or k6's
+thresholds do: each is `METRIC OP NUMBER` (`errors==0`, `p99_ms<=50`, `answered>=0.99`) over a
+figure of the report (`SLO_METRICS`; OP one of <= >= == < >, and `=` reads as `==`). The
+report's `slo` section lists each objective with its measured value and whether it passed; a
+metric with no value (latency when nothing was answered) fails.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import math
+import operator
+import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import grpc
@@ -34,6 +44,87 @@ from insight_core.research.records import EpisodeRecord
 TRANSPORTS = ("grpc", "stream", "zenoh")
 OUTCOMES = {0: pb.OUTCOME_SUCCESS, 1: pb.OUTCOME_FAILURE, -1: pb.OUTCOME_UNKNOWN}
 MAX_ROBOTS, MAX_RATE_HZ, MAX_DURATION_S = 1000, 1000.0, 3600.0
+
+
+def _share(part: int, whole: int) -> float | None:
+    return part / whole if whole else None
+
+
+def _step_errors(report: dict) -> int:
+    """Errors of the steps themselves (StartEpisode / EndEpisode errors are keyed `Call:CODE`)."""
+    return sum(n for code, n in report["errors"].items() if ":" not in code)
+
+
+# What an objective can gate on, each read from the report.
+SLO_METRICS: dict[str, Callable[[dict], float | None]] = {
+    "errors": lambda r: r["error_count"],  # every error, episode calls included
+    "error_rate": lambda r: _share(_step_errors(r), r["offered_steps"]),  # step errors per offered step
+    "answered": lambda r: _share(r["completed_steps"], r["offered_steps"]),  # answered / offered
+    "late": lambda r: _share(r["late_steps"], r["offered_steps"]),  # late / offered
+    "steps_per_s": lambda r: r["achieved_rate_hz"],  # answered steps per second
+    "p50_ms": lambda r: r["latency_ms"]["p50"],
+    "p90_ms": lambda r: r["latency_ms"]["p90"],
+    "p99_ms": lambda r: r["latency_ms"]["p99"],
+    "p999_ms": lambda r: r["latency_ms"]["p99_9"],
+    "max_ms": lambda r: r["latency_ms"]["max"],
+    "mean_ms": lambda r: r["latency_ms"]["mean"],
+}
+SLO_OPERATORS: dict[str, Callable[[float, float], bool]] = {
+    "<=": operator.le, ">=": operator.ge, "==": operator.eq, "<": operator.lt, ">": operator.gt,
+}
+_OBJECTIVE = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*(.*?)\s*$")
+_SLO_SYNTAX = "METRIC OP NUMBER such as 'p99_ms<=50'"
+
+
+@dataclass(frozen=True)
+class Objective:
+    """One service-level objective: `metric op threshold`."""
+
+    metric: str
+    op: str
+    threshold: float
+    text: str = ""  # as written (without spaces)
+
+    def __str__(self) -> str:
+        return self.text or f"{self.metric}{self.op}{self.threshold!r}"
+
+    def check(self, report: dict) -> dict:
+        """This objective against a run's report: the measured value and whether it passed."""
+        value = SLO_METRICS[self.metric](report)
+        passed = value is not None and SLO_OPERATORS[self.op](value, self.threshold)
+        return {"objective": str(self), "metric": self.metric, "op": self.op, "threshold": self.threshold,
+                "value": value, "pass": bool(passed)}
+
+
+def parse_objective(text: object) -> Objective:
+    """`errors==0`, `p99_ms <= 50`, `answered>=0.99`: InsightError naming --slo for anything else."""
+    m = _OBJECTIVE.fullmatch(text) if isinstance(text, str) else None
+    if m is None:
+        raise InsightError("--slo", _SLO_SYNTAX, repr(text))
+    metric, rest = m.groups()
+    if metric not in SLO_METRICS:
+        raise InsightError("--slo", f"a metric of {list(SLO_METRICS)} ({_SLO_SYNTAX})", repr(text))
+    op = next((o for o in SLO_OPERATORS if rest.startswith(o)), None)
+    written = op
+    if op is None and rest.startswith("="):
+        op, written = "==", "="  # `errors=0` reads as `errors==0`
+    if op is None:
+        raise InsightError("--slo", f"an operator of {list(SLO_OPERATORS)} after {metric} (quote it "
+                           "in a shell)", repr(text))
+    number = rest[len(written):].strip()
+    try:
+        threshold = float(number)
+    except ValueError:
+        threshold = math.nan
+    if not math.isfinite(threshold):
+        raise InsightError("--slo", f"a finite number after {metric}{written}", repr(text))
+    return Objective(metric, op, threshold, "".join(text.split()))
+
+
+def check_objectives(report: dict, objectives) -> dict:
+    """The report's `slo` section: every objective's verdict and whether all passed."""
+    results = [o.check(report) for o in objectives]
+    return {"pass": all(r["pass"] for r in results), "objectives": results}
 
 
 @dataclass(frozen=True)
@@ -59,8 +150,16 @@ class FleetConfig:
     control_address: str | None = None
     # Accept non-loopback addresses (a compose network, a test host).
     allow_remote: bool = False
+    # Service-level objectives, as --slo takes them ("errors==0", "p99_ms<=50"); a run that
+    # misses one has `slo.pass` false in its report (and `insight fleet` exits 1).
+    slo: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.slo, str):
+            object.__setattr__(self, "slo", (self.slo,))
+        object.__setattr__(self, "slo", tuple(self.slo))
+        for text in self.slo:
+            parse_objective(text)
         if self.transport not in TRANSPORTS:
             raise InsightError("transport", f"one of {list(TRANSPORTS)}", self.transport)
         if not 1 <= self.robots <= MAX_ROBOTS:
@@ -379,7 +478,7 @@ def run_fleet(cfg: FleetConfig) -> dict:
         f"p{q}": float(np.percentile(lat, float(q.replace("_", ".")))) if lat.size else None
         for q in ("50", "90", "99", "99_9")
     }
-    return {
+    report = {
         "transport": cfg.transport,
         "robots": cfg.robots,
         "rate_hz": cfg.rate_hz,
@@ -400,3 +499,5 @@ def run_fleet(cfg: FleetConfig) -> dict:
         "help_steps": rec.help,
         "episodes": dict(rec.episodes),
     }
+    report["slo"] = check_objectives(report, [parse_objective(t) for t in cfg.slo])
+    return report

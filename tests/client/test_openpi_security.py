@@ -5,6 +5,7 @@ a Zenoh bridge (explicit 127.0.0.1 endpoint, scouting off)."""
 
 from __future__ import annotations
 
+import logging
 import ssl
 
 import numpy as np
@@ -152,3 +153,71 @@ def test_a_bad_frame_on_one_connection_never_affects_another(decider):
             c.send(packb(OBS))
             reply = unpackb(c.recv())
             assert reply["insight_scored"] and reply["insight_step_index"] == 0
+
+
+def _tagged(kind: str, **fields) -> dict:
+    return {f"__{kind}__".encode(): True, **{k.encode(): v for k, v in fields.items()}}
+
+
+# Frames that do not decode, each with the field its one-line error must name.
+BAD_FRAMES = [
+    ({**OBS, "gripper": _tagged("npgeneric", data=300, dtype="|u1")}, "gripper.data"),  # over uint8
+    ({**OBS, "step": _tagged("npgeneric", data=2**63, dtype="<i8")}, "step.data"),  # over int64
+    ({**OBS, "step": _tagged("npgeneric", data=-1, dtype="<u4")}, "step.data"),
+    ({**OBS, "flag": _tagged("npgeneric", data=None, dtype="<f4")}, "flag.data"),
+    ({**OBS, "state": _tagged("ndarray", data=b"\0" * 16, dtype="<f4", shape=[-2, -2])}, "state.shape"),
+    ({**OBS, "state": _tagged("ndarray", data=b"\0" * 16, dtype="<f4", shape="4")}, "state.shape"),
+    ({**OBS, "state": _tagged("ndarray", data=b"\0" * 15, dtype="<f4", shape=[4])}, "state.data"),
+    ({**OBS, "state": _tagged("ndarray", data=b"\0" * 16, dtype="f4,(", shape=[4])}, "state.dtype"),
+    ({**OBS, "state": _tagged("ndarray", data=b"", dtype="S0", shape=[4])}, "state.dtype"),
+    ({**OBS, "state": _tagged("ndarray", data=b"\0" * 16, dtype="<c8", shape=[2])}, "state.dtype"),
+    ({"images": [_tagged("ndarray", data=3, dtype="|u1", shape=[1])]}, "[0].data"),
+]
+RAW_BAD_FRAMES = [
+    (b"\x82\xa5state", "frame"),  # truncated
+    (b"\x91" * 2000 + b"\x00", "frame"),  # nested deeper than msgpack's stack
+    (b"\x81\x81\x00\x00\x00", "frame"),  # a map as a map key
+]
+
+
+def _raw_bad_frames() -> list[tuple[bytes, str]]:
+    return [(packb(f), field) for f, field in BAD_FRAMES] + RAW_BAD_FRAMES
+
+
+@pytest.mark.parametrize("index", range(len(BAD_FRAMES) + len(RAW_BAD_FRAMES)))
+def test_codec_names_the_field_of_a_frame_that_does_not_decode(index):
+    from insight_core.errors import InsightError
+
+    frame, field = _raw_bad_frames()[index]
+    with pytest.raises(InsightError) as refused:
+        unpackb(frame)
+    assert refused.value.field == field and "\n" not in str(refused.value)
+
+
+def test_a_frame_that_does_not_decode_is_a_one_line_error_frame_never_a_traceback(decider, caplog):
+    """An integer over its dtype's range (an OverflowError inside numpy before) and other
+    malformed msgpack-numpy frames: each an error frame naming the field, then close 1011, counted
+    as a bad frame, logged as one line without a traceback; the server goes on serving."""
+    caplog.set_level(logging.INFO, logger="insight_client.openpi_server")
+    frames = [*_raw_bad_frames(), (b"\x93\x01\x02\x03", "observation"), ("a text frame", "observation")]
+    server = PolicyServer(HelpGatedPolicy(make(), decider), "127.0.0.1", 0)
+    with server.running() as port:
+        for frame, field in frames:
+            with _connect(port) as ws:
+                ws.recv()
+                ws.send(frame)
+                error = ws.recv()
+                assert isinstance(error, str) and error.startswith(f"InsightError: {field}: expected "), error
+                assert "\n" not in error and "Traceback" not in error
+                with pytest.raises(ConnectionClosed) as closed:
+                    ws.recv()
+                assert closed.value.rcvd.code == 1011
+        with _connect(port) as ws:  # the server is fine
+            ws.recv()
+            ws.send(packb(OBS))
+            assert unpackb(ws.recv())["insight_scored"]
+    assert server.rejected["bad_frame"] == len(frames)
+    records = [r for r in caplog.records if r.name == "insight_client.openpi_server"]
+    assert any(r.getMessage() == "frame refused" for r in records)
+    assert not any(r.exc_info or r.levelno >= logging.ERROR for r in records)
+    assert "Traceback" not in caplog.text and "policy inference failed" not in caplog.text
