@@ -20,6 +20,24 @@ spec:
         app.kubernetes.io/name: insight-sidecar
     spec:
       terminationGracePeriodSeconds: 20
+      # Replicas spread across nodes (hard: a node's loss takes at most its share) and across
+      # zones where the nodes carry topology.kubernetes.io/zone (soft: a one-zone cluster still
+      # schedules every replica).
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: DoNotSchedule
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: insight-sidecar
+          matchLabelKeys: ["pod-template-hash"]
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: insight-sidecar
+          matchLabelKeys: ["pod-template-hash"]
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -49,11 +67,27 @@ spec:
               containerPort: 7447
             - name: metrics
               containerPort: 9464
-          readinessProbe:
+          # Three probes, three questions. startupProbe: has the first start finished (torch,
+          # the model and its compiled runtime, built on first start: minutes)? Until it
+          # succeeds the other two do not run. readinessProbe: should robots be sent here? gRPC
+          # health SERVING; NOT_SERVING while draining on SIGTERM, so the pod leaves the Service.
+          # livenessProbe: does the process answer at all? GET /livez on the metrics listener,
+          # which stays ok while draining: a draining pod is not dead and is not restarted.
+          startupProbe:
             exec:
               # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
               # with the pod's own certificate (issued for server and client auth), SERVING once
-              # the model is loaded, NOT_SERVING while draining on SIGTERM.
+              # the model is loaded and compiled.
+              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
+                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
+                        "--server-name", "insight-sidecar"]
+            periodSeconds: 5
+            timeoutSeconds: 3
+            # 5 s x 180 = 15 minutes for the first model compile before the pod is restarted
+            failureThreshold: 180
+          readinessProbe:
+            exec:
+              # as startupProbe: SERVING once the model is loaded, NOT_SERVING while draining
               command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
                         "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
                         "--server-name", "insight-sidecar"]
@@ -61,28 +95,12 @@ spec:
             timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
-            exec:
-              # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
-              # with the pod's own certificate (issued for server and client auth), SERVING once
-              # the model is loaded, NOT_SERVING while draining on SIGTERM.
-              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
-                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
-                        "--server-name", "insight-sidecar"]
-            initialDelaySeconds: 20
+            httpGet:
+              path: /livez
+              port: metrics
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 6
-          startupProbe:
-            exec:
-              # kubelet's native gRPC probe cannot speak TLS: grpc.health.v1 over mutual TLS
-              # with the pod's own certificate (issued for server and client auth), SERVING once
-              # the model is loaded, NOT_SERVING while draining on SIGTERM.
-              command: ["python", "-m", "insight_server.probe", "--ca", "/etc/insight/tls/ca.crt",
-                        "--cert", "/etc/insight/tls/tls.crt", "--key", "/etc/insight/tls/tls.key",
-                        "--server-name", "insight-sidecar"]
-            periodSeconds: 2
-            timeoutSeconds: 3
-            failureThreshold: 60
           resources:
             # Scoring is CPU bound (torch); two cores hold about a hundred robots at 10 Hz.
             requests:

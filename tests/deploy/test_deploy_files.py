@@ -110,7 +110,7 @@ def test_kubernetes_manifests_match_the_schema(manifest: str) -> None:
 def test_deployment_probes_use_grpc_health_over_tls() -> None:
     (deploy,) = yaml.safe_load_all((DEPLOY / "k8s" / "deployment.yaml").read_text())
     container = deploy["spec"]["template"]["spec"]["containers"][0]
-    for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
+    for probe in ("readinessProbe", "startupProbe"):
         cmd = container[probe]["exec"]["command"]  # kubelet's grpc probe cannot speak TLS
         assert cmd[:3] == ["python", "-m", "insight_server.probe"] and "--ca" in cmd and "--cert" in cmd
     mounts = {m["name"]: m for m in container["volumeMounts"]}
@@ -126,6 +126,59 @@ def test_deployment_probes_use_grpc_health_over_tls() -> None:
     assert deploy["spec"]["template"]["spec"]["securityContext"]["runAsNonRoot"] is True
     kustomize = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
     assert sorted(kustomize["resources"]) == sorted([*MANIFESTS, "servicemonitor.yaml"])
+
+
+def test_probes_ask_three_different_questions_and_liveness_is_answered_by_the_metrics_server() -> None:
+    """startup: gRPC SERVING, with minutes for the first model compile; readiness: gRPC SERVING
+    (NOT_SERVING while draining), failing fast; liveness: GET /livez on the metrics listener, which
+    a draining pod still answers, so draining never restarts it. The probe path is served by the
+    real metrics server."""
+    import urllib.request
+
+    from prometheus_client import CollectorRegistry
+
+    from insight_server.metrics_http import start_metrics_server
+
+    (deploy,) = _k8s("deployment.yaml")
+    (cm,) = _k8s("configmap.yaml")
+    container = deploy["spec"]["template"]["spec"]["containers"][0]
+    startup, ready, live = (container[p] for p in ("startupProbe", "readinessProbe", "livenessProbe"))
+    assert startup["exec"] == ready["exec"]  # both gRPC health over mutual TLS
+    assert "exec" not in live and set(live["httpGet"]) == {"path", "port"}
+    assert live["httpGet"]["path"] == "/livez"
+    ports = {p["name"]: p["containerPort"] for p in container["ports"]}
+    assert live["httpGet"]["port"] == "metrics"
+    assert cm["data"]["INSIGHT_METRICS_ADDRESS"].rsplit(":", 1) == ["0.0.0.0", str(ports["metrics"])]
+
+    def budget_s(probe: dict) -> int:
+        return probe.get("initialDelaySeconds", 0) + probe["periodSeconds"] * probe["failureThreshold"]
+
+    assert budget_s(startup) >= 600  # the compiled runtime builds on first start: minutes
+    assert budget_s(ready) <= 30  # a draining pod leaves the Service within seconds
+    assert budget_s(live) > budget_s(ready)  # a stall restarts it only well after it left the Service
+    assert "initialDelaySeconds" not in live  # the startupProbe gates it instead
+    assert deploy["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] < budget_s(live)
+
+    server, _ = start_metrics_server(0, registry=CollectorRegistry())
+    try:
+        url = f"http://127.0.0.1:{server.server_port}{live['httpGet']['path']}"
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200 and r.read() == b"ok\n"
+    finally:
+        server.shutdown()
+
+
+def test_replicas_spread_across_nodes_and_zones() -> None:
+    (deploy,) = _k8s("deployment.yaml")
+    pod = deploy["spec"]["template"]
+    spread = {c["topologyKey"]: c for c in pod["spec"]["topologySpreadConstraints"]}
+    assert set(spread) == {"kubernetes.io/hostname", "topology.kubernetes.io/zone"}
+    assert spread["kubernetes.io/hostname"]["whenUnsatisfiable"] == "DoNotSchedule"
+    assert spread["topology.kubernetes.io/zone"]["whenUnsatisfiable"] == "ScheduleAnyway"
+    for c in spread.values():
+        assert c["maxSkew"] == 1
+        assert c["labelSelector"]["matchLabels"].items() <= pod["metadata"]["labels"].items()
+        assert c["labelSelector"]["matchLabels"] == deploy["spec"]["selector"]["matchLabels"]
 
 
 def test_service_monitor_selects_one_service_by_port_name() -> None:

@@ -53,8 +53,9 @@ def test_connections_are_bounded_and_idle_ones_time_out(registry):
     server, _ = start_metrics_server(0, registry=registry, max_connections=20, idle_timeout_s=0.5)
     try:
         idle = [socket.create_connection(("127.0.0.1", server.server_port)) for _ in range(30)]
-        _until(lambda: server.open + server.refused == 30, "not all connections were seen")
-        assert server.refused == 10 and server.open == 20
+        _until(lambda: server.open + server.shed == 30, "not all connections were seen")
+        # beyond the cap the oldest idle ones are shed, not the new ones refused
+        assert server.shed == 10 and server.refused == 0 and server.open == 20
         _until(lambda: server.open == 0, "idle connections were never closed")
         assert "insight_probe_total 3.0" in _scrape(server.server_port)
         for s in idle:
