@@ -40,6 +40,69 @@ DEFAULT_DEADLINE_S = 0.05
 UNANSWERED_CODES = frozenset({"UNAVAILABLE", "DEADLINE_EXCEEDED", "RESOURCE_EXHAUSTED", "CANCELLED",
                               "INTERNAL", "UNKNOWN", "ABORTED"})
 
+# The causes a client reports in `StepRequest.client_fail_safes` (and the sidecar's
+# insight_client_fail_safes_total{reason} label values): the gRPC status code names, and "other"
+# for anything else, so that no client can grow the sidecar's label sets.
+CLIENT_FAIL_SAFE_CAUSES: tuple[str, ...] = (
+    "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND", "ALREADY_EXISTS",
+    "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED", "OUT_OF_RANGE",
+    "UNIMPLEMENTED", "INTERNAL", "UNAVAILABLE", "DATA_LOSS", "UNAUTHENTICATED", "other")
+# At most this many per cause and request (the sidecar refuses more); a larger backlog goes out
+# over the next requests.
+MAX_CLIENT_FAIL_SAFE_COUNT = 1_000_000
+MAX_CLIENT_FAIL_SAFE_ENTRIES = 32
+
+
+def fail_safe_cause(code: str) -> str:
+    """A status code as a reported cause: itself when known, else "other"."""
+    return code if code in CLIENT_FAIL_SAFE_CAUSES else "other"
+
+
+class ClientFailSafes:
+    """The client's fail-safe and refused decisions by cause, and those the sidecar has not yet
+    been told of.
+
+    `counts` is this process's tally of fail-safe decisions (`reason="fail_safe"`) by cause
+    (refusals are in `Rejections`). `pending` holds both kinds not yet reported: `attach` moves them
+    onto an outgoing request, `restore` puts a request's back when it was not accepted (a refusal,
+    a timeout: the sidecar counts a step's report only when it accepts the step). Moving rather than
+    copying means concurrent requests (a client's streams share it) never report a decision twice.
+    A reply lost after the sidecar accepted the step (a deadline hit on the way back) reports it
+    again: at least once, not exactly once.
+    """
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+        self.pending: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def note(self, code: str, fail_safe: bool) -> None:
+        cause = fail_safe_cause(code)
+        with self._lock:
+            if fail_safe:
+                self.counts[cause] += 1
+            self.pending[cause] += 1
+
+    def attach(self, request: pb.StepRequest) -> None:
+        del request.client_fail_safes[:]  # a request object sent again carries only new counts
+        with self._lock:
+            for cause in sorted(self.pending):
+                n = min(self.pending[cause], MAX_CLIENT_FAIL_SAFE_COUNT)
+                request.client_fail_safes.add(cause=cause, count=n)
+                self.pending[cause] -= n
+            self.pending = +self.pending  # drop zeros
+
+    def restore(self, request: pb.StepRequest) -> None:
+        with self._lock:
+            for entry in request.client_fail_safes:
+                self.pending[fail_safe_cause(entry.cause)] += entry.count
+        del request.client_fail_safes[:]  # not sent again with this object
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
 _REASONS = {pb.REASON_MODEL: "model", pb.REASON_DECODE_FAILURE: "decode_failure",
             pb.REASON_FAIL_SAFE: "fail_safe"}
 
@@ -174,15 +237,28 @@ class StepDecider:
         self.strict = bool(strict)  # raise RequestRejected for a refusal (development)
         self.episodes = episodes or EpisodeStates()
         self.rejections = Rejections()
+        self.reports = ClientFailSafes()  # fail-safes by cause, and what the sidecar is yet to hear
+
+    @property
+    def fail_safes(self) -> Counter[str]:
+        """This client's fail-safe decisions by cause (the status code: DEADLINE_EXCEEDED, ...)."""
+        return self.reports.counts
 
     def prepare(self, request: pb.StepRequest) -> None:
         self.episodes.fill(request)
+        self.reports.attach(request)
 
     def answered(self, request: pb.StepRequest, reply: pb.StepReply, latency_s: float) -> HelpDecision:
-        self.episodes.learn(request, reply)
+        self.episodes.learn(request, reply)  # accepted: the request's report was counted
         return from_reply(reply, latency_s)
 
+    def unsent(self, request: pb.StepRequest) -> None:
+        """The request was not accepted: its report goes out with the next one."""
+        self.reports.restore(request)
+
     def failed(self, request: pb.StepRequest, code: str, message: str, latency_s: float) -> HelpDecision:
+        self.reports.restore(request)
+        self.reports.note(code, fail_safe=code in UNANSWERED_CODES)
         return from_failure(request, self.fail_safe, code, message, latency_s, self.rejections, self.strict)
 
 

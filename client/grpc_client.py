@@ -172,7 +172,11 @@ class HelpClient(DecidingClient):
 
     def score(self, request: pb.StepRequest) -> pb.StepReply:
         self.decider.prepare(request)
-        reply = self.stub.ScoreStep(request, timeout=self.deadline_s)
+        try:
+            reply = self.stub.ScoreStep(request, timeout=self.deadline_s)
+        except grpc.RpcError:
+            self.decider.unsent(request)
+            raise
         self.decider.episodes.learn(request, reply)
         return reply
 

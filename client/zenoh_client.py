@@ -179,8 +179,12 @@ class ZenohHelpClient(DecidingClient):
 
     def score(self, request: pb.StepRequest) -> pb.StepReply:
         self.decider.prepare(request)
-        data = self._get(f"{self.prefix}/{request.robot_id}/score", request.SerializeToString())
-        reply = unwrap(pb.ZenohReply.FromString(data))
+        try:
+            data = self._get(f"{self.prefix}/{request.robot_id}/score", request.SerializeToString())
+            reply = unwrap(pb.ZenohReply.FromString(data))
+        except Exception:
+            self.decider.unsent(request)
+            raise
         self.decider.episodes.learn(request, reply)
         return reply
 

@@ -74,6 +74,9 @@ class Metrics:
         self._model_labels: tuple[str, str] | None = None
         self.reloads = Counter("insight_model_reloads", "Model reload attempts, by result (ok, failure)",
                                ["result"], **r)
+        self.client_fail_safes = Counter(
+            "insight_client_fail_safes", "Robots' own fail-safe and refused decisions, by cause (the "
+            "status code; reported with their next accepted step)", ["reason"], **r)
         self.serving = Gauge("insight_serving", "1 while a model is loaded and new work is taken, "
                              "0 while draining", multiprocess_mode="livemin", **r)
         self._robot_cap = robot_label_cap
@@ -92,6 +95,7 @@ class Metrics:
     def _known_children(self) -> dict:
         """Each labelled family with one label of a fixed set, and that set."""
         # Imported here: service.py imports this module (and owns REASONS and OUTCOMES).
+        from insight_client.decision import CLIENT_FAIL_SAFE_CAUSES
         from insight_core.checkpoint import OUT_OF_RANGE_REASONS
         from insight_server.errors import REJECT_REASONS
         from insight_server.service import OUTCOMES, REASONS
@@ -100,7 +104,7 @@ class Metrics:
                 self.help_triggers: REASONS, self.rejected: REJECT_REASONS,
                 self.episodes: OUTCOMES, self.time_to_first_help: OUTCOMES,
                 self.episode_triggers: OUTCOMES, self.out_of_range: OUT_OF_RANGE_REASONS,
-                self.reloads: RELOAD_RESULTS}
+                self.reloads: RELOAD_RESULTS, self.client_fail_safes: CLIENT_FAIL_SAFE_CAUSES}
 
     def set_model(self, version: str, kind: str) -> None:
         if self._model_labels is not None and self._model_labels != (version, kind):

@@ -56,6 +56,9 @@ class StepInput:
     form: str  # one of FORMS
     arrays: Mapping[str, np.ndarray]  # the form's arrays by name, float32, shapes as sent
     episode_state: bytes = b""  # the previous reply's sealed state (empty at step 0)
+    # the robot's own fail-safe / refused decisions since its last accepted step: ((cause, n), ...),
+    # causes already bounded to CLIENT_FAIL_SAFE_CAUSES (wire.client_fail_safes_from_proto)
+    client_fail_safes: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         check_id(self.robot_id, "robot_id")

@@ -202,6 +202,8 @@ class ScoringCore:
         if result.help:
             self.metrics.help_triggers.labels(result.reason).inc()
         self.metrics.score_duration.labels(transport).observe(result.server_seconds)
+        for cause, n in step.client_fail_safes:  # the robot's own fail-safes: counted once accepted
+            self.metrics.client_fail_safes.labels(cause).inc(n)
         return result
 
     def start_episode(self, robot_id: str, episode_id: str, task: str = "") -> tuple[EpisodeState, bytes]:

@@ -10,6 +10,11 @@ import math
 
 import numpy as np
 
+from insight_client.decision import (
+    MAX_CLIENT_FAIL_SAFE_COUNT,
+    MAX_CLIENT_FAIL_SAFE_ENTRIES,
+    fail_safe_cause,
+)
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
 from insight_core.scoring import Scorer
@@ -56,7 +61,24 @@ def step_from_proto(req: pb.StepRequest) -> StepInput:
         if body.HasField(name):
             arrays[name] = decode_array(getattr(body, name), f"{form}.{name}", _RANK[name])
     return StepInput(req.robot_id, req.episode_id, req.step_index, req.task, req.decode_failed,
-                     form, arrays, req.episode_state)
+                     form, arrays, req.episode_state, client_fail_safes_from_proto(req))
+
+
+def client_fail_safes_from_proto(req: pb.StepRequest) -> tuple[tuple[str, int], ...]:
+    """The robot's report of its own fail-safes, summed by cause (unknown causes as "other");
+    too many entries or an absurd count refuse the step, naming the field."""
+    entries = req.client_fail_safes
+    if len(entries) > MAX_CLIENT_FAIL_SAFE_ENTRIES:
+        raise InsightError("client_fail_safes", f"at most {MAX_CLIENT_FAIL_SAFE_ENTRIES} entries",
+                           f"{len(entries)} entries")
+    counts: dict[str, int] = {}
+    for i, entry in enumerate(entries):
+        if entry.count > MAX_CLIENT_FAIL_SAFE_COUNT:
+            raise InsightError(f"client_fail_safes[{i}].count", f"at most {MAX_CLIENT_FAIL_SAFE_COUNT}",
+                               entry.count)
+        cause = fail_safe_cause(entry.cause)
+        counts[cause] = counts.get(cause, 0) + entry.count
+    return tuple((c, n) for c, n in counts.items() if n)
 
 
 def episode_to_proto(state: EpisodeState) -> pb.EpisodeState:

@@ -12,6 +12,7 @@ import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
+from insight_client.decision import CLIENT_FAIL_SAFE_CAUSES
 from insight_core.checkpoint import OUT_OF_RANGE_REASONS
 from insight_server import errors, service
 from insight_server.metrics import RELOAD_RESULTS, TRANSPORTS, Metrics
@@ -31,6 +32,7 @@ KNOWN = {
     "insight_episode_triggers": ("insight_episode_triggers_count", "outcome", service.OUTCOMES),
     "insight_out_of_range_steps": ("insight_out_of_range_steps_total", "reason", OUT_OF_RANGE_REASONS),
     "insight_model_reloads": ("insight_model_reloads_total", "result", RELOAD_RESULTS),
+    "insight_client_fail_safes": ("insight_client_fail_safes_total", "reason", CLIENT_FAIL_SAFE_CAUSES),
 }
 
 

@@ -124,3 +124,23 @@ groups:
             insight_out_of_range_steps_total by reason and `insight checkpoint info` (provenance
             token_range) tell which side; serve a model trained on this policy's steps (record
             with --record, label, train and promote: docs/flywheel.md).
+      - alert: InsightClientFailSafesHigh
+        # More than 2% of the fleet's step decisions over 10 minutes were the robots' own
+        # fail-safes or refusals (reported with each robot's next accepted step), for 10 minutes.
+        expr: >-
+          sum(rate(insight_client_fail_safes_total[10m]))
+            / (sum(rate(insight_steps_scored_total[10m])) + sum(rate(insight_client_fail_safes_total[10m])))
+            > 0.02
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of robot decisions were client-side fail-safes"
+          description: >-
+            Robots decided without the sidecar's answer (deadline exceeded, unavailable,
+            overloaded) or were refused; the sidecar's own metrics do not see these steps.
+          runbook: >-
+            insight_client_fail_safes_total by reason: DEADLINE_EXCEEDED means the client deadline
+            is too tight for the latency (check score latency and the robots' network),
+            UNAVAILABLE or RESOURCE_EXHAUSTED mean replicas are down or overloaded (scale out), a
+            refusal code means a client sends bad requests.

@@ -294,3 +294,29 @@ tests:
         alertname: InsightStepsOutsideModelRange
         exp_alerts: []
 
+
+  # From minute 10 to 40, 10 of every 110 robot decisions are client-side fail-safes.
+  - interval: 1m
+    input_series:
+      - series: 'insight_steps_scored_total{transport="grpc", instance="a"}'
+        values: '0+6000x60'
+      - series: 'insight_client_fail_safes_total{reason="DEADLINE_EXCEEDED", instance="a"}'
+        values: '0x10 0+600x30 18000x20'
+      - series: 'insight_client_fail_safes_total{reason="UNAVAILABLE", instance="a"}'
+        values: '0x60'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: InsightClientFailSafesHigh
+        exp_alerts: []
+      - eval_time: 35m
+        alertname: InsightClientFailSafesHigh
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              description: "Robots decided without the sidecar's answer (deadline exceeded, unavailable, overloaded) or were refused; the sidecar's own metrics do not see these steps."
+              runbook: "insight_client_fail_safes_total by reason: DEADLINE_EXCEEDED means the client deadline is too tight for the latency (check score latency and the robots' network), UNAVAILABLE or RESOURCE_EXHAUSTED mean replicas are down or overloaded (scale out), a refusal code means a client sends bad requests."
+              summary: "9.091% of robot decisions were client-side fail-safes"
+      - eval_time: 55m
+        alertname: InsightClientFailSafesHigh
+        exp_alerts: []

@@ -82,7 +82,7 @@ class TopKLogits(_message.Message):
     def __init__(self, logits: _Optional[_Union[FloatArray, _Mapping]] = ..., chosen_logit: _Optional[_Union[FloatArray, _Mapping]] = ...) -> None: ...
 
 class StepRequest(_message.Message):
-    __slots__ = ("robot_id", "episode_id", "step_index", "task", "decode_failed", "features", "top_k", "top_k_only", "episode_state")
+    __slots__ = ("robot_id", "episode_id", "step_index", "task", "decode_failed", "features", "top_k", "top_k_only", "episode_state", "client_fail_safes")
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +92,7 @@ class StepRequest(_message.Message):
     TOP_K_FIELD_NUMBER: _ClassVar[int]
     TOP_K_ONLY_FIELD_NUMBER: _ClassVar[int]
     EPISODE_STATE_FIELD_NUMBER: _ClassVar[int]
+    CLIENT_FAIL_SAFES_FIELD_NUMBER: _ClassVar[int]
     robot_id: str
     episode_id: str
     step_index: int
@@ -101,7 +102,16 @@ class StepRequest(_message.Message):
     top_k: TopKStats
     top_k_only: TopKLogits
     episode_state: bytes
-    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., task: _Optional[str] = ..., decode_failed: _Optional[bool] = ..., features: _Optional[_Union[Features, _Mapping]] = ..., top_k: _Optional[_Union[TopKStats, _Mapping]] = ..., top_k_only: _Optional[_Union[TopKLogits, _Mapping]] = ..., episode_state: _Optional[bytes] = ...) -> None: ...
+    client_fail_safes: _containers.RepeatedCompositeFieldContainer[ClientFailSafe]
+    def __init__(self, robot_id: _Optional[str] = ..., episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., task: _Optional[str] = ..., decode_failed: _Optional[bool] = ..., features: _Optional[_Union[Features, _Mapping]] = ..., top_k: _Optional[_Union[TopKStats, _Mapping]] = ..., top_k_only: _Optional[_Union[TopKLogits, _Mapping]] = ..., episode_state: _Optional[bytes] = ..., client_fail_safes: _Optional[_Iterable[_Union[ClientFailSafe, _Mapping]]] = ...) -> None: ...
+
+class ClientFailSafe(_message.Message):
+    __slots__ = ("cause", "count")
+    CAUSE_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    cause: str
+    count: int
+    def __init__(self, cause: _Optional[str] = ..., count: _Optional[int] = ...) -> None: ...
 
 class EpisodeState(_message.Message):
     __slots__ = ("steps", "flags", "first_help_step", "pooled_logit")
