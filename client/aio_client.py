@@ -89,8 +89,15 @@ class AsyncHelpClient(DecidingClient):
         return summary
 
     async def score(self, request: pb.StepRequest) -> pb.StepReply:
-        """The plain RPC (raises grpc.aio.AioRpcError)."""
-        return await self.stub.ScoreStep(request, timeout=self.deadline_s, metadata=self.metadata)
+        """The plain RPC (raises grpc.aio.AioRpcError), carrying the episode's state as `decide` does."""
+        self.decider.prepare(request)
+        try:
+            reply = await self.stub.ScoreStep(request, timeout=self.deadline_s, metadata=self.metadata)
+        except grpc.RpcError:
+            self.decider.unsent(request)
+            raise
+        self.decider.accepted(request, reply)
+        return reply
 
     async def close(self) -> None:
         await self.channel.close()

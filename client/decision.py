@@ -248,8 +248,12 @@ class StepDecider:
         self.episodes.fill(request)
         self.reports.attach(request)
 
+    def accepted(self, request: pb.StepRequest, reply: pb.StepReply) -> None:
+        """The sidecar answered: keep the episode's next state (the request's report was counted)."""
+        self.episodes.learn(request, reply)
+
     def answered(self, request: pb.StepRequest, reply: pb.StepReply, latency_s: float) -> HelpDecision:
-        self.episodes.learn(request, reply)  # accepted: the request's report was counted
+        self.accepted(request, reply)
         return from_reply(reply, latency_s)
 
     def unsent(self, request: pb.StepRequest) -> None:

@@ -177,7 +177,7 @@ class HelpClient(DecidingClient):
         except grpc.RpcError:
             self.decider.unsent(request)
             raise
-        self.decider.episodes.learn(request, reply)
+        self.decider.accepted(request, reply)
         return reply
 
     def stream(self, requests: Iterable[pb.StepRequest],
@@ -198,7 +198,7 @@ class HelpClient(DecidingClient):
 
         try:
             for reply in self.stub.StreamSteps(outgoing(), timeout=timeout_s):
-                self.decider.episodes.learn(sent.get(), reply)
+                self.decider.accepted(sent.get(), reply)
                 answered.release()
                 yield reply
         finally:

@@ -185,7 +185,7 @@ class ZenohHelpClient(DecidingClient):
         except Exception:
             self.decider.unsent(request)
             raise
-        self.decider.episodes.learn(request, reply)
+        self.decider.accepted(request, reply)
         return reply
 
     def publish(self, request: pb.StepRequest) -> None:
