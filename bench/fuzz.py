@@ -238,7 +238,7 @@ def fuzz_zenoh(endpoint: str, n: int, rng: np.random.Generator, tally: Tally) ->
 
 def openpi_frame(rng: np.random.Generator) -> bytes | str:
     """A websocket frame: random bytes, text, or a msgpack observation with fuzzed token arrays."""
-    from insight_client.openpi_msgpack import packb
+    from insight_client.openpi.msgpack import packb
 
     kind = rng.random()
     if kind < 0.2:
@@ -288,7 +288,7 @@ def fuzz_openpi(port: int, n: int, rng: np.random.Generator, tally: Tally) -> No
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    from insight_client.openpi_msgpack import unpackb
+    from insight_client.openpi.msgpack import unpackb
 
     sent = 0
     while sent < n:
@@ -327,8 +327,8 @@ class Sidecar:
         from prometheus_client import CollectorRegistry
 
         from insight_client.grpc_client import HelpClient
-        from insight_client.openpi_policy import HelpGatedPolicy
-        from insight_client.openpi_server import PolicyServer
+        from insight_client.openpi.policy import HelpGatedPolicy
+        from insight_client.openpi.server import PolicyServer
         from insight_core.checkpoint import CheckpointMeta, save_checkpoint
         from insight_core.models import ModelConfig, build_model
         from insight_core.scoring import Scorer

@@ -102,8 +102,8 @@ def demo_policy(folder: str | None) -> Path:
 
 def _demo(args: argparse.Namespace) -> int:
     from insight_client.grpc_client import HelpClient
-    from insight_client.openpi_policy import HelpGatedPolicy
-    from insight_client.openpi_server import PolicyServer
+    from insight_client.openpi.policy import HelpGatedPolicy
+    from insight_client.openpi.server import PolicyServer
     from insight_core.default_model import shipped_checkpoint
     from insight_server.process import spawn_sidecar
     from insight_sim.demo.policy import MetaWorldPolicy

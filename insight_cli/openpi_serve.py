@@ -65,8 +65,8 @@ def _kwargs(pairs: list[str]) -> dict[str, str]:
 
 def _serve(args: argparse.Namespace) -> int:
     from insight_client.net import read_token, read_tokens
-    from insight_client.openpi_policy import HelpGatedPolicy
-    from insight_client.openpi_server import PolicyServer, server_ssl_context
+    from insight_client.openpi.policy import HelpGatedPolicy
+    from insight_client.openpi.server import PolicyServer, server_ssl_context
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     policy = load_factory(args.policy)(**_kwargs(args.policy_arg))

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from insight_client.grpc_client import HelpClient
-from insight_client.openpi_msgpack import packb, unpackb
-from insight_client.openpi_policy import HELP_FIELDS, HelpGatedPolicy
-from insight_client.openpi_server import PolicyServer
+from insight_client.openpi.msgpack import packb, unpackb
+from insight_client.openpi.policy import HELP_FIELDS, HelpGatedPolicy
+from insight_client.openpi.server import PolicyServer
 from insight_core.errors import InsightError
 from tests.client.conftest import free_port
 from tests.client.scripted_policy import make

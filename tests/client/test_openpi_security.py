@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry
 
-from insight_client.openpi_msgpack import packb, unpackb
-from insight_client.openpi_policy import HelpGatedPolicy
-from insight_client.openpi_server import PolicyServer, server_ssl_context
+from insight_client.openpi.msgpack import packb, unpackb
+from insight_client.openpi.policy import HelpGatedPolicy
+from insight_client.openpi.server import PolicyServer, server_ssl_context
 from insight_client.zenoh_client import ZenohHelpClient
 from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
@@ -198,7 +198,7 @@ def test_a_frame_that_does_not_decode_is_a_one_line_error_frame_never_a_tracebac
     """An integer over its dtype's range (an OverflowError inside numpy before) and other
     malformed msgpack-numpy frames: each an error frame naming the field, then close 1011, counted
     as a bad frame, logged as one line without a traceback; the server goes on serving."""
-    caplog.set_level(logging.INFO, logger="insight_client.openpi_server")
+    caplog.set_level(logging.INFO, logger="insight_client.openpi.server")
     frames = [*_raw_bad_frames(), (b"\x93\x01\x02\x03", "observation"), ("a text frame", "observation")]
     server = PolicyServer(HelpGatedPolicy(make(), decider), "127.0.0.1", 0)
     with server.running() as port:
@@ -217,7 +217,7 @@ def test_a_frame_that_does_not_decode_is_a_one_line_error_frame_never_a_tracebac
             ws.send(packb(OBS))
             assert unpackb(ws.recv())["insight_scored"]
     assert server.rejected["bad_frame"] == len(frames)
-    records = [r for r in caplog.records if r.name == "insight_client.openpi_server"]
+    records = [r for r in caplog.records if r.name == "insight_client.openpi.server"]
     assert any(r.getMessage() == "frame refused" for r in records)
     assert not any(r.exc_info or r.levelno >= logging.ERROR for r in records)
     assert "Traceback" not in caplog.text and "policy inference failed" not in caplog.text

@@ -12,7 +12,7 @@ import torch
 
 from insight_client.logits import top_k_payload
 from insight_client.logits_torch import top_k_payload_torch
-from insight_client.openpi_contract import features_from_openpi, openpi_request
+from insight_client.openpi.contract import features_from_openpi, openpi_request
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.errors import InsightError
 from insight_core.features import features_from_logits, features_from_topk

@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from insight_client.grpc_client import HelpClient
-from insight_client.openpi_policy import HelpGatedPolicy
-from insight_client.openpi_server import PolicyServer
+from insight_client.openpi.policy import HelpGatedPolicy
+from insight_client.openpi.server import PolicyServer
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 

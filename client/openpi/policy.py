@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 from insight_client.decision import HelpDecision
-from insight_client.openpi_contract import OPENPI_KEYS, openpi_request
+from insight_client.openpi.contract import OPENPI_KEYS, openpi_request
 from insight_client.payload import top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError

@@ -2,7 +2,7 @@
 
 Speaks what openpi-client's `WebsocketClientPolicy` expects: on connect the policy's metadata is
 sent first; then each binary frame is an observation and each reply an action dict (msgpack with
-numpy arrays, `insight_client.openpi_msgpack`), no compression; every reply carries
+numpy arrays, `insight_client.openpi.msgpack`), no compression; every reply carries
 `server_timing: {infer_ms, prev_total_ms}` (the latter from the second reply on). Plain HTTP
 `GET /healthz` answers `200 OK`. On an exception the error is sent as a text frame (the client
 raises it) and the socket is closed with 1011; unlike openpi's server the frame carries the
@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from insight_client.net import bearer, is_loopback, token_ok
-from insight_client.openpi_msgpack import packb, unpackb
+from insight_client.openpi.msgpack import packb, unpackb
 from insight_core.errors import InsightError
 
 # Largest observation frame (openpi observations: a few camera images, well under this).
