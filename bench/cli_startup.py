@@ -53,7 +53,7 @@ def baseline_tree(rev: str, dest: Path) -> tuple[Path, Path, dict[str, str]]:
     """`rev`'s entry point, its tree (under `dest`), and an environment in which its packages import.
 
     insight_core (and insight_cli, after the split) come from the working directory (the tree);
-    the folders whose import names differ (server/, client/, sim/) are linked under their names
+    the folders whose import names differ (server/, client/, sim/, fleet/) are linked under their names
     on PYTHONPATH, ahead of this checkout's editable install.
     """
     tree, links = dest / "tree", dest / "links"
@@ -63,7 +63,8 @@ def baseline_tree(rev: str, dest: Path) -> tuple[Path, Path, dict[str, str]]:
                              check=True).stdout
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(tree, filter="data")
-    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_sim", "sim")):
+    for name, folder in (("insight_server", "server"), ("insight_client", "client"), ("insight_sim", "sim"),
+                         ("insight_fleet", "fleet")):
         if (tree / folder).is_dir():
             (links / name).symlink_to(tree / folder)
     main_py = tree / "insight_cli" / "main.py"

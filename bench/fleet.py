@@ -50,7 +50,7 @@ from insight_core.models import ModelConfig, build_model
 from insight_core.research.datasets import write_dataset
 from insight_core.research.synthetic import synthetic_replay_dataset
 from insight_core.scoring import Scorer
-from insight_server.process import spawn_sidecar
+from insight_fleet.process import spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -40,10 +40,10 @@ from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
+from insight_fleet.process import spawn_sidecar
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
 from insight_server.payload import StepInput
-from insight_server.process import spawn_sidecar
 from insight_server.service import ScoringCore
 
 ACTION_TOKENS = 64

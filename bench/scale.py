@@ -57,8 +57,8 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from insight_core.research.datasets import write_dataset
 from insight_core.research.synthetic import synthetic_replay_dataset
+from insight_fleet.process import SidecarProcess, spawn_sidecar
 from insight_server.episode_state import EpisodeState, StateKeys
-from insight_server.process import SidecarProcess, spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if os.access("/usr/sbin/nginx", os.X_OK) else None)

@@ -105,7 +105,7 @@ def _demo(args: argparse.Namespace) -> int:
     from insight_client.openpi.policy import HelpGatedPolicy
     from insight_client.openpi.server import PolicyServer
     from insight_core.default_model import shipped_checkpoint
-    from insight_server.process import spawn_sidecar
+    from insight_fleet.process import spawn_sidecar
     from insight_sim.demo.policy import MetaWorldPolicy
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")

@@ -41,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _fleet(args: argparse.Namespace) -> int:
-    from insight_server.fleet import FleetConfig, run_fleet
+    from insight_fleet.loadgen import FleetConfig, run_fleet
 
     report = run_fleet(
         FleetConfig(

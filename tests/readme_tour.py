@@ -5,7 +5,7 @@ as a script by a fresh venv's python, so it needs nothing but the project).
 
 The bash blocks between `<!-- tour:begin` and `<!-- tour:end -->` in README.md: the first holds
 `insight serve`, which becomes a real sidecar child of this interpreter on port 0
-(`insight_server.process.spawn_sidecar`); the other lines run in a shell, in WORKDIR holding a
+(`insight_fleet.process.spawn_sidecar`); the other lines run in a shell, in WORKDIR holding a
 copy of `examples/data/`, with the README's default addresses replaced by the child's. The
 `insight` on PATH runs them (the one beside this interpreter first).
 """
@@ -33,7 +33,7 @@ def tour_blocks(text: str) -> list[list[str]]:
 
 def run_tour(workdir: Path) -> list[str]:
     """Each tour command's stdout, in order; raises if one fails."""
-    from insight_server.process import spawn_sidecar
+    from insight_fleet.process import spawn_sidecar
 
     (serve,), commands = tour_blocks(README.read_text())
     argv = shlex.split(serve)

@@ -1,9 +1,15 @@
 """Imports point one way (docs/architecture.md, the package map):
 
-    insight_cli  ->  insight_server, insight_sim, insight_client, insight_core.research, insight_core
+    insight_cli  ->  insight_fleet, insight_server, insight_sim, insight_client, insight_core.research,
+                     insight_core
+    insight_fleet  ->  insight_server, insight_client, insight_core.research, insight_core
     insight_core.research  ->  insight_core (the runtime)        insight_sim  ->  insight_core.research
-    insight_server  ->  insight_core, insight_client (its fleet simulator also insight_core.research)
+    insight_server  ->  insight_core, insight_client (the generated proto; the clients its probe drives)
     insight_client  ->  insight_core.contract, insight_core.errors   insight_sim.demo  ->  insight_client
+
+Nothing of the product imports insight_fleet (the load generator, the child-process helpers) but
+insight_cli (`insight fleet`, `insight demo`): each package's rule below leaves it out. Benchmarks
+and tests may use it.
 
 Checked on the source's import statements (ast), function-level imports included. Every module of
 insight_core is named in RUNTIME or RESEARCH, so a new module has to be placed on the map.
@@ -26,8 +32,8 @@ RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batche
             "promote")
 # The robot SDK may use these two runtime modules and nothing else of the project's.
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors")
-# The one server module that may use the research pipeline: the load generator replays datasets.
-SERVER_RESEARCH_USERS = ("fleet",)
+# What of the project's the load generator and the child-process helpers may use.
+FLEET_MAY_USE = ("insight_fleet", "insight_server", "insight_client", "insight_core")
 
 
 def imported(path: Path) -> set[str]:
@@ -83,12 +89,18 @@ def test_robot_sdk_imports_only_itself_and_the_contract(path: Path) -> None:
 
 
 @pytest.mark.parametrize("path", modules("server"), ids=ids)
-def test_server_imports_no_research_on_the_service_path(path: Path) -> None:
+def test_server_imports_the_core_and_the_sdk_only(path: Path) -> None:
     names = project(imported(path))
-    assert not {n for n in names if under(n, "insight_cli", "insight_sim")}, sorted(names)
-    if path.stem not in SERVER_RESEARCH_USERS:
-        bad = {n for n in names if under(n, "insight_core.research")}
-        assert not bad, f"{ids(path)} (sidecar) imports research modules {sorted(bad)}"
+    bad = {n for n in names if not under(n, "insight_server", "insight_client", "insight_core")
+           or under(n, "insight_core.research")}
+    assert not bad, f"{ids(path)} (sidecar) imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("path", modules("fleet"), ids=ids)
+def test_fleet_imports_the_sidecar_the_sdk_and_the_core_only(path: Path) -> None:
+    bad = {n for n in project(imported(path)) if not under(n, *FLEET_MAY_USE)}
+    assert not bad, f"{ids(path)} (fleet) imports {sorted(bad)}"
+
 
 
 @pytest.mark.parametrize("path", modules("sim"), ids=ids)
@@ -105,6 +117,6 @@ def test_the_command_table_names_only_insight_cli_modules() -> None:
     assert all(c.module.startswith("insight_cli.") and (ROOT / "insight_cli" / f"{c.module[12:]}.py").exists()
                for c in COMMANDS), [c.module for c in COMMANDS]
     # and no command module is left outside the CLI package
-    strays = [ids(p) for folder in ("insight_core", "server", "client", "sim") for p in modules(folder)
-              if "def add_parser(" in p.read_text()]
+    strays = [ids(p) for folder in ("insight_core", "server", "client", "sim", "fleet")
+              for p in modules(folder) if "def add_parser(" in p.read_text()]
     assert not strays, strays

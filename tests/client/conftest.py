@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from insight_server.process import SidecarProcess, spawn_sidecar
+from insight_fleet.process import SidecarProcess, spawn_sidecar
 from tests.server.conftest import make_steps, write_checkpoint
 
 

@@ -18,7 +18,7 @@ from insight_client.aio_client import AsyncHelpClient
 from insight_client.decision import DEFAULT_DEADLINE_S, HelpDecision, RequestRejected
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
-from insight_server.process import spawn_sidecar
+from insight_fleet.process import spawn_sidecar
 from tests.client.conftest import free_port, stopped
 from tests.server.conftest import make_steps
 

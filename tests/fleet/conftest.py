@@ -12,7 +12,7 @@ from insight_core.checkpoint import CheckpointMeta, save_checkpoint
 from insight_core.models import ModelConfig, build_model
 from insight_core.research.datasets import write_dataset
 from insight_core.research.synthetic import synthetic_replay_dataset
-from insight_server.process import spawn_sidecar as sidecar_process  # noqa: F401 (re-exported)
+from insight_fleet.process import spawn_sidecar as sidecar_process  # noqa: F401 (re-exported)
 
 
 @pytest.fixture(scope="session")

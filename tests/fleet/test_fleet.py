@@ -12,7 +12,7 @@ import pytest
 
 from insight_core.errors import InsightError
 from insight_core.research.datasets import read_dataset
-from insight_server.fleet import FleetConfig, run_fleet
+from insight_fleet.loadgen import FleetConfig, run_fleet
 
 from .conftest import sidecar_process
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from insight_core.errors import InsightError
-from insight_server.fleet import FleetConfig, check_objectives, parse_objective
+from insight_fleet.loadgen import FleetConfig, check_objectives, parse_objective
 
 from .conftest import sidecar_process
 

@@ -23,7 +23,7 @@ import yaml
 
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
-from insight_server.fleet import FleetConfig, run_fleet
+from insight_fleet.loadgen import FleetConfig, run_fleet
 
 from .conftest import sidecar_process, wait_for
 

@@ -60,8 +60,8 @@ from insight_core.default_model import default_model_path
 from insight_core.features import features_from_topk
 from insight_core.research.datasets import read_dataset
 from insight_core.scoring import Scorer
-from insight_server.fleet import step_template
-from insight_server.process import SidecarProcess, spawn_sidecar
+from insight_fleet.loadgen import step_template
+from insight_fleet.process import SidecarProcess, spawn_sidecar
 
 pytestmark = pytest.mark.slow
 

@@ -30,8 +30,8 @@ from insight_core.default_model import DEFAULT_CHECKPOINT  # noqa: E402
 from insight_core.recordings import read_recording  # noqa: E402
 from insight_core.research.datasets import merge_datasets, read_dataset, write_dataset  # noqa: E402
 from insight_core.scoring import Scorer  # noqa: E402
-from insight_server.fleet import FleetConfig, run_fleet  # noqa: E402
-from insight_server.process import spawn_sidecar  # noqa: E402
+from insight_fleet.loadgen import FleetConfig, run_fleet  # noqa: E402
+from insight_fleet.process import spawn_sidecar  # noqa: E402
 
 RATE_HZ, ROBOTS = 20.0, 2
 

@@ -27,8 +27,8 @@ from insight_core.recordings import OPEN_SUFFIX, parse_segment_name, read_record
 from insight_core.research.datasets import write_dataset
 from insight_core.research.from_recordings import dataset_from_recording
 from insight_core.research.records import EpisodeRecord, RolloutDataset, StepRecord
-from insight_server.fleet import FleetConfig, run_fleet
-from insight_server.process import spawn_sidecar
+from insight_fleet.loadgen import FleetConfig, run_fleet
+from insight_fleet.process import spawn_sidecar
 
 K = 6  # scripted episodes acknowledged before the kill
 MAX_BYTES = 1 << 20  # segments of max_bytes / 8 = 128 KiB; the run writes far less than 1 MiB (no rotation)

@@ -20,7 +20,7 @@ from insight_core.checkpoint import Threshold, load_checkpoint, save_checkpoint
 from insight_core.recordings import read_recording
 from insight_core.research.datasets import read_dataset, write_dataset
 from insight_core.scoring import Scorer
-from insight_server.process import spawn_sidecar
+from insight_fleet.process import spawn_sidecar
 
 from .conftest import recording_core
 

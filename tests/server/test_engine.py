@@ -26,10 +26,10 @@ from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.scoring import Scorer
+from insight_fleet.process import spawn_sidecar
 from insight_server.batcher import MicroBatcher
 from insight_server.errors import Overloaded
 from insight_server.metrics import Metrics
-from insight_server.process import spawn_sidecar
 
 from .conftest import free_port, serve, write_checkpoint
 

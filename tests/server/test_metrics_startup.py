@@ -14,9 +14,9 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from insight_client.decision import CLIENT_FAIL_SAFE_CAUSES
 from insight_core.checkpoint import OUT_OF_RANGE_REASONS
+from insight_fleet.process import spawn_sidecar
 from insight_server import errors, service
 from insight_server.metrics import RELOAD_RESULTS, TRANSPORTS, Metrics
-from insight_server.process import spawn_sidecar
 
 SERVER = Path(__file__).resolve().parents[2] / "server"
 

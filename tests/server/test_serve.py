@@ -62,7 +62,7 @@ def test_serve_with_no_arguments_serves_the_shipped_model(monkeypatch):
     """The README's main command: `insight serve` alone loads the embedded default model."""
     from insight_core.default_model import shipped_checkpoint
     from insight_core.scoring import Scorer
-    from insight_server.process import spawn_sidecar
+    from insight_fleet.process import spawn_sidecar
 
     assert shipped_checkpoint() is not None, "the package ships its default checkpoint"
     with spawn_sidecar(None) as sidecar, HelpClient(sidecar.grpc_address, deadline_s=1.0) as client:

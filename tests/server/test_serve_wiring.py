@@ -20,7 +20,7 @@ from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.recordings import read_recording
-from insight_server.process import spawn_sidecar
+from insight_fleet.process import spawn_sidecar
 from tests.server.certs import make_pki
 
 TOKEN = "scoring-token-0123456789abcdef"
