@@ -193,7 +193,7 @@ def step_template(step) -> pb.StepRequest:
     return payload.features_request(step.features, "", "", step.index, decode_failed=step.decode_failed)
 
 
-class Recorder:
+class LatencyTally:
     """Latencies from the send, errors by status code, help flags, late sends."""
 
     def __init__(self) -> None:
@@ -213,11 +213,11 @@ class Recorder:
         self.errors[code] += 1
 
 
-async def _control(stub, call: str, request, recorder: Recorder, timeout_s: float):
+async def _control(stub, call: str, request, tally: LatencyTally, timeout_s: float):
     try:
         return await getattr(stub, call)(request, timeout=timeout_s)
     except grpc.aio.AioRpcError as e:
-        recorder.error(f"{call}:{e.code().name}")
+        tally.error(f"{call}:{e.code().name}")
         return None
 
 
@@ -225,7 +225,7 @@ class _Unary:
     def __init__(self, stub, timeout_s: float):
         self.stub, self.timeout_s = stub, timeout_s
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: LatencyTally) -> pb.StepReply | None:
         try:
             return rec.reply(sent, await self.stub.ScoreStep(req, timeout=self.timeout_s))
         except grpc.aio.AioRpcError as e:
@@ -268,7 +268,7 @@ class _Stream:
             if not fut.done():
                 fut.set_exception(_StreamEnded(code))
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: LatencyTally) -> pb.StepReply | None:
         if self.call is None:
             # The stream's own deadline only bounds a hung sidecar; steps are timed one by one.
             self.call = self.stub.StreamSteps(timeout=self.stream_deadline_s)
@@ -303,7 +303,7 @@ class _Zenoh:
     def __init__(self, session, timeout_s: float):
         self.session, self.timeout_s = session, timeout_s
 
-    async def send(self, req: pb.StepRequest, sent: float, rec: Recorder) -> pb.StepReply | None:
+    async def send(self, req: pb.StepRequest, sent: float, rec: LatencyTally) -> pb.StepReply | None:
         import zenoh
 
         loop = asyncio.get_running_loop()
@@ -344,7 +344,7 @@ async def _robot(
     control,
     t0: float,
     end: float,
-    rec: Recorder,
+    rec: LatencyTally,
 ) -> None:
     """A control loop: each step is due one period after the previous one went out (the first at
     t0) and is sent once the previous reply came back (or timed out), so a late reply delays
@@ -403,8 +403,8 @@ async def _robot(
         cycle += 1
 
 
-async def _run(cfg: FleetConfig, episodes) -> tuple[Recorder, float]:
-    rec = Recorder()
+async def _run(cfg: FleetConfig, episodes) -> tuple[LatencyTally, float]:
+    rec = LatencyTally()
     channels: list[grpc.aio.Channel] = []
     zenoh_session = None
 
