@@ -332,7 +332,8 @@ class Sidecar:
         from insight_core.checkpoint import CheckpointMeta, save_checkpoint
         from insight_core.models import ModelConfig, build_model
         from insight_core.scoring import Scorer
-        from insight_server.grpc_server import GrpcOptions, build_grpc_server
+        from insight_server.config import GrpcOptions
+        from insight_server.grpc_server import build_grpc_server
         from insight_server.metrics import Metrics
         from insight_server.models import ModelHolder
         from insight_server.service import ScoringCore

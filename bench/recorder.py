@@ -32,12 +32,13 @@ from insight_client.payload import features_request
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
-from insight_server.grpc_server import GrpcOptions, build_grpc_server
+from insight_server.config import CoreConfig, GrpcOptions
+from insight_server.grpc_server import build_grpc_server
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
 from insight_server.payload import StepInput
 from insight_server.recorder import Recorder
-from insight_server.service import CoreConfig, ScoringCore
+from insight_server.service import ScoringCore
 
 
 def _features(rng: np.random.Generator, t: int = 64) -> np.ndarray:

@@ -114,7 +114,8 @@ from insight_core.scoring import Scorer
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
 from insight_server.payload import StepInput
-from insight_server.service import CoreConfig, ScoringCore
+from insight_server.config import CoreConfig
+from insight_server.service import ScoringCore
 torch.set_num_threads(1)
 scorer = Scorer.from_checkpoint(default_model_path(), "eager")
 metrics = Metrics(CollectorRegistry())

@@ -1,10 +1,15 @@
 """`insight serve` settings: one frozen dataclass, filled from defaults < TOML file < INSIGHT_*
 environment variables < command-line flags (the flags are generated from the fields).
+
+`ServeConfig` hands the scoring core and the gRPC server their own option classes (`CoreConfig`,
+`GrpcOptions`), defined here beside it: the transports and the core import their options from this
+module, and this module imports none of them (nor grpc or torch, so `insight --help` stays light).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import tomllib
@@ -17,10 +22,6 @@ from typing import Any
 from insight_core.config_io import from_dict
 from insight_core.errors import InsightError
 
-if typing.TYPE_CHECKING:
-    from insight_server.grpc_server import GrpcOptions
-    from insight_server.service import CoreConfig
-
 DISABLED = "none"
 ZENOH_LINKS = ("tcp", "udp", "tls", "quic")  # link protocols a listen endpoint may name
 ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:\[\]#]+):"
@@ -28,6 +29,75 @@ ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
 MAX_WORKERS = 254  # worker processes of one sidecar (far beyond any machine's useful count)
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Behaviour of the scoring core."""
+
+    max_batch: int = 16  # most steps in one forward pass
+    max_queue: int = 64  # most steps waiting for the model; beyond: RESOURCE_EXHAUSTED
+    max_queue_per_robot: int = 8  # most waiting steps of one robot (fairness); beyond: the same
+    batch_wait_s: float = 0.0  # extra time the batcher waits to fill a batch
+    fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
+    request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
+    keep_warm_s: float = 0.005  # idle model re-run on the latest step this often (0: off; batcher.py)
+    inline_gap_s: float = 0.002  # a lone step (this long after the previous) scores on the loop (0: off)
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_queue", "max_queue_per_robot"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InsightError(name, "an integer >= 1", v)
+        for name in ("batch_wait_s", "request_timeout_s", "keep_warm_s", "inline_gap_s"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < math.inf:
+                raise InsightError(name, "a finite number >= 0", v)
+
+
+@dataclass(frozen=True)
+class GrpcOptions:
+    """How the gRPC server listens."""
+
+    address: str = "127.0.0.1:50051"  # host:port; port 0 picks a free one
+    max_message_bytes: int = 4 * 1024 * 1024  # receive/send limit; beyond: RESOURCE_EXHAUSTED
+    max_concurrent_rpcs: int = 4096  # calls open at once (idle streams too); beyond: RESOURCE_EXHAUSTED
+    keepalive_time_s: float = 30.0  # server pings an idle connection this often
+    keepalive_timeout_s: float = 10.0  # and drops it when a ping is not answered in time
+    min_client_ping_s: float = 5.0  # clients may ping this often without being told off
+    max_connection_age_s: float = 0.0  # close a connection after this long, so clients re-resolve (0: never)
+    reflection: bool = False  # serve grpc.reflection (service discovery for grpcurl & co.)
+    so_reuseport: bool = False  # share the port with sibling worker processes
+
+    def __post_init__(self) -> None:
+        for name in ("max_message_bytes", "max_concurrent_rpcs"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InsightError(name, "an integer >= 1", v)
+        for name in ("keepalive_time_s", "keepalive_timeout_s", "min_client_ping_s"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
+                raise InsightError(name, "a number > 0", v)
+        v = self.max_connection_age_s
+        if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 2**31 / 1000:
+            raise InsightError("max_connection_age_s", "a number of seconds >= 0 (0: never)", v)
+
+    def channel_options(self) -> list[tuple[str, Any]]:
+        return [
+            ("grpc.max_receive_message_length", self.max_message_bytes),
+            ("grpc.max_send_message_length", self.max_message_bytes),
+            ("grpc.keepalive_time_ms", int(self.keepalive_time_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(self.keepalive_timeout_s * 1000)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_recv_ping_interval_without_data_ms", int(self.min_client_ping_s * 1000)),
+            ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.so_reuseport", int(self.so_reuseport)),
+        ] + ([] if not self.max_connection_age_s else [
+            # GOAWAY after this age (a client reconnects, to a pod the autoscaler added, say), and
+            # calls in flight (a robot's open stream) get as long again to finish
+            ("grpc.max_connection_age_ms", int(self.max_connection_age_s * 1000)),
+            ("grpc.max_connection_age_grace_ms", int(self.max_connection_age_s * 1000)),
+        ])
 
 
 def _f(default: Any, help_: str) -> Any:
@@ -128,16 +198,10 @@ class ServeConfig:
         self.core_config()
         self.grpc_options()
 
-    # The transports' own option classes are imported here, not at module level, so that
-    # `insight --help` works without grpc and torch.
     def core_config(self) -> CoreConfig:
-        from insight_server.service import CoreConfig
-
         return CoreConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(CoreConfig)})
 
     def grpc_options(self) -> GrpcOptions:
-        from insight_server.grpc_server import GrpcOptions
-
         return GrpcOptions(
             address=self.grpc_address if self.grpc_address != DISABLED else "127.0.0.1:0",
             max_message_bytes=self.max_message_bytes, max_concurrent_rpcs=self.max_concurrent_rpcs,

@@ -21,7 +21,6 @@ import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -33,6 +32,7 @@ from grpc_reflection.v1alpha import reflection
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
 from insight_server import wire
+from insight_server.config import GrpcOptions
 from insight_server.errors import DeadlineExceeded, Malformed
 from insight_server.models import ReloadResult
 from insight_server.service import ScoringCore
@@ -41,51 +41,6 @@ log = logging.getLogger(__name__)
 SERVICES = tuple(pb.DESCRIPTOR.services_by_name[name].full_name
                  for name in ("HelpService", "AdminService", "LabelService"))
 START_TIMEOUT_S = 30.0
-
-
-@dataclass(frozen=True)
-class GrpcOptions:
-    """How the gRPC server listens."""
-
-    address: str = "127.0.0.1:50051"  # host:port; port 0 picks a free one
-    max_message_bytes: int = 4 * 1024 * 1024  # receive/send limit; beyond: RESOURCE_EXHAUSTED
-    max_concurrent_rpcs: int = 4096  # calls open at once (idle streams too); beyond: RESOURCE_EXHAUSTED
-    keepalive_time_s: float = 30.0  # server pings an idle connection this often
-    keepalive_timeout_s: float = 10.0  # and drops it when a ping is not answered in time
-    min_client_ping_s: float = 5.0  # clients may ping this often without being told off
-    max_connection_age_s: float = 0.0  # close a connection after this long, so clients re-resolve (0: never)
-    reflection: bool = False  # serve grpc.reflection (service discovery for grpcurl & co.)
-    so_reuseport: bool = False  # share the port with sibling worker processes
-
-    def __post_init__(self) -> None:
-        for name in ("max_message_bytes", "max_concurrent_rpcs"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InsightError(name, "an integer >= 1", v)
-        for name in ("keepalive_time_s", "keepalive_timeout_s", "min_client_ping_s"):
-            v = getattr(self, name)
-            if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
-                raise InsightError(name, "a number > 0", v)
-        v = self.max_connection_age_s
-        if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 2**31 / 1000:
-            raise InsightError("max_connection_age_s", "a number of seconds >= 0 (0: never)", v)
-
-    def channel_options(self) -> list[tuple[str, Any]]:
-        return [
-            ("grpc.max_receive_message_length", self.max_message_bytes),
-            ("grpc.max_send_message_length", self.max_message_bytes),
-            ("grpc.keepalive_time_ms", int(self.keepalive_time_s * 1000)),
-            ("grpc.keepalive_timeout_ms", int(self.keepalive_timeout_s * 1000)),
-            ("grpc.keepalive_permit_without_calls", 1),
-            ("grpc.http2.min_recv_ping_interval_without_data_ms", int(self.min_client_ping_s * 1000)),
-            ("grpc.http2.max_pings_without_data", 0),
-            ("grpc.so_reuseport", int(self.so_reuseport)),
-        ] + ([] if not self.max_connection_age_s else [
-            # GOAWAY after this age (a client reconnects, to a pod the autoscaler added, say), and
-            # calls in flight (a robot's open stream) get as long again to finish
-            ("grpc.max_connection_age_ms", int(self.max_connection_age_s * 1000)),
-            ("grpc.max_connection_age_grace_ms", int(self.max_connection_age_s * 1000)),
-        ])
 
 
 class _EveryNSeconds:
@@ -257,14 +212,16 @@ class GrpcServer:
             self.thread.join(5.0)
 
 
-def build_grpc_server(core: ScoringCore, options: GrpcOptions = GrpcOptions(),
+def build_grpc_server(core: ScoringCore, options: GrpcOptions | None = None,
                       server_credentials: grpc.ServerCredentials | None = None,
                       interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
                       reload: Callable[[], ReloadResult] | None = None) -> tuple[GrpcServer, int]:
     """Build, bind and start the server on a new event-loop thread; returns it and the bound port.
 
     `server_credentials` None listens in plaintext; `interceptors` run around every call;
-    `reload` replaces `core.reload` for ReloadModel (several workers reload together)."""
+    `reload` replaces `core.reload` for ReloadModel (several workers reload together); `options`
+    None listens as `GrpcOptions()` does."""
+    options = GrpcOptions() if options is None else options
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, name="insight-grpc-loop", daemon=True)
     thread.start()

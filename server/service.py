@@ -23,6 +23,7 @@ from insight_core.errors import InsightError
 from insight_core.models import pool_episode
 from insight_core.scoring import Scorer
 from insight_server.batcher import MicroBatcher
+from insight_server.config import CoreConfig
 from insight_server.episode_state import EpisodeState, PoolFn, StateKeys
 from insight_server.errors import Failure, ModelFailure, NonFiniteScore, ShuttingDown, classify
 from insight_server.metrics import Metrics
@@ -33,30 +34,6 @@ log = logging.getLogger(__name__)
 
 OUTCOMES = ("success", "failure", "unknown")
 REASONS = ("model", "decode_failure", "fail_safe")
-
-
-@dataclass(frozen=True)
-class CoreConfig:
-    """Behaviour of the scoring core."""
-
-    max_batch: int = 16  # most steps in one forward pass
-    max_queue: int = 64  # most steps waiting for the model; beyond: RESOURCE_EXHAUSTED
-    max_queue_per_robot: int = 8  # most waiting steps of one robot (fairness); beyond: the same
-    batch_wait_s: float = 0.0  # extra time the batcher waits to fill a batch
-    fail_safe: bool = False  # a model error answers help (reason fail_safe) instead of INTERNAL
-    request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
-    keep_warm_s: float = 0.005  # idle model re-run on the latest step this often (0: off; batcher.py)
-    inline_gap_s: float = 0.002  # a lone step (this long after the previous) scores on the loop (0: off)
-
-    def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_queue_per_robot"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InsightError(name, "an integer >= 1", v)
-        for name in ("batch_wait_s", "request_timeout_s", "keep_warm_s", "inline_gap_s"):
-            v = getattr(self, name)
-            if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < math.inf:
-                raise InsightError(name, "a finite number >= 0", v)
 
 
 @dataclass(frozen=True)
@@ -114,8 +91,9 @@ class ScoringCore:
     `keys` signs and checks episode states; without them the core signs with a random key of its
     own (one process only: a restart or another worker cannot read its states)."""
 
-    def __init__(self, models: ModelHolder, metrics: Metrics, config: CoreConfig = CoreConfig(),
+    def __init__(self, models: ModelHolder, metrics: Metrics, config: CoreConfig | None = None,
                  keys: StateKeys | None = None):
+        config = CoreConfig() if config is None else config
         self.models = models
         self.metrics = metrics
         self.config = config

@@ -16,11 +16,12 @@ from prometheus_client import CollectorRegistry
 from insight_core.checkpoint import CheckpointMeta, Threshold, save_checkpoint
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
+from insight_server.config import CoreConfig, GrpcOptions
 from insight_server.episode_state import StateKeys
-from insight_server.grpc_server import GrpcOptions, GrpcServer, build_grpc_server
+from insight_server.grpc_server import GrpcServer, build_grpc_server
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
-from insight_server.service import CoreConfig, ScoringCore
+from insight_server.service import ScoringCore
 
 N_STEPS = 12
 

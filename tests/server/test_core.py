@@ -22,7 +22,7 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.checkpoint import META_FILE
 from insight_core.models import pad_steps, pool_episode
 from insight_core.scoring import Scorer
-from insight_server.service import CoreConfig
+from insight_server.config import CoreConfig
 
 from .conftest import make_steps, serve, write_checkpoint
 

@@ -27,10 +27,11 @@ from insight_core.errors import InsightError
 from insight_core.features import LOGP_FLOOR, MAX_ABS_LOGIT, feature_bounds, validate_features
 from insight_core.scoring import Scorer
 from insight_server import wire
+from insight_server.config import CoreConfig
 from insight_server.errors import classify
 from insight_server.metrics import Metrics
 from insight_server.models import ModelHolder
-from insight_server.service import CoreConfig, ScoringCore
+from insight_server.service import ScoringCore
 
 from .conftest import make_steps, write_checkpoint
 

@@ -286,7 +286,8 @@ def test_wired_into_the_real_server(pki, tmp_path):
 
     from insight_client.payload import features_request
     from insight_core.scoring import Scorer
-    from insight_server.grpc_server import GrpcOptions, build_grpc_server
+    from insight_server.config import GrpcOptions
+    from insight_server.grpc_server import build_grpc_server
     from insight_server.metrics import Metrics
     from insight_server.models import ModelHolder
     from insight_server.service import ScoringCore
