@@ -28,8 +28,8 @@ RUNTIME = ("errors", "contract", "context", "features", "features_torch", "model
            "checkpoint", "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
             "eval_config", "train", "conformal", "baselines", "metrics", "ranking_metrics", "evalstats",
-            "evaluate", "pipeline", "report", "plots", "synthetic", "from_recordings", "lerobot_io",
-            "promote")
+            "evaluate", "fold_store", "pipeline", "report", "plots", "synthetic", "from_recordings",
+            "lerobot_io", "promote")
 # The robot SDK may use these two runtime modules and nothing else of the project's.
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors")
 # What of the project's the load generator and the child-process helpers may use.

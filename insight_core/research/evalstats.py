@@ -21,7 +21,7 @@ import numpy as np
 from scipy.stats import wilcoxon
 
 from insight_core.research.eval_config import TEST_LABELS, train_labels
-from insight_core.research.evaluate import FoldPredictions
+from insight_core.research.fold_store import FoldPredictions
 from insight_core.research.metrics import (
     CLASSIFICATION,
     RANKING,

@@ -11,12 +11,11 @@ a weak test scores episodes with a known outcome, flagged when any step is.
 Folds are the project's (`episode_folds`, seeded shuffle; validation by `stratified_split`) or,
 with `splits="release"`, exactly the official release's (scikit-learn `KFold(10, shuffle=True,
 random_state=42)`, validation `StratifiedShuffleSplit(0.12, random_state=42 + fold)`).
-With an output folder each fold's predictions are written as the fold finishes
-(`OUT/folds/fold_<k>.npz` arrays + `fold_<k>.json`, no pickle) and a rerun with the same config
-and data loads finished folds instead of training them again and continues an unfinished fold's
-training from its last written epoch (`insight_core.research.train`'s state file, in the same
-folder, removed when the fold's training ends); `jobs` > 1 runs folds in parallel
-worker processes (forked; each writes its fold files, the parent reads them back).
+With an output folder each fold's predictions are written as the fold finishes and a rerun with
+the same config and data loads finished folds instead of training them again and continues an
+unfinished fold's training from its last written epoch (the files, and the keys that say whose
+they are: `insight_core.research.fold_store`); `jobs` > 1 runs folds in parallel worker
+processes (forked; each writes its fold files, the parent reads them back).
 `models_from` scores an earlier `save_models` run's fold models instead of training; with
 `ensemble` every fold scores the test set with all of them (their mean logit).
 """
@@ -24,64 +23,41 @@ worker processes (forked; each writes its fold files, the parent reads them back
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import multiprocessing
-import os
 import tempfile
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from scipy.special import expit
 from tqdm import tqdm
 
-from insight_core.checkpoint import (
-    CheckpointMeta,
-    Provenance,
-    Threshold,
-    load_checkpoint,
-    model_doc,
-    save_checkpoint,
-)
-from insight_core.config_io import config_changes, to_dict
+from insight_core.checkpoint import Threshold
 from insight_core.errors import InsightError
 from insight_core.research.batches import episode_inputs
 from insight_core.research.conformal import calibrate, step_scores
 from insight_core.research.eval_config import EvalConfig, train_labels
+from insight_core.research.fold_store import (
+    FOLDS_DIR,
+    STATE_SUFFIX,
+    FoldPredictions,
+    read_fold,
+    run_config,
+    run_fingerprint,
+    save_fold_model,
+    trained_elsewhere,
+    training_key,
+    write_fold,
+)
 from insight_core.research.records import EpisodeRecord, RolloutDataset
 from insight_core.research.splits import episode_folds, release_folds, release_validation
 from insight_core.research.train import choose_threshold, split_validation, step_logits, train_model
 from insight_core.research.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class FoldPredictions:
-    """What every method said about every test step of one fold."""
-
-    fold: int
-    test: tuple[EpisodeRecord, ...]
-    # method -> per test episode: (scores (S,) float64, the method's own flags (S,) bool, before
-    # the decode-failure rule; `flags` applies it).
-    outputs: dict[str, list[tuple[np.ndarray, np.ndarray]]]
-    # method -> its decision threshold (probability for INSIGHT, tau on the score for CP).
-    thresholds: dict[str, float]
-    seconds: float
-    # INSIGHT method -> {"epochs", "best_epoch", "seconds"} of its training.
-    training: dict[str, dict[str, float]] = field(default_factory=dict)
-
-    def flags(self, method: str, decode_failed_asks: bool) -> list[np.ndarray]:
-        """Per test episode, the method's flags, OR its decode failures when they ask for help."""
-        out = [f for _, f in self.outputs[method]]
-        if not decode_failed_asks:
-            return out
-        return [f | np.array([s.decode_failed for s in ep.steps], bool) for f, ep in zip(out, self.test)]
 
 
 def _cp_inputs(episodes: Sequence[EpisodeRecord]) -> list[tuple[list[np.ndarray], np.ndarray, int]]:
@@ -127,7 +103,7 @@ def predict_fold(
                                                             test, inputs)
                 threshold = Threshold(tc.threshold_value, "probability")
             elif config.models_from is not None:
-                model, training[method] = _trained_elsewhere(Path(config.models_from), fold, method, key)
+                model, training[method] = trained_elsewhere(Path(config.models_from), fold, method, key)
                 threshold = choose_threshold(model, val_m, tc)
             else:
                 t0 = time.perf_counter()
@@ -138,7 +114,7 @@ def predict_fold(
                 training[method] = {"epochs": len(result.history), "best_epoch": result.best_epoch,
                                     "seconds": time.perf_counter() - t0}
                 if models_dir is not None:
-                    _save_fold_model(models_dir / f"fold_{fold}", method, result, tc, contract,
+                    save_fold_model(models_dir / f"fold_{fold}", method, result, tc, contract,
                                      {"training_key": key, "training": training[method]})
             if not config.ensemble:
                 logits = step_logits(model, inputs)
@@ -174,7 +150,7 @@ def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, tes
         logits, records = [], []
         for j, (train_j, val_j) in enumerate(all_folds):
             key = training_key(method, config, *_fit_and_validation(train_j, val_j, config))
-            model, record = _trained_elsewhere(run, j, method, key)
+            model, record = trained_elsewhere(run, j, method, key)
             logits.append(step_logits(model, inputs))
             records.append(record)
         summary = {"models": float(len(records)),
@@ -183,71 +159,6 @@ def _ensemble_logits(run: Path, method: str, config: TrainConfig, all_folds, tes
                    "seconds": float(sum(r["seconds"] for r in records))}
         _ENSEMBLES[cache_key] = (np.mean(logits, axis=0), summary)
     return _ENSEMBLES[cache_key]
-
-
-FOLDS_DIR = "folds"
-STATE_SUFFIX = "training.safetensors"  # an unfinished fold's training state, beside its fold files
-
-
-def training_key(method: str, config: TrainConfig, fit: Sequence[EpisodeRecord],
-                 val: Sequence[EpisodeRecord]) -> str:
-    """Hash of what determines a fold's trained weights: the method, the training recipe (less
-    the threshold, which is chosen after training) and the fit and validation episodes."""
-    recipe = {k: v for k, v in to_dict(config).items() if k not in ("threshold", "threshold_value")}
-    recipe["model"] = model_doc(config.model)  # as insight.json: a later option at its default is left out
-    doc = {
-        "method": method,
-        "train": recipe,
-        "fit": [(ep.episode_id, len(ep.steps)) for ep in fit],
-        "val": [(ep.episode_id, len(ep.steps)) for ep in val],
-    }
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _save_fold_model(folder: Path, method: str, result, config: TrainConfig, contract, record: dict) -> None:
-    """FOLDER/<method>/ (the checkpoint) and FOLDER/<method>.json (its training key and record)."""
-    provenance = Provenance(source=f"evaluate {folder.name}", seed=config.seed,
-                            token_range=result.token_range)
-    meta = CheckpointMeta(config.model, contract, result.threshold, provenance)
-    save_checkpoint(folder / method, result.model, meta)
-    (folder / f"{method}.json").write_text(json.dumps(record, indent=1) + "\n")
-
-
-def _trained_elsewhere(run: Path, fold: int, method: str, key: str):
-    """(model, training record) of `method` in fold `fold` of an earlier `--save-models` run,
-    refused unless it was trained on the same episodes with the same recipe."""
-    record_path = run / "models" / f"fold_{fold}" / f"{method}.json"
-    if not record_path.is_file():
-        raise InsightError("models_from", f"a --save-models run folder holding {record_path}", "no such file")
-    try:
-        record = json.loads(record_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InsightError(str(record_path), "a JSON training record", f"invalid JSON ({exc.msg})") from None
-    if not isinstance(record, dict) or record.get("training_key") != key:
-        raise InsightError(
-            str(record_path),
-            "a model trained on this fold's episodes with this recipe (same data, splits, folds, seed)",
-            "one trained on other episodes or with another recipe",
-        )
-    model, _ = load_checkpoint(run / "models" / f"fold_{fold}" / method)
-    return model, record["training"]
-
-
-def run_config(config: EvalConfig) -> dict:
-    """The config as a run's fold files record it: all of it but `save_models`, JSON-ready."""
-    doc = {k: v for k, v in to_dict(config).items() if k != "save_models"}
-    return json.loads(json.dumps(doc, default=str))
-
-
-def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None) -> str:
-    """Hash of `run_config` and both datasets' episode ids and step counts: fold files are reused
-    only by a rerun of the same run."""
-    doc = {
-        "config": run_config(config),
-        "data": [(ep.episode_id, len(ep.steps)) for ep in data.episodes],
-        "test": [(ep.episode_id, len(ep.steps)) for ep in test.episodes] if test is not None else None,
-    }
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | None = None) -> list[dict]:
@@ -272,65 +183,6 @@ def fold_plan(data: RolloutDataset, config: EvalConfig, test: RolloutDataset | N
     return plan
 
 
-def _write_fold(folder: Path, pred: FoldPredictions, fingerprint: str, config: dict) -> None:
-    """OUT/folds/fold_<k>.npz (per method: scores, flags over the test steps) then fold_<k>.json
-    (written last: a fold without it is unfinished)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    arrays = {}
-    for method, per_ep in pred.outputs.items():
-        arrays[f"{method}/scores"] = np.concatenate([s for s, _ in per_ep]).astype(np.float64)
-        arrays[f"{method}/flags"] = np.concatenate([f for _, f in per_ep]).astype(bool)
-    stem = folder / f"fold_{pred.fold}"
-    with open(f"{stem}.npz.tmp", "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(f"{stem}.npz.tmp", f"{stem}.npz")
-    meta = {
-        "fingerprint": fingerprint,
-        "config": config,
-        "fold": pred.fold,
-        "test_episode_ids": [ep.episode_id for ep in pred.test],
-        "thresholds": pred.thresholds,
-        "seconds": pred.seconds,
-        "training": pred.training,
-    }
-    Path(f"{stem}.json.tmp").write_text(json.dumps(meta, indent=1) + "\n")
-    os.replace(f"{stem}.json.tmp", f"{stem}.json")
-
-
-def _read_fold(
-    folder: Path, k: int, test: Sequence[EpisodeRecord], fingerprint: str, config: dict
-) -> FoldPredictions | None:
-    """A finished fold of this run, or None when there is none (another run's fold is an error
-    that names the config fields that differ, when the fold file records its config)."""
-    stem = folder / f"fold_{k}"
-    if not Path(f"{stem}.json").is_file():
-        return None
-    meta = json.loads(Path(f"{stem}.json").read_text())
-    if meta.get("fingerprint") != fingerprint:
-        if "config" not in meta:
-            why = "the files of a different run (config or data)"
-        elif changes := config_changes(meta["config"], config):
-            why = "the files of a run with another config (" + "; ".join(changes) + ")"
-        else:
-            why = "the files of a run on other data (episode ids or step counts differ)"
-        raise InsightError(f"{stem}.json", "fold files of this same run to resume, or a new --out folder",
-                           why)
-    if meta["test_episode_ids"] != [ep.episode_id for ep in test]:
-        raise InsightError(f"{stem}.json.test_episode_ids", "this fold's test episodes", "others")
-    bounds = np.cumsum([0] + [len(ep.steps) for ep in test])
-    outputs = {}
-    with np.load(f"{stem}.npz", allow_pickle=False) as z:
-        for method in sorted({name.split("/")[0] for name in z.files}):
-            scores, flags = z[f"{method}/scores"], z[f"{method}/flags"]
-            if scores.size != bounds[-1] or flags.size != bounds[-1]:
-                raise InsightError(f"{stem}.npz.{method}", f"{bounds[-1]} test steps", scores.size)
-            outputs[method] = [
-                (scores[bounds[i] : bounds[i + 1]], flags[bounds[i] : bounds[i + 1]])
-                for i in range(len(test))
-            ]
-    return FoldPredictions(k, tuple(test), outputs, meta["thresholds"], meta["seconds"], meta["training"])
-
-
 # What forked fold workers read (set by run_folds just before the pool starts).
 _JOB: dict = {}
 
@@ -350,7 +202,7 @@ def _fold_job(k: int) -> float:
         k, train_eps, test_eps, j["config"], data.contract, j["models_dir"], j["progress"], val_eps,
         all_folds, j["folder"],
     )
-    _write_fold(j["folder"], pred, j["fingerprint"], j["run_config"])
+    write_fold(j["folder"], pred, j["fingerprint"], j["run_config"])
     return pred.seconds
 
 
@@ -401,7 +253,7 @@ def run_folds(
         return list(test.episodes) if test is not None else [data.episodes[i] for i in plan[k]["test"]]
 
     try:
-        found = {k: _read_fold(folder, k, test_eps(k), fingerprint, stored_config) for k in wanted}
+        found = {k: read_fold(folder, k, test_eps(k), fingerprint, stored_config) for k in wanted}
         done = {k: p for k, p in found.items() if p is not None}
         if done:
             log.info("resuming: folds %s already done in %s", sorted(done), folder)
@@ -431,7 +283,7 @@ def run_folds(
                     bar.update()
         bar.close()
         for k in todo:
-            done[k] = _read_fold(folder, k, test_eps(k), fingerprint, stored_config)
+            done[k] = read_fold(folder, k, test_eps(k), fingerprint, stored_config)
         return [done[k] for k in wanted]
     finally:
         _JOB.clear()

@@ -79,7 +79,7 @@ def test_a_model_without_context_keeps_its_insight_json_and_version(tmp_path: Pa
 def test_fold_models_saved_before_the_option_are_still_reused():
     """`--models-from` matches a saved model by its training key: the key of a recipe without
     context is the one computed before the option existed (the release recipe, no episodes)."""
-    from insight_core.research.evaluate import training_key
+    from insight_core.research.fold_store import training_key
 
     key = training_key("insight-strong", TrainConfig(), [], [])
     assert key == "097339de574d632a0e9bb1932908996b83ed6e9c476d43c372bdcf29d07c4935"
