@@ -5,8 +5,30 @@ unless a test asks for another runtime: most tests make a fresh checkpoint, and 
 (AOTInductor, about 45 s on two cores) would dominate the suite. The compiled runtime has its own
 tests (tests/core/test_runtime.py) and the README tour serves the shipped model with the default
 runtime (`auto`).
+
+`--heavy` adds the tests marked `heavy`: they build large virtual environments of real packages
+from the package index, once, under ~/.cache/insight-tests/ (LeRobot 0.4.4 with its own torch,
+about 8.5 GB; a fresh venv set up with the README's own commands, about 1.5 GB). `.ci/run` passes
+it; a developer's default run skips them and says so.
 """
 
 import os
 
+import pytest
+
 os.environ.setdefault("INSIGHT_RUNTIME", "eager")
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--heavy", action="store_true",
+                     help="also run the tests that build large real-package venvs (what CI runs)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--heavy"):
+        return
+    skip = pytest.mark.skip(reason="heavy: builds a large venv under ~/.cache/insight-tests "
+                                   "(run with --heavy)")
+    for item in items:
+        if "heavy" in item.keywords:
+            item.add_marker(skip)

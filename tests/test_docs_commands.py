@@ -27,11 +27,20 @@ def test_readme_is_a_short_front_door() -> None:
     assert len(README.read_text().splitlines()) <= 200
 
 
+def torch_command() -> str:
+    """The README's one PyTorch instruction (the CPU build, the pinned version)."""
+    lines = (line.strip() for line in README.read_text().splitlines())
+    return next(line for line in lines if line.startswith("pip install torch=="))
+
+
 def test_readme_test_command_is_what_ci_runs() -> None:
+    """CI runs the README's test command with `--heavy`, and it installs torch as the README says."""
     ci = (ROOT / ".ci" / "run").read_text()
-    readme = README.read_text()
-    command = next(line for line in readme.splitlines() if line.startswith("pip install -q torch=="))
-    assert command in ci.splitlines()
+    lines = README.read_text().splitlines()
+    command = next(line for line in lines if line.startswith("pip install -q torch=="))
+    assert f"{command} --heavy" in ci.splitlines()
+    assert command.startswith(torch_command().replace("pip install", "pip install -q", 1) + " && ")
+    assert "--index-url https://download.pytorch.org/whl/cpu" in torch_command()
 
 
 def check_tour_outputs(outputs: list[str]) -> None:
@@ -62,11 +71,12 @@ def setup_command() -> str:
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_readme_setup_then_tour_in_a_fresh_venv(tmp_path: Path) -> None:
-    """A venv with nothing in it, the README's set-up command, then the tour with its `insight`.
+    """A venv with nothing in it, the README's PyTorch line and set-up command, then the tour with
+    its `insight`.
 
-    The prerequisite (PyTorch's CPU build from PyTorch's index) is met from this machine's pip
-    sources with the pin CI uses. The venv and its torch are made once and reused
+    The venv and its torch are made once and reused
     ($INSIGHT_README_VENV moves it); the set-up command runs every time, so the editable install
     is this tree's, with this tree's packages and entry point (a clone elsewhere, a moved module).
     """
@@ -76,7 +86,7 @@ def test_readme_setup_then_tour_in_a_fresh_venv(tmp_path: Path) -> None:
     pip = f"{py} -m pip install -q --disable-pip-version-check"
     if not py.exists():
         venv.create(root, with_pip=True, clear=True)
-        subprocess.run(f"{pip} torch==2.13.0", shell=True, check=True, timeout=900)
+        subprocess.run(torch_command().replace("pip install", pip, 1), shell=True, check=True, timeout=900)
     command = setup_command().replace("pip install", pip, 1)
     subprocess.run(command, shell=True, check=True, cwd=ROOT, timeout=900)
     done = subprocess.run([str(py), str(ROOT / "tests" / "readme_tour.py"), str(tmp_path)],

@@ -29,6 +29,8 @@ from .conftest import recording_core
 
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT = "lerobot==0.4.4"
+LEROBOT_TORCH = "torch<2.11"  # lerobot 0.4.x's pin
+TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"  # the README's PyTorch index
 
 
 def _lerobot_venv() -> Path:
@@ -39,10 +41,13 @@ def _lerobot_venv() -> Path:
     if py.exists() and subprocess.run(probe, capture_output=True).returncode == 0:
         return py
     venv.create(root, with_pip=True, clear=True)
-    done = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", LEROBOT,
-                           "scipy", "matplotlib"], capture_output=True, text=True, timeout=1800)
-    if done.returncode != 0:
-        pytest.skip(f"could not install {LEROBOT} from the package index: {done.stderr[-500:]}")
+    pip = [str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
+    # PyTorch's CPU build first, as the README installs it (lerobot's own pin, torch < 2.11):
+    # from the public index lerobot would pull a CUDA build of several GB.
+    for args in ([LEROBOT_TORCH, "--index-url", TORCH_CPU_INDEX], [LEROBOT, "scipy", "matplotlib"]):
+        done = subprocess.run([*pip, *args], capture_output=True, text=True, timeout=1800)
+        if done.returncode != 0:
+            pytest.skip(f"could not install {args[0]} from the package index: {done.stderr[-500:]}")
     return py
 
 
@@ -52,6 +57,7 @@ def _in_venv(py: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_lerobot_round_trip_is_lossless(checkpoint, tmp_path, steps, capsys):
     py = _lerobot_venv()
     rc = recording_core(checkpoint, tmp_path / "rec")
