@@ -4,6 +4,11 @@ Strong model (`StepScorer`, keys `proj.*`, `pos.pe`, `enc.layers.0.*`, `v.*`, `w
 `head.0.*`, `head.2.*`; 285,697 parameters at the defaults): one step's token features -> one
 logit. Weak model (`EpisodeScorer`, keys `token_enc.*` and `head.*`): the same encoder and head per
 step, step logits pooled into an episode logit (multiple-instance learning).
+
+`packed_step_logits` is the same function of the real tokens, run packed (training's fast path,
+`insight_core.research.train`): each encoder layer on the real tokens only, attention in groups of
+steps of similar length, every dropout mask from one seeded numpy stream (`MaskDropout`). It lives
+beside the forward it must equal (tests check equal logits and gradients).
 """
 
 from __future__ import annotations
@@ -138,3 +143,101 @@ def pad_steps(steps: Sequence[np.ndarray], n_features: int = 4) -> tuple[torch.T
         x[i, : s.shape[0]] = s
         mask[i, : s.shape[0]] = True
     return torch.from_numpy(x), torch.from_numpy(mask)
+
+
+class MaskDropout:
+    """Inverted dropout with masks drawn from a numpy PCG64 stream (about 3x cheaper per element
+    than torch's CPU Bernoulli, which dominated a training step): zero with probability `p`,
+    scale the rest by 1 / (1 - p), as `nn.Dropout` does."""
+
+    def __init__(self, seed: int):
+        self.rng = np.random.default_rng([seed, 1])
+
+    def __call__(self, x: torch.Tensor, p: float) -> torch.Tensor:
+        if p == 0.0:
+            return x
+        keep = torch.from_numpy(self.rng.random(x.shape, dtype=np.float32))
+        return x * keep.ge_(p).mul_(1.0 / (1.0 - p)).to(x.dtype)
+
+
+ATTENTION_GROUP = 8  # steps per attention call, by length (measured: 4-8 best at batch 16)
+
+
+def _packed_attention(
+    attn: torch.nn.MultiheadAttention, rows: torch.Tensor, lengths: np.ndarray, dropout: MaskDropout | None
+) -> torch.Tensor:
+    """`attn(h, h, h, key_padding_mask=pad)` on the real tokens `rows` (n_real, D), which are the
+    steps' tokens back to back (step i has `lengths[i]`), as (n_real, D).
+
+    The steps are sorted by length and attended in groups of `ATTENTION_GROUP`, each padded to its
+    own longest step, so that padding costs little; with `dropout`, the attention probabilities'
+    dropout mask comes from it."""
+    n, width = rows.shape
+    heads = attn.num_heads
+    qkv = torch.nn.functional.linear(rows, attn.in_proj_weight, attn.in_proj_bias)  # (n, 3D)
+    qkv = torch.cat([qkv, qkv.new_zeros(1, 3 * width)])  # row n: padding
+    starts = np.cumsum(lengths) - lengths
+    order = np.argsort(lengths, kind="stable")
+    outs, placed = [], []
+    for i in range(0, order.size, ATTENTION_GROUP):
+        group = order[i : i + ATTENTION_GROUP]
+        t = int(lengths[group].max())
+        real = np.arange(t)[None, :] < lengths[group][:, None]  # (G, t)
+        idx = np.where(real, starts[group][:, None] + np.arange(t)[None, :], n)
+        q, k, v = qkv[torch.from_numpy(idx)].view(group.size, t, 3, heads, -1).permute(2, 0, 3, 1, 4)
+        score = (q @ k.transpose(-1, -2)) * q.shape[-1] ** -0.5  # (G, H, t, t)
+        prob = torch.softmax(score.masked_fill(torch.from_numpy(~real)[:, None, None, :], float("-inf")), -1)
+        if dropout is not None:
+            prob = dropout(prob, attn.dropout)
+        out = (prob @ v).transpose(1, 2).reshape(group.size, t, width)
+        outs.append(out[torch.from_numpy(real)])
+        placed.append(idx[real])
+    back = np.empty(n, dtype=np.int64)
+    back[np.concatenate(placed)] = np.arange(n)
+    return attn.out_proj(torch.cat(outs)[torch.from_numpy(back)])
+
+
+def packed_step_logits(
+    model: StepScorer | EpisodeScorer,
+    x: torch.Tensor,
+    mask: torch.Tensor,
+    dropout: MaskDropout | None = None,
+    bf16_ff: bool = False,
+) -> torch.Tensor:
+    """`model.step_logits(x, mask)` (N,), with each encoder layer run on the real tokens only.
+
+    Same function of the real tokens as the model's own forward (padded positions are never
+    attended to nor pooled; tests check equal logits and gradients), using the layer's own
+    weights and norms: projections, feed-forward and norms on the real tokens packed back to back,
+    attention in length groups (`_packed_attention`). With `dropout` (training), every dropout of
+    the layer (attention probabilities, after attention, the feed-forward's inner and output
+    ones) draws its mask from it, with the layer's probabilities; without, none is applied.
+    `bf16_ff` runs the feed-forward blocks (most of the arithmetic) under bfloat16 CPU autocast;
+    weights, gradients and everything else stay float32. Falls back to `model.step_logits` for a
+    pre-norm or final-norm encoder.
+    """
+    enc = model.token_enc if isinstance(model, EpisodeScorer) else model
+    layers = enc.enc.layers
+    if enc.enc.norm is not None or any(layer.norm_first for layer in layers):
+        return model.step_logits(x, mask)
+
+    def drop(t: torch.Tensor, p: float) -> torch.Tensor:
+        return dropout(t, p) if dropout is not None else t
+
+    h = enc.pos(enc.proj(x))  # (N, T, D)
+    lengths = mask.sum(dim=1).numpy()
+    real = h[mask]  # (n_real, D), step by step
+    for layer in layers:
+        att = _packed_attention(layer.self_attn, real, lengths, dropout)
+        real = layer.norm1(real + drop(att, layer.dropout1.p))
+        rows = real
+        if bf16_ff:  # whole blocks of 32 rows: few distinct shapes, so oneDNN reuses its kernels
+            rows = torch.nn.functional.pad(real, (0, 0, 0, -real.shape[0] % 32))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_ff):
+            inner = drop(layer.activation(layer.linear1(rows)), layer.dropout.p)  # (rows, d_ff)
+            ff = drop(layer.linear2(inner), layer.dropout2.p)
+        real = layer.norm2(real + ff[: real.shape[0]].float())
+    h = torch.zeros_like(h).masked_scatter(mask[..., None], real)
+    score = enc.w(torch.tanh(enc.v(h)))[..., 0]  # (N, T)
+    attn = torch.softmax(score.masked_fill(~mask, float("-inf")), dim=1)
+    return model.head((attn[..., None] * h).sum(dim=1))[:, 0]

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from insight_core.models import ModelConfig, build_model, pad_steps
+from insight_core.models import MaskDropout, ModelConfig, build_model, packed_step_logits, pad_steps
 from insight_core.research.batches import BagTable, StepTable, augmented_bags, bag_indices, pad_bags
 from insight_core.research.synthetic import synthetic_dataset
-from insight_core.research.train import MaskDropout, episode_logits, packed_step_logits
+from insight_core.research.train import episode_logits
 
 SMALL = ModelConfig(d_ff=128)
 
