@@ -334,8 +334,8 @@ class Sidecar:
         from insight_core.scoring import Scorer
         from insight_server.config import GrpcOptions
         from insight_server.grpc_server import build_grpc_server
-        from insight_server.metrics import Metrics
-        from insight_server.models import ModelHolder
+        from insight_server.model_holder import ModelHolder
+        from insight_server.prometheus import Metrics
         from insight_server.service import ScoringCore
         from insight_server.zenoh_bridge import ZenohBridge
 

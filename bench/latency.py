@@ -41,9 +41,9 @@ from insight_core.features import features_from_topk
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
 from insight_fleet.process import spawn_sidecar
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
 from insight_server.payload import StepInput
+from insight_server.prometheus import Metrics
 from insight_server.service import ScoringCore
 
 ACTION_TOKENS = 64

@@ -34,9 +34,9 @@ from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
 from insight_server.config import CoreConfig, GrpcOptions
 from insight_server.grpc_server import build_grpc_server
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
 from insight_server.payload import StepInput
+from insight_server.prometheus import Metrics
 from insight_server.recorder import Recorder
 from insight_server.service import ScoringCore
 

@@ -111,8 +111,8 @@ import numpy as np, torch
 from prometheus_client import CollectorRegistry
 from insight_core.default_model import default_model_path
 from insight_core.scoring import Scorer
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.prometheus import Metrics
+from insight_server.model_holder import ModelHolder
 from insight_server.payload import StepInput
 from insight_server.config import CoreConfig
 from insight_server.service import ScoringCore

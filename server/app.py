@@ -77,9 +77,9 @@ class Sidecar:
         from insight_server import security
         from insight_server.episode_state import load_keys
         from insight_server.grpc_server import build_grpc_server
-        from insight_server.metrics import Metrics
         from insight_server.metrics_http import start_metrics_server
-        from insight_server.models import ModelHolder, checkpoint_loader
+        from insight_server.model_holder import ModelHolder, checkpoint_loader
+        from insight_server.prometheus import Metrics
         from insight_server.service import ScoringCore
 
         self.config = config
@@ -454,7 +454,7 @@ class _Supervisor:
 def _worker_main() -> int:
     """A worker process (started by `_Supervisor`): one Sidecar, reloads through the parent."""
     from insight_server.logs import setup_logging
-    from insight_server.models import ReloadResult
+    from insight_server.model_holder import ReloadResult
 
     spec = json.loads(os.environ.pop(WORKER_ENV))
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in spec["config"].items()}

@@ -46,7 +46,7 @@ import numpy as np
 
 from insight_core.scoring import Scorer
 from insight_server.errors import DeadlineExceeded, ModelFailure, Overloaded
-from insight_server.metrics import Metrics
+from insight_server.prometheus import Metrics
 
 log = logging.getLogger(__name__)
 BUCKET_TOKENS = 16  # steps in one batch differ by at most this many tokens (less padding)

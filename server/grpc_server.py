@@ -34,7 +34,7 @@ from insight_core.errors import InsightError
 from insight_server import wire
 from insight_server.config import GrpcOptions
 from insight_server.errors import DeadlineExceeded, Malformed
-from insight_server.models import ReloadResult
+from insight_server.model_holder import ReloadResult
 from insight_server.service import ScoringCore
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,7 @@ import numpy as np
 
 from insight_core.context import StepContext
 from insight_core.scoring import Scorer
-from insight_server.metrics import Metrics
+from insight_server.prometheus import Metrics
 
 log = logging.getLogger(__name__)
 

@@ -26,9 +26,9 @@ from insight_server.batcher import MicroBatcher
 from insight_server.config import CoreConfig
 from insight_server.episode_state import EpisodeState, PoolFn, StateKeys
 from insight_server.errors import Failure, ModelFailure, NonFiniteScore, ShuttingDown, classify
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder, ReloadResult
+from insight_server.model_holder import ModelHolder, ReloadResult
 from insight_server.payload import StepInput, check_id, check_task, step_features
+from insight_server.prometheus import Metrics
 
 log = logging.getLogger(__name__)
 

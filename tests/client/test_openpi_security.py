@@ -17,8 +17,8 @@ from insight_client.openpi.policy import HelpGatedPolicy
 from insight_client.openpi.server import PolicyServer, server_ssl_context
 from insight_client.zenoh_client import ZenohHelpClient
 from insight_core.scoring import Scorer
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
+from insight_server.prometheus import Metrics
 from insight_server.service import ScoringCore
 from insight_server.zenoh_bridge import ZenohBridge
 from tests.client.conftest import free_port

@@ -27,7 +27,7 @@ from insight_core.research.synthetic import synthetic_features
 from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key, parity_delta
 from insight_core.scoring import Scorer
 from insight_server.batcher import MicroBatcher
-from insight_server.metrics import Metrics
+from insight_server.prometheus import Metrics
 
 pytestmark = pytest.mark.slow
 
@@ -183,8 +183,8 @@ def test_a_broken_package_falls_back_to_eager_logged(
 def test_the_sidecar_loads_and_reloads_with_the_configured_runtime(cache: Path, compiled: Scorer) -> None:
     from prometheus_client import CollectorRegistry
 
-    from insight_server.metrics import Metrics
-    from insight_server.models import ModelHolder, checkpoint_loader
+    from insight_server.model_holder import ModelHolder, checkpoint_loader
+    from insight_server.prometheus import Metrics
 
     loader = checkpoint_loader("compiled", cache)
     holder = ModelHolder(loader(DEFAULT_CHECKPOINT), DEFAULT_CHECKPOINT, Metrics(CollectorRegistry()), loader)

@@ -19,9 +19,9 @@ from prometheus_client import CollectorRegistry
 from insight_core.scoring import Scorer
 from insight_server.config import CoreConfig
 from insight_server.episode_state import StateKeys
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
 from insight_server.payload import StepInput
+from insight_server.prometheus import Metrics
 from insight_server.recorder import Recorder
 from insight_server.service import ScoringCore
 from tests.server.conftest import make_steps, write_checkpoint

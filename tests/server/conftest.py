@@ -19,8 +19,8 @@ from insight_core.scoring import Scorer
 from insight_server.config import CoreConfig, GrpcOptions
 from insight_server.episode_state import StateKeys
 from insight_server.grpc_server import GrpcServer, build_grpc_server
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
+from insight_server.prometheus import Metrics
 from insight_server.service import ScoringCore
 
 N_STEPS = 12

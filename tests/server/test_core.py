@@ -250,7 +250,7 @@ def test_weak_model_running_pool_matches_episode_forward(tmp_path):
 def test_per_robot_labels_are_capped():
     from prometheus_client import CollectorRegistry
 
-    from insight_server.metrics import OTHER_ROBOTS, Metrics
+    from insight_server.prometheus import OTHER_ROBOTS, Metrics
 
     registry = CollectorRegistry()
     m = Metrics(registry, robot_label_cap=2)

@@ -29,7 +29,7 @@ from insight_core.scoring import Scorer
 from insight_fleet.process import spawn_sidecar
 from insight_server.batcher import MicroBatcher
 from insight_server.errors import Overloaded
-from insight_server.metrics import Metrics
+from insight_server.prometheus import Metrics
 
 from .conftest import free_port, serve, write_checkpoint
 

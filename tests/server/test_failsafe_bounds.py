@@ -131,8 +131,8 @@ def test_huge_shape_over_grpc_is_a_refusal_not_resource_exhausted(served):
 def test_oversized_reload_fails_counted_and_the_old_model_keeps_serving(tmp_path):
     from prometheus_client import CollectorRegistry
 
-    from insight_server.metrics import Metrics
-    from insight_server.models import ModelHolder
+    from insight_server.model_holder import ModelHolder
+    from insight_server.prometheus import Metrics
 
     folder = write_checkpoint(tmp_path / "live", 0)
     registry = CollectorRegistry()

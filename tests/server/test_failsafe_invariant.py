@@ -29,8 +29,8 @@ from insight_core.scoring import Scorer
 from insight_server import wire
 from insight_server.config import CoreConfig
 from insight_server.errors import classify
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
+from insight_server.prometheus import Metrics
 from insight_server.service import ScoringCore
 
 from .conftest import make_steps, write_checkpoint

@@ -16,7 +16,7 @@ from insight_client.decision import CLIENT_FAIL_SAFE_CAUSES
 from insight_core.checkpoint import OUT_OF_RANGE_REASONS
 from insight_fleet.process import spawn_sidecar
 from insight_server import errors, service
-from insight_server.metrics import RELOAD_RESULTS, TRANSPORTS, Metrics
+from insight_server.prometheus import RELOAD_RESULTS, TRANSPORTS, Metrics
 
 SERVER = Path(__file__).resolve().parents[2] / "server"
 

@@ -288,8 +288,8 @@ def test_wired_into_the_real_server(pki, tmp_path):
     from insight_core.scoring import Scorer
     from insight_server.config import GrpcOptions
     from insight_server.grpc_server import build_grpc_server
-    from insight_server.metrics import Metrics
-    from insight_server.models import ModelHolder
+    from insight_server.model_holder import ModelHolder
+    from insight_server.prometheus import Metrics
     from insight_server.service import ScoringCore
 
     from .conftest import make_steps, write_checkpoint

@@ -16,8 +16,8 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_client.zenoh_client import ZenohHelpClient, ZenohTls
 from insight_core.scoring import Scorer
 from insight_server.config import CoreConfig
-from insight_server.metrics import Metrics
-from insight_server.models import ModelHolder
+from insight_server.model_holder import ModelHolder
+from insight_server.prometheus import Metrics
 from insight_server.service import ScoringCore
 from insight_server.zenoh_bridge import ZenohBridge
 
