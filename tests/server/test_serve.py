@@ -175,7 +175,7 @@ def test_a_stop_while_workers_start_or_reload_is_a_clean_exit(tmp_path):
 def test_a_worker_channel_that_closes_fails_a_waiting_request_at_once():
     """The parent's reload broadcast asks each worker over a socketpair; a worker that exits
     mid-request must fail the request now (ConnectionError), not after its 120 s timeout."""
-    from insight_server.app import _Channel
+    from insight_server.supervisor import _Channel
 
     ours, theirs = socket.socketpair()
     channel = _Channel(ours, lambda msg: {}, "test-channel")
