@@ -1,11 +1,9 @@
 """Full-vocabulary logits (numpy) -> `TopKPayload`: per token the top-K logits, the log-normaliser
 and the entropy, so K + 2 floats (+ the chosen logit when sampling) per token go on the wire.
 
-The same formulas as `insight_client.logits_torch` (for logits on the policy's device); the
-reference is `insight_core.features.token_stats`, which the tests match to 1e-5. Needs numpy only.
-With `m` the row maximum, `e = exp(z - m)` and `s = sum(e)`:
-`lse = m + log s` and `entropy = log s - sum(e * (z - m)) / s` (no cancellation: both terms are small
-for a peaked distribution; masked ids (-inf) contribute 0).
+The statistics are `insight_core.logit_stats` (numpy only), the routine behind the core's
+`insight_core.features.token_stats`, computed here in float32; `insight_client.logits_torch` (on
+the policy's device) and `insight_client.logits_jax` are tested equal to it to 1e-5. Needs numpy only.
 """
 
 from __future__ import annotations
@@ -14,10 +12,7 @@ import numpy as np
 
 from insight_client.payload import TopKPayload
 from insight_core.errors import InsightError
-
-# Shifted logits are clamped here before exp(): exp(-1e4) is 0 in float32, and 0 * -1e4 is 0,
-# whereas a masked id's 0 * -inf would be NaN.
-SHIFT_FLOOR = -1e4
+from insight_core.logit_stats import logit_stats
 
 
 def check_row_max(m: np.ndarray) -> None:
@@ -40,14 +35,7 @@ def top_k_payload(logits: np.ndarray, chosen: np.ndarray | None = None, top_k: i
         raise InsightError("logits", f"a vocabulary of at least top_k = {top_k}", f"V = {v}")
     m = z.max(axis=1)  # (T,); NaN propagates
     check_row_max(m)
-    zs = z - m[:, None]  # (T, V) <= 0
-    np.maximum(zs, SHIFT_FLOOR, out=zs)
-    e = np.exp(zs)  # (T, V)
-    s = e.sum(axis=1)  # (T,) >= 1; numpy sums pairwise (einsum does not: 3e-4 off at V = 257,152)
-    log_s = np.log(s)
-    e *= zs  # in place: e * (z - m)
-    entropy = np.maximum(log_s - e.sum(axis=1) / s, 0.0)
-    top = -np.sort(-np.partition(z, v - top_k, axis=1)[:, v - top_k:], axis=1)  # (T, K) descending
+    top, lse, entropy = logit_stats(z, m, top_k)  # float32: (T, K) descending, (T,), (T,)
     chosen_logit = None
     if chosen is not None:
         ids = np.asarray(chosen)
@@ -58,5 +46,4 @@ def top_k_payload(logits: np.ndarray, chosen: np.ndarray | None = None, top_k: i
         if np.isneginf(chosen_logit).any():
             raise InsightError("chosen", "tokens with a finite logit (a masked id cannot be generated)",
                                f"-inf at token {int(np.argmax(np.isneginf(chosen_logit)))}")
-    return TopKPayload(top.astype(np.float32), (m + log_s).astype(np.float32),
-                       entropy.astype(np.float32), chosen_logit)
+    return TopKPayload(top, lse, entropy, chosen_logit)

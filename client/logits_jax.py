@@ -1,7 +1,7 @@
 """Full-vocabulary JAX logits -> token statistics on the policy's device (pi0-FAST in openpi).
 
-The same formulas as `insight_client.logits` (numpy, the reference) and `insight_client.logits_torch`,
-written in `jax.numpy` so they trace into the policy's own jitted program:
+The same formulas as `insight_client.logits_torch`, written in `jax.numpy` so they trace into the
+policy's own jitted program, and tested equal to the numpy reference (`insight_client.logits`):
 
 - `token_stats_jax(logits, chosen=None, top_k=30)`: pure and jit-able over the LAST axis (the
   vocabulary), any leading shape: a step's `(T, V)`, one token's `(V,)` inside a `lax.scan` /
@@ -26,10 +26,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from insight_client.logits import SHIFT_FLOOR, check_row_max
+from insight_client.logits import check_row_max
 from insight_client.payload import TopKPayload
 from insight_core.errors import InsightError
 
+# Shifted logits are clamped here before exp(): exp(-1e4) is 0 in float32, and 0 * -1e4 is 0,
+# whereas a masked id's 0 * -inf would be NaN.
+SHIFT_FLOOR = -1e4
 INSTALL_HINT = "pip install 'insight-sidecar[jax]', or pip install jax"
 
 

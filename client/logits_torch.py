@@ -4,8 +4,13 @@ One call does the reduction on the device (row max, exp-sum, the entropy sum and
 `(T, V)` logits are read a few times by device kernels but never copied), and one copy brings
 `(T, K + 2)` floats per step (`K + 3` with sampled decoding's chosen logit) to the host: for
 K = 30 that is 128 bytes per token instead of about 1 MB for a 257,152-token vocabulary.
-Same formulas as `insight_client.logits` (see there). torch is imported when called, not at
-import time, so a robot without torch can still import `insight_client`.
+The one torch implementation of the token statistics (the transformers and LeRobot hooks,
+`insight_client.hf` and `insight_client.lerobot_adapter`, call `device_stats` too), tested equal
+to the numpy reference (`insight_core.logit_stats`) to 1e-5. With `m` the row maximum,
+`e = exp(z - m)` and `s = sum(e)`: `lse = m + log s` and `entropy = log s - sum(e * (z - m)) / s`
+(no cancellation: both terms are small for a peaked distribution; masked ids (-inf) contribute 0).
+torch is imported when called, not at import time, so a robot without torch can still import
+`insight_client`.
 """
 
 from __future__ import annotations

@@ -4,8 +4,9 @@ Every payload form goes through one path: the distribution behind each generated
 summarised as `TokenStats` (its top-K logits, and where known the full-vocabulary log-normaliser,
 entropy and the generated token's logit), the contract's head/tail trim is applied, and
 `features_from_stats` computes the four features. Full-vocabulary logits are summarised by
-`token_stats` (numpy) or `insight_core.features_torch.token_stats_torch` (torch, on the logits'
-own device), so only K + 3 floats per token ever need to leave the policy's device.
+`token_stats` (numpy, float64: `insight_core.logit_stats`, the robot's numpy builder's routine too);
+on a policy's device the robot reduces them with `insight_client.logits_torch` (torch) or
+`insight_client.logits_jax`, so only K + 3 floats per token ever need to leave it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from scipy.special import digamma
 
 from insight_core.contract import FeatureContract
 from insight_core.errors import InsightError
+from insight_core.logit_stats import log_normalizer_entropy, logit_stats
 
 # Slack for range checks of precomputed features (float32 round-off).
 _RANGE_SLACK = 1e-4
@@ -154,14 +156,7 @@ def token_stats(logits: object, chosen: object | None = None, top_k: int = 30) -
             "at least one finite logit per token",
             f"all -inf at token {int(np.argmax(np.isneginf(zmax)))}",
         )
-    shifted = z - zmax[:, None]
-    sumexp = np.exp(shifted).sum(axis=1)
-    lse = zmax + np.log(sumexp)
-    logp_all = z - lse[:, None]
-    p = np.exp(logp_all)
-    entropy = -np.where(p > 0, p * np.where(np.isfinite(logp_all), logp_all, 0.0), 0.0).sum(axis=1)
-    part = np.partition(z, v - top_k, axis=1)[:, v - top_k :]
-    topk = -np.sort(-part, axis=1)
+    topk, lse, entropy = logit_stats(z, zmax, top_k)
     if chosen is None:
         chosen_logit = zmax
     else:
@@ -179,7 +174,7 @@ def token_stats(logits: object, chosen: object | None = None, top_k: int = 30) -
                 "tokens with a finite logit (a masked id cannot be generated)",
                 f"-inf at token {int(np.argmax(np.isneginf(chosen_logit)))}",
             )
-    return TokenStats(topk, chosen_logit, lse, np.maximum(entropy, 0.0))
+    return TokenStats(topk, chosen_logit, lse, entropy)
 
 
 def stats_from_topk(
@@ -260,12 +255,7 @@ def dirichlet_uncertainty(top_k: np.ndarray, evidence_floor: float) -> tuple[np.
 
 def _renormalised(top_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """logsumexp and entropy of the softmax over the top-K logits alone."""
-    zmax = top_k[:, :1]
-    lse = zmax[:, 0] + np.log(np.exp(top_k - zmax).sum(axis=1))
-    logp = top_k - lse[:, None]
-    p = np.exp(logp)
-    ent = -np.where(p > 0, p * np.where(np.isfinite(logp), logp, 0.0), 0.0).sum(axis=1)
-    return lse, np.maximum(ent, 0.0)
+    return log_normalizer_entropy(top_k, top_k[:, 0])
 
 
 def features_from_stats(stats: TokenStats, contract: FeatureContract) -> Features:

@@ -5,7 +5,7 @@
     insight_fleet  ->  insight_server, insight_client, insight_core.research, insight_core
     insight_core.research  ->  insight_core (the runtime)        insight_sim  ->  insight_core.research
     insight_server  ->  insight_core, insight_client (the generated proto; the clients its probe drives)
-    insight_client  ->  insight_core.contract, insight_core.errors   insight_sim.demo  ->  insight_client
+    insight_client  ->  insight_core.contract, .errors, .logit_stats   insight_sim.demo  ->  insight_client
 
 Nothing of the product imports insight_fleet (the load generator, the child-process helpers) but
 insight_cli (`insight fleet`, `insight demo`): each package's rule below leaves it out. Benchmarks
@@ -24,14 +24,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "insight_core"
-RUNTIME = ("errors", "contract", "context", "features", "features_torch", "model_config", "models",
+RUNTIME = ("errors", "contract", "context", "features", "logit_stats", "model_config", "models",
            "checkpoint", "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
             "eval_config", "train", "conformal", "baselines", "metrics", "ranking_metrics", "evalstats",
             "evaluate", "fold_store", "pipeline", "report", "plots", "synthetic", "from_recordings",
             "lerobot_io", "promote")
-# The robot SDK may use these two runtime modules and nothing else of the project's.
-CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors")
+# The robot SDK may use these three numpy-only runtime modules and nothing else of the project's
+# (logit_stats: the one numpy routine of the token statistics, shared with insight_core.features).
+CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors", "insight_core.logit_stats")
 # What of the project's the load generator and the child-process helpers may use.
 FLEET_MAY_USE = ("insight_fleet", "insight_server", "insight_client", "insight_core")
 

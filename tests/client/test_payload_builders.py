@@ -1,5 +1,6 @@
 """Robot-side payload builders against the core's feature extraction (the oracle), to 1e-5:
-numpy and torch logits -> top-K payloads, and the official release's openpi output -> features."""
+numpy and torch logits -> top-K payloads, and the official release's openpi output -> features.
+The numpy builder runs the core's routine (insight_core.logit_stats) in float32."""
 
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ from insight_client.openpi.contract import features_from_openpi, openpi_request
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.errors import InsightError
 from insight_core.features import features_from_logits, features_from_topk
-from insight_core.features_torch import token_stats_torch
 
 ATOL = 1e-5
 
@@ -58,11 +58,16 @@ def test_builders_match_core_features(t, v, scale, masked, sampled):
         np.testing.assert_allclose(_payload_features(p), want, atol=ATOL, rtol=0)
 
 
-def test_torch_half_precision_matches_core_torch_path():
-    z = torch.from_numpy(_logits(10, 2048, seed=4)).to(torch.bfloat16)
-    stats = token_stats_torch(z)
-    want = features_from_topk(stats.top_k, DEFAULT_CONTRACT, stats.log_normalizer, stats.entropy).values
-    np.testing.assert_allclose(_payload_features(top_k_payload_torch(z)), want, atol=ATOL, rtol=0)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_torch_half_precision_matches_core(dtype):
+    """The torch builder at low precision against the core's numpy statistics of the same values."""
+    rng = np.random.default_rng(5)
+    z = torch.tensor(rng.normal(0, 4, (12, 3000)), dtype=dtype)
+    chosen = torch.tensor(rng.integers(0, 3000, 12)) % 2000
+    z[:, 2000:] = float("-inf")  # masked ids survive low precision too
+    want = features_from_logits(z.float().numpy(), DEFAULT_CONTRACT, chosen.numpy()).values
+    got = _payload_features(top_k_payload_torch(z, chosen))
+    np.testing.assert_allclose(got, want, atol=ATOL, rtol=1e-5)
 
 
 @pytest.mark.parametrize("bad, message", [

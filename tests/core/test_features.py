@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -14,13 +13,12 @@ from insight_core.contract import DEFAULT_CONTRACT, FeatureContract
 from insight_core.errors import InsightError
 from insight_core.features import (
     features_from_logits,
-    features_from_stats,
     features_from_topk,
     stats_from_topk,
     token_stats,
     validate_features,
 )
-from insight_core.features_torch import token_stats_torch
+from insight_core.logit_stats import logit_stats
 
 K = DEFAULT_CONTRACT.top_k
 
@@ -127,15 +125,22 @@ def test_masked_logits_are_handled() -> None:
     assert np.isfinite(features_from_logits(z2, DEFAULT_CONTRACT).values).all()
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
-def test_torch_path_matches_numpy(dtype: torch.dtype) -> None:
-    rng = np.random.default_rng(5)
-    z = torch.tensor(rng.normal(0, 4, (12, 3000)), dtype=dtype)
-    chosen = torch.tensor(rng.integers(0, 3000, 12))
-    z[:, 2000:] = float("-inf")  # masked ids survive low precision too
-    got = features_from_stats(token_stats_torch(z, chosen % 2000, top_k=K), DEFAULT_CONTRACT)
-    ref = features_from_logits(z.float().numpy(), DEFAULT_CONTRACT, (chosen % 2000).numpy())
-    np.testing.assert_allclose(got.values, ref.values, atol=1e-5, rtol=1e-5)
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_logit_stats_equals_the_plain_formula_bit_for_bit(dtype: type) -> None:
+    """The in-place routine behind token_stats and the numpy builder, against -sum(p * log p)."""
+    rng = np.random.default_rng(8)
+    z = rng.normal(0, 4, (16, 3000)).astype(dtype)
+    z[np.arange(16), rng.integers(0, 3000, 16)] += 60.0  # peaked: probabilities that underflow
+    z[:, 2500:] = -np.inf
+    z[3, 1:] = -np.inf  # one finite logit
+    zmax = z.max(axis=1)
+    lse = zmax + np.log(np.exp(z - zmax[:, None]).sum(axis=1))
+    logp = z - lse[:, None]
+    p = np.exp(logp)
+    entropy = np.maximum(-np.where(p > 0, p * np.where(np.isfinite(logp), logp, 0.0), 0.0).sum(axis=1), 0.0)
+    top, got_lse, got_entropy = logit_stats(z, zmax, K)
+    for got, want in ((top, -np.sort(-z, axis=1)[:, :K]), (got_lse, lse), (got_entropy, entropy)):
+        assert got.dtype == dtype and got.tobytes() == want.tobytes()
 
 
 def test_half_precision_numpy_input() -> None:
@@ -201,7 +206,6 @@ BAD_INPUTS = [
         lambda: validate_features(np.array([[0.1, 0.5, 1.0, 3.0]]), DEFAULT_CONTRACT),
         "(logp)",
     ),
-    ("torch NaN", lambda: token_stats_torch(torch.full((8, 40), float("nan"))), "logits"),
 ]
 
 
