@@ -10,6 +10,7 @@ import json
 import re
 import sys
 import uuid
+from typing import Any
 
 from insight_core.errors import InsightError
 
@@ -36,6 +37,25 @@ def check_address(address: str, transport: str) -> str:
     if not sep or (port.isdigit() and not 1 <= int(port) <= 65535):
         raise InsightError("--address", "host:port with a port in 1..65535", repr(address))
     return address
+
+
+# What a gRPC channel reports when nothing answered at the address (nothing listening, a host that
+# does not resolve), as opposed to a status a sidecar sent (its UNAVAILABLE while draining, say).
+_NOTHING_ANSWERED = re.compile(r"failed to connect to all addresses|errors resolving|DNS resolution failed")
+
+
+def no_sidecar(address: str, error: str) -> InsightError:
+    """The one line for a sidecar that did not answer at `address` at all: a hint to start one."""
+    return InsightError("--address", f"a running sidecar at {address} (is `insight serve` running there?)",
+                        " ".join(error.split()))
+
+
+def check_answered(e: Any, address: str) -> None:
+    """Raise `no_sidecar` when no sidecar sent the gRPC error `e`: nothing answered at `address`."""
+    import grpc
+
+    if e.code() == grpc.StatusCode.UNAVAILABLE and _NOTHING_ANSWERED.search(e.details() or ""):
+        raise no_sidecar(address, f"{e.code().name}: {e.details()}")
 
 
 def add_security(p: argparse.ArgumentParser) -> None:
@@ -124,7 +144,10 @@ def _score(args: argparse.Namespace) -> int:
             from insight_client.zenoh_client import ZenohHelpClient
 
             with ZenohHelpClient(args.address, deadline_s=args.timeout) as zc:
-                zc.wait_ready(args.timeout)
+                try:
+                    zc.wait_ready(args.timeout)
+                except ZenohCallError as e:
+                    raise no_sidecar(args.address, str(e)) from None
                 replies = [zc.score(r) for r in reqs]
         else:
             from insight_client.grpc_client import HelpClient
@@ -137,6 +160,7 @@ def _score(args: argparse.Namespace) -> int:
                 if args.end:
                     summary = gc.end_episode(args.robot_id, episode, args.end)
     except grpc.RpcError as e:
+        check_answered(e, args.address)
         print(f"insight client score: {e.code().name}: {e.details()}", file=sys.stderr)
         return 1
     except ZenohCallError as e:
@@ -161,6 +185,7 @@ def _admin(args: argparse.Namespace) -> int:
         with HelpClient(args.address, deadline_s=args.timeout, **security_kwargs(args)) as gc:
             reply = gc.model_info() if args.client_command == "info" else gc.reload_model()
     except grpc.RpcError as e:
+        check_answered(e, args.address)
         print(f"insight client {args.client_command}: {e.code().name}: {e.details()}", file=sys.stderr)
         return 1
     print(json.dumps(MessageToDict(reply, preserving_proto_field_name=True,

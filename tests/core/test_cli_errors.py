@@ -125,6 +125,24 @@ def test_case_count() -> None:
     assert len(CASES) == len({c for c, _, _ in CASES}) == 31
 
 
+@pytest.mark.parametrize("argv", [
+    ["client", "score", "--features", "ok.npz", "--address", "127.0.0.1:{free}"],
+    ["client", "score", "--features", "ok.npz", "--transport", "stream", "--address", "127.0.0.1:{free}"],
+    ["client", "score", "--features", "ok.npz", "--transport", "zenoh", "--timeout", "1",
+     "--address", "tcp/127.0.0.1:{free}"],
+    ["client", "info", "--address", "127.0.0.1:{free}"],
+], ids=["score", "stream", "zenoh", "info"])
+def test_no_sidecar_is_one_line_with_a_hint(argv: list[str], inputs: Path) -> None:
+    """Nothing listens at the address: one line naming it and hinting at `insight serve`, exit 2."""
+    with socket.socket() as s:  # a port that was free a moment ago; nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    argv = [a.replace("{free}", str(free)) for a in argv]
+    done = insight(argv, inputs)
+    assert_one_line_error(done, f"--address: expected a running sidecar at {argv[-1]}")
+    assert "is `insight serve` running there?" in done.stderr, done.stderr
+
+
 @pytest.fixture(scope="module")
 def client_only(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A venv with the project and only its base dependencies: grpcio, protobuf, numpy."""
