@@ -4,8 +4,9 @@ Reads each finished run `VARIANTS/<setting>_<variant>/results.json` and the rele
 of the same setting: `VARIANTS/<setting>_release` (the release recipe retrained on the variants'
 machine) where it exists, else `BASELINE/<setting>/results.json`; CP rows always come from the
 latter. Checks that the runs differ only in the variant's training options (class weighting, the
-threshold rule) and were tested on the same folds (the same test episodes in every fold file),
-and writes, per INSIGHT method, test-label regime and decode-failure rule: the means of both,
+threshold rule) and were tested on the same folds (the same test episodes in every fold: the
+digests results.json records, else the fold files), and writes, per INSIGHT method, test-label
+regime and decode-failure rule: the means of both,
 the paired difference and the two-sided Wilcoxon p over the 10 folds (10 folds can reach
 p = 0.002), and beside them the best CP method on that metric with the variant's paired p
 against it. A variant keeps the release's model architecture (checked: the recipe check
@@ -20,7 +21,8 @@ variant run under several seeds also gets a table of its per-seed F1 deltas.
                              [--out docs/results/variants/variants.md]
 
 Every figure is computed here from `rows[*].per_fold` (and `other_decode_rule.rows`). Not a
-timing benchmark: it reads JSON and fold files and needs neither torch nor the data.
+timing benchmark: it reads JSON (and the fold files of a run whose results.json has no
+test-episode digests) and needs neither torch nor the data.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from insight_core.research.evalstats import paired_wilcoxon
+from insight_core.research.fold_store import episode_ids_digest
 from insight_core.research.report import NAMES, rows_under_rule
 
 # Training options a variant may change; everything else must equal the baseline's.
@@ -69,9 +72,14 @@ def options(config: dict) -> dict:
     return {k: config["train"].get(k, defaults[k]) for k in VARIANT_OPTIONS} | model | run
 
 
-def _test_ids(run: Path) -> list[list[str]]:
+def _test_ids(run: Path, results: dict) -> list[str]:
+    """Per fold, the digest of its test episode ids: as results.json records it, or, for a run
+    written before it did, from the run's fold files (which are not committed)."""
+    recorded = [f.get("test_episodes_sha256") for f in results.get("folds", [])]
+    if recorded and all(recorded):
+        return recorded
     files = sorted((run / "folds").glob("fold_*.json"), key=lambda p: int(p.stem.split("_")[1]))
-    return [json.loads(p.read_text())["test_episode_ids"] for p in files]
+    return [episode_ids_digest(json.loads(p.read_text())["test_episode_ids"]) for p in files]
 
 
 def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
@@ -83,8 +91,8 @@ def check_pair(base_dir: Path, base: dict, var_dir: Path, var: dict) -> None:
     if base["data"]["sources"] != var["data"]["sources"]:
         raise VariantError(f"{var_dir}/results.json.data.sources", str(base["data"]["sources"]),
                            var["data"]["sources"])
-    if _test_ids(base_dir) != _test_ids(var_dir):
-        raise VariantError(f"{var_dir}/folds", f"the test episodes of {base_dir}/folds", "others")
+    if _test_ids(base_dir, base) != _test_ids(var_dir, var):
+        raise VariantError(f"{var_dir}/results.json.folds", f"the test episodes of {base_dir}", "others")
 
 
 def compare(base: dict, var: dict, cp_run: dict) -> list[dict]:

@@ -119,6 +119,12 @@ def run_fingerprint(data: RolloutDataset, config: EvalConfig, test: RolloutDatas
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def episode_ids_digest(episode_ids: Sequence[str]) -> str:
+    """Hash of a fold's test episode ids, in order: results.json records it per fold, so that two
+    runs can be checked to share their test folds without their fold files."""
+    return hashlib.sha256(json.dumps(list(episode_ids)).encode()).hexdigest()
+
+
 def write_fold(folder: Path, pred: FoldPredictions, fingerprint: str, config: dict) -> None:
     """OUT/folds/fold_<k>.npz (per method: scores, flags over the test steps) then fold_<k>.json
     (written last: a fold without it is unfinished)."""

@@ -2,9 +2,11 @@
 
 OUT/results.json  config, datasets, `rows` (method x test labels: per_fold, mean, std, pooled),
                   `wilcoxon`, `realtime` under the config's decode-failure rule, the same three
-                  under the other rule in `other_decode_rule`, per-fold thresholds and
-                  seconds, the timeline episode, wall time and jobs
-OUT/folds/        each fold's predictions as it finishes (a rerun resumes from them)
+                  under the other rule in `other_decode_rule`, per fold the thresholds,
+                  seconds and a digest of the test episode ids, the timeline episode, wall time
+                  and jobs
+OUT/folds/        each fold's predictions as it finishes (a rerun resumes from them;
+                  `insight_core.research.fold_store`)
 OUT/tables.md     Markdown tables (help detection per test labels, real-time, Wilcoxon)
 OUT/tables.tex    the same as LaTeX (booktabs)
 OUT/boxplot_test_strong.png, OUT/boxplot_test_weak.png, OUT/timeline.png
@@ -22,6 +24,7 @@ from insight_core.config_io import to_dict
 from insight_core.research import evalstats, plots, report
 from insight_core.research.eval_config import EvalConfig
 from insight_core.research.evaluate import run_folds
+from insight_core.research.fold_store import episode_ids_digest
 from insight_core.research.records import RolloutDataset, summarize
 
 
@@ -66,6 +69,7 @@ def evaluate(
             {
                 "fold": f.fold,
                 "n_test_episodes": len(f.test),
+                "test_episodes_sha256": episode_ids_digest([ep.episode_id for ep in f.test]),
                 "seconds": f.seconds,
                 "thresholds": f.thresholds,
                 "training": f.training,
