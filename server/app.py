@@ -10,19 +10,27 @@ port another server holds refuses the start with a one-line error (exit 2).
 Signals never wait on a lock: the C-level handler writes the signal number to a pipe
 (`signal.set_wakeup_fd`), a dedicated thread reads it and starts the drain, and a watchdog ends
 the process once drain + grace (+ a margin) have passed; a second SIGTERM/SIGINT exits at once.
+SIGTERM (an orchestrator's stop) announces NOT_SERVING for `drain_s` before the listener closes,
+so that load balancers notice; SIGINT (Ctrl-C in a terminal) skips that announcement. Either way
+new steps are refused at once and in-flight calls get `grace_s` to finish, so an idle sidecar
+stops at once and a busy one still answers every step it accepted. The process then ends without
+the interpreter's teardown (`end_process`: torch's alone takes 0.5-1.5 s per process).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from insight_core.errors import InsightError
 from insight_server.config import DISABLED, ServeConfig
@@ -112,13 +120,16 @@ class Sidecar:
             self.stop()
             raise
 
-    def stop(self) -> None:
+    def stop(self, announce: bool = True) -> None:
+        """Refuse new steps, let in-flight ones finish (up to `grace_s`), close everything.
+        `announce` first reports NOT_SERVING for `drain_s` with the listener still open (SIGTERM:
+        an orchestrator's load balancer is watching); off for SIGINT, a terminal's Ctrl-C."""
         if self._stopped.is_set():
             return
         self._stopped.set()
         log.info("sidecar draining")
         if self.grpc is not None:
-            self.grpc.stop(self.config.grace_s, self.config.drain_s)
+            self.grpc.stop(self.config.grace_s, self.config.drain_s if announce else 0.0)
         if self.zenoh is not None:
             self.zenoh.stop()
         self.core.close()
@@ -142,6 +153,7 @@ class Signals:
         self.on_force = on_force  # before a forced exit (second signal, watchdog)
         self.stop_signals, self.second_exits = stop_signals, second_exits
         self.stopping = False
+        self.signal: int | None = None  # the stop signal that started the stop
         r, w = os.pipe()
         os.set_blocking(w, False)
         self._read = r
@@ -162,7 +174,7 @@ class Signals:
                 if self.stopping:
                     log.warning("second stop signal: exiting now", extra={"signal": sig})
                     self._exit(128 + sig)
-                self.stopping = True
+                self.stopping, self.signal = True, sig
                 log.info("stop signal: draining", extra={"signal": sig})
                 threading.Thread(target=self._watchdog, name="insight-watchdog", daemon=True).start()
                 self.on_stop()
@@ -179,12 +191,29 @@ class Signals:
         os._exit(code)
 
 
+    def announce(self) -> bool:
+        """Whether the stop announces NOT_SERVING for drain_s first: not for SIGINT (`Sidecar.stop`)."""
+        return self.signal != signal.SIGINT
+
+
 def shutdown_deadline_s(config: ServeConfig) -> float:
     return config.drain_s + config.grace_s + WATCHDOG_MARGIN_S
 
 
-def run(config: ServeConfig, model_path: str | Path) -> int:
-    """Serve until SIGTERM or SIGINT; SIGHUP reloads the model. Returns the exit code."""
+def end_process(code: int) -> NoReturn:
+    """End a serving process whose stop has closed everything (transports, batcher, recorder):
+    flush the logs and exit without the interpreter's teardown, which only frees memory the
+    kernel frees anyway and, with torch loaded, takes 0.5-1.5 s (several workers: each)."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed or broken pipe: nothing left to say
+            stream.flush()
+    os._exit(code)
+
+
+def run(config: ServeConfig, model_path: str | Path) -> NoReturn:
+    """Serve until SIGTERM or SIGINT; SIGHUP reloads the model. Ends the process with the exit
+    code (`end_process`) once the stop has closed everything; a refused start raises InsightError."""
     from insight_server.security import check_serve_exposure
 
     check_serve_exposure(config)  # before anything listens: exposed means TLS and a token
@@ -196,10 +225,10 @@ def run(config: ServeConfig, model_path: str | Path) -> int:
                                      else f"[{host}]:{port}")
     workers = config.worker_count()
     if workers == 1:
-        return _run_single(config, model_path)
+        end_process(_run_single(config, model_path))
     from insight_server.supervisor import Supervisor  # it builds on this module's Sidecar and Signals
 
-    return Supervisor(config, model_path, workers).run()
+    end_process(Supervisor(config, model_path, workers).run())
 
 
 def _preflight(config: ServeConfig, model_path: str | Path) -> None:
@@ -227,7 +256,8 @@ def _preflight(config: ServeConfig, model_path: str | Path) -> None:
 def _run_single(config: ServeConfig, model_path: str | Path) -> int:
     stop = threading.Event()
     holder: list[Sidecar] = []
-    Signals(stop.set, lambda: holder[0].core.reload() if holder else None, shutdown_deadline_s(config))
+    signals = Signals(stop.set, lambda: holder[0].core.reload() if holder else None,
+                      shutdown_deadline_s(config))
     sidecar = Sidecar(config, model_path)
     holder.append(sidecar)
     log.info("sidecar serving", extra={"model_version": sidecar.scorer.version, "kind": sidecar.scorer.kind,
@@ -237,5 +267,5 @@ def _run_single(config: ServeConfig, model_path: str | Path) -> int:
         while not stop.wait(1.0):
             pass
     finally:
-        sidecar.stop()
+        sidecar.stop(announce=signals.announce())
     return 0

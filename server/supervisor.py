@@ -30,7 +30,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from insight_server.app import WATCHDOG_MARGIN_S, Sidecar, Signals, host_port, shutdown_deadline_s
+from insight_server.app import (
+    WATCHDOG_MARGIN_S,
+    Sidecar,
+    Signals,
+    end_process,
+    host_port,
+    shutdown_deadline_s,
+)
 from insight_server.config import DISABLED, ServeConfig
 
 log = logging.getLogger(__name__)
@@ -153,8 +160,8 @@ class Supervisor:
         from insight_server.metrics_http import start_metrics_server
 
         metrics_dir = tempfile.mkdtemp(prefix="insight-metrics-")
-        Signals(self.stop.set, self.reload_all, shutdown_deadline_s(self.config) + WATCHDOG_MARGIN_S,
-                on_force=self._kill_workers)
+        signals = Signals(self.stop.set, self.reload_all,
+                          shutdown_deadline_s(self.config) + WATCHDOG_MARGIN_S, on_force=self._kill_workers)
         http = None
         try:
             for i in range(self.n):
@@ -176,7 +183,9 @@ class Supervisor:
                 "worker_pids": [p.pid for p in self.procs]})
             while not self.stop.wait(0.5):
                 dead = [i for i, p in enumerate(self.procs) if p.poll() is not None]
-                if dead:
+                # A terminal's Ctrl-C reaches the workers too: one may be gone before our own
+                # signal thread has set `stop`, and that is still a stop.
+                if dead and not self.stop.wait(0.2):
                     log.error("a worker exited: stopping the sidecar",
                               extra={"worker": dead[0], "exit": self.procs[dead[0]].returncode})
                     return_code = 1
@@ -186,9 +195,10 @@ class Supervisor:
             log.info("sidecar draining")
             return return_code
         finally:
+            forward = signal.SIGINT if signals.signal == signal.SIGINT else signal.SIGTERM
             for p in self.procs:
                 if p.poll() is None:
-                    p.send_signal(signal.SIGTERM)
+                    p.send_signal(forward)  # a Ctrl-C stays one: no NOT_SERVING announcement
             for p in self.procs:
                 try:
                     p.wait(shutdown_deadline_s(self.config))
@@ -244,12 +254,12 @@ def _worker_main() -> int:
     fields = {k: tuple(v) if isinstance(v, list) else v for k, v in spec["config"].items()}
     config = ServeConfig(**fields)
     setup_logging(config.log_level, config.log_format)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the parent, which stops us
     signal.signal(signal.SIGHUP, signal.SIG_IGN)  # the parent broadcasts reloads
     stop = threading.Event()
-    # A worker may get SIGTERM twice (the process group's and the parent's): the parent alone
-    # decides that a second signal means "now" (it then kills the workers).
-    Signals(stop.set, None, shutdown_deadline_s(config), stop_signals=(signal.SIGTERM,), second_exits=False)
+    # A worker may get its stop signal twice (a terminal's Ctrl-C or a process group's SIGTERM,
+    # then the parent's forwarded one): the first says how to stop (SIGINT: no NOT_SERVING
+    # announcement), and the parent alone decides that a second means "now" (it kills the workers).
+    signals = Signals(stop.set, None, shutdown_deadline_s(config), second_exits=False)
     holder: list[Sidecar] = []
 
     def handle(msg: dict) -> dict:
@@ -275,9 +285,9 @@ def _worker_main() -> int:
         while not stop.wait(1.0) and not channel.closed.is_set():
             pass
     finally:
-        sidecar.stop()
+        sidecar.stop(announce=signals.announce())
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(_worker_main())
+    end_process(_worker_main())

@@ -227,6 +227,32 @@ def test_graceful_shutdown_finishes_in_flight(checkpoint):
         s.core.close()
 
 
+def test_a_stop_without_the_announcement_still_finishes_in_flight(checkpoint):
+    """What SIGINT does (`Sidecar.stop(announce=False)`: no NOT_SERVING window): the listener
+    closes at once, yet the step the server had accepted is answered, not cut off."""
+    gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
+    s = serve(gated, config=MODEL_THREAD)
+    gated.armed = True
+    c = HelpClient(s.address, deadline_s=1.0)
+    try:
+        out: list = []
+        t = _call_async(c, features_request(make_steps(1)[0], "g", "e", 0), out)
+        assert gated.entered.wait(5)
+        stopper = threading.Thread(target=s.grpc.stop, args=(5.0, 0.0))
+        stopper.start()
+        time.sleep(0.3)  # the stop is waiting on the held step, inside its grace
+        assert stopper.is_alive()
+        gated.gate.set()
+        t.join(5)
+        stopper.join(10)
+        assert not stopper.is_alive()
+        assert isinstance(out[0], pb.StepReply)  # the in-flight call finished normally
+    finally:
+        gated.gate.set()
+        c.close()
+        s.core.close()
+
+
 def test_weak_model_running_pool_matches_episode_forward(tmp_path):
     path = write_checkpoint(tmp_path / "weak", seed=3, kind="weak")
     scorer = Scorer.from_checkpoint(path)

@@ -1,5 +1,6 @@
 """`insight serve`: settings (file < env < flags), the no-model exit, and the real process:
-health SERVING, a scored step, SIGHUP reload, SIGTERM graceful exit, JSON log lines."""
+health SERVING, a scored step, SIGHUP reload, SIGTERM graceful exit, Ctrl-C's prompt exit, JSON
+log lines."""
 
 from __future__ import annotations
 
@@ -75,8 +76,8 @@ class _Serving:
     """`insight serve` as a child process whose JSON log lines are read as they come (so the
     pipe never fills), with `wait_for(msg)`; a failure's message carries the last lines."""
 
-    def __init__(self, cmd: list[str], env: dict | None = None):
-        self.proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    def __init__(self, cmd: list[str], env: dict | None = None, **popen: object):
+        self.proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True, **popen)
         self.logs: list[dict] = []
         self._new = threading.Condition()
         threading.Thread(target=self._pump, daemon=True).start()
@@ -170,6 +171,31 @@ def test_a_stop_while_workers_start_or_reload_is_a_clean_exit(tmp_path):
         code = reloading.stop()
     assert code == 0, reloading.explain()
     assert "sidecar stopped" in reloading.msgs()
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_an_idle_sidecar_exits_without_waiting_out_drain_or_grace(tmp_path):
+    """Ctrl-C in a terminal: SIGINT to the whole process group (parent and both workers). Drain
+    and grace are 30 s each here, so a stop that waited on either timer would take 30 s or more;
+    an idle sidecar has nothing to wait for and exits at once (about 0.2 s on a 2-core machine,
+    where the interpreter's teardown alone used to take 0.5-1.5 s per process). The bound is
+    generous for a loaded CI machine; the timers are what it rules out."""
+    ckpt = write_checkpoint(tmp_path / "ck", seed=11)
+    sc = _Serving(_serve_cmd(ckpt, "127.0.0.1:0", "--workers", "2", "--metrics-address", "127.0.0.1:0",
+                             "--drain-s", "30", "--grace-s", "30"), process_group=0)
+    try:
+        sc.wait_for("sidecar serving")
+        t0 = time.monotonic()
+        os.killpg(sc.proc.pid, signal.SIGINT)
+        code = sc.proc.wait(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        sc.stop()
+    assert code == 0, sc.explain()
+    assert took < 15.0, f"{took:.1f} s from Ctrl-C to exit: {sc.logs[-8:]}"
+    msgs = sc.msgs()
+    assert msgs.count("sidecar stopped") == 3, sc.explain()  # both workers and the parent
+    assert not any("watchdog" in m for m in msgs)
 
 
 def test_a_worker_channel_that_closes_fails_a_waiting_request_at_once():
