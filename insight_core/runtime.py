@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import tempfile
 import time
 import zipfile
@@ -182,12 +183,11 @@ class _Container:
     takes a free one (the container is thread-safe), so threads score in parallel as with eager."""
 
     def __init__(self, package: Path):
-        with zipfile.ZipFile(package) as z, tempfile.TemporaryDirectory(prefix="insight-aoti-") as tmp:
+        with zipfile.ZipFile(package) as z:
             names = [n for n in z.namelist() if n.endswith(".wrapper.so")]
             if len(names) != 1:
                 raise RuntimeError(f"{package.name}: expected one compiled model library, got {len(names)}")
-            # Loaded, the library no longer needs its file: the folder goes, the mapping stays.
-            self._lib = ctypes.CDLL(z.extract(names[0], tmp))
+            self._lib = _load_library(z, names[0])
         handle = ctypes.c_void_p()
         self._check(self._lib.AOTInductorModelContainerCreateWithDevice(
             ctypes.byref(handle), ctypes.c_size_t(RUNNERS), b"cpu", None), "create")
@@ -221,6 +221,25 @@ class _Container:
             self._lib.AOTInductorModelContainerDelete(self._handle)
 
 
+def _load_library(z: zipfile.ZipFile, name: str) -> ctypes.CDLL:
+    """The package's shared library, loaded from an anonymous in-memory file where Linux has one:
+    nothing is written to disk, so a read-only root and a `noexec` /tmp (Docker's `--tmpfs`
+    default) do not matter. Elsewhere (or where memfd exec is refused) from a temporary folder."""
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create(Path(name).name)
+        try:
+            with z.open(name) as src, os.fdopen(os.dup(fd), "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            # The fd stays open as long as the process, as the library stays mapped (ctypes never
+            # unloads one): dlopen knows a library by its path, which must never name another.
+            return ctypes.CDLL(f"/proc/self/fd/{fd}")
+        except OSError:
+            os.close(fd)  # no /proc, or vm.memfd_noexec: the temporary folder below
+    with tempfile.TemporaryDirectory(prefix="insight-aoti-") as tmp:
+        # Loaded, the library no longer needs its file: the folder goes, the mapping stays.
+        return ctypes.CDLL(z.extract(name, tmp))
+
+
 # torch hands tensor handles over as unnamed PyCapsules; the C ABI wants the raw pointers.
 _capsule_pointer = ctypes.pythonapi.PyCapsule_GetPointer
 _capsule_pointer.restype = ctypes.c_void_p
@@ -252,8 +271,10 @@ def package_key(model: StepScorer | EpisodeScorer, weights_sha: str, variant: st
 def _package(model: StepScorer | EpisodeScorer, weights_sha: str, variant: str,
              cache_dir: Path) -> tuple[Path, bool]:
     """The cached package for this model and variant, built first if missing; (path, was cached)."""
-    cache_dir.mkdir(parents=True, exist_ok=True)
     path = cache_dir / f"{model.config.kind}-{variant}-{package_key(model, weights_sha, variant)[:24]}.pt2"
+    if path.is_file():  # complete (renamed into place whole): no lock, so a read-only cache serves too
+        return path, True
+    cache_dir.mkdir(parents=True, exist_ok=True)
     with (cache_dir / f"{path.name}.lock").open("w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be compiling the same package
         if path.is_file():
