@@ -5,10 +5,15 @@
 stars mark the paired Wilcoxon tests between an INSIGHT model and a baseline (* p < 0.05,
 ** p < 0.01). `timeline`: one episode step by step: its four features (token means), its help
 labels (shaded), every method's score and flags.
+
+Both are written as 256-colour palette PNGs (`_save`): about a third of matplotlib's RGBA file, so
+the committed runs' figures stay small (issue 33); the plots' flat colours are kept exactly and
+only anti-aliased edges round to the nearest palette colour.
 """
 
 from __future__ import annotations
 
+from io import BytesIO
 from pathlib import Path
 
 import matplotlib
@@ -16,6 +21,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402  (matplotlib's own dependency)
 
 from insight_core.research.report import NAMES  # noqa: E402
 
@@ -53,8 +59,7 @@ def box_plots(results: dict, out_dir: Path) -> list[Path]:
         fig.suptitle(f"Test={labels.upper()} labels: per-fold metrics (Wilcoxon: * p<0.05, ** p<0.01)")
         fig.tight_layout()
         path = out_dir / f"boxplot_test_{labels}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        _save(fig, path)
         paths.append(path)
     return paths
 
@@ -115,6 +120,16 @@ def timeline(view: dict, path: Path) -> Path:
     outcome = {1: "failure", 0: "success", -1: "unknown"}[view["outcome"]]
     fig.suptitle(f"Episode {view['episode_id']} (fold {view['fold']}, {outcome}): features, scores, flags")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
+
+
+def _save(fig, path: Path) -> None:
+    """`fig` at 110 dpi as a 256-colour palette PNG (median cut, no dithering), then closed."""
+    buf = BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    buf.seek(0)
+    with Image.open(buf) as rgba:
+        palette = rgba.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    palette.save(path, optimize=True)
