@@ -1,4 +1,5 @@
-"""Project-wide rules: no pickle anywhere, and a robot can import the client without torch."""
+"""Project-wide rules: no pickle anywhere, a robot can import the client without torch, and the
+tracked tree stays small."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ FORBIDDEN = [
     re.compile("weights_" + r"only\s*=\s*False"),
 ]
 TORCH_LOAD = re.compile(r"torch\.load\(")
+MAX_TRACKED_BYTES = 15 * 10**6  # issue 33: a clone, a grep or a review is not drowned in results
 
 
 def _sources() -> list[Path]:
@@ -37,6 +39,20 @@ def test_no_pickle_anywhere() -> None:
             if TORCH_LOAD.search(line) and "weights_only=True" not in line:
                 offenders.append(f"{path.relative_to(ROOT)}:{n}: torch.load without weights_only=True")
     assert not offenders, "\n".join(offenders)
+
+
+def test_the_tracked_tree_stays_small() -> None:
+    """Everything `git ls-files` lists sums to at most 15 MB: docs/results keeps what a reader reads
+    (results.json, tables, figures), not per-fold predictions (docs/results/README.md)."""
+    tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
+    sizes = {name: (ROOT / name).stat().st_size for name in tracked.stdout.decode().split("\0")
+             if name and (ROOT / name).is_file()}  # a file deleted but not yet committed counts nothing
+    total = sum(sizes.values())
+    largest = sorted(sizes, key=sizes.get, reverse=True)[:10]
+    assert total <= MAX_TRACKED_BYTES, (
+        f"the tracked tree is {total / 1e6:.1f} MB, above {MAX_TRACKED_BYTES / 1e6:.0f} MB; largest: "
+        + ", ".join(f"{name} ({sizes[name] / 1e6:.2f} MB)" for name in largest)
+    )
 
 
 @pytest.mark.slow
