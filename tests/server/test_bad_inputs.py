@@ -117,7 +117,8 @@ def test_bad_step_over_zenoh(served, case):
 def test_oversized_message(served):
     """gRPC's own receive limit (4 MiB) refuses it before the servicer (so it is not counted)."""
     big = np.zeros((300_000, 4), np.float32)  # 4.8 MB
-    client = HelpClient(served.address, max_message_bytes=16 << 20, deadline_s=1.0)
+    # a generous deadline: sending 4.8 MB over loopback on a loaded machine can take longer than 1 s
+    client = HelpClient(served.address, max_message_bytes=16 << 20, deadline_s=30.0)
     with client as c, pytest.raises(grpc.RpcError) as err:
         c.score(_feat(big))
     assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
