@@ -8,6 +8,7 @@ import json
 import threading
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 import numpy as np
@@ -233,23 +234,19 @@ def test_a_stop_without_the_announcement_still_finishes_in_flight(checkpoint):
     gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
     s = serve(gated, config=MODEL_THREAD)
     gated.armed = True
-    c = HelpClient(s.address, deadline_s=1.0)
     try:
-        out: list = []
-        t = _call_async(c, features_request(make_steps(1)[0], "g", "e", 0), out)
-        assert gated.entered.wait(5)
-        stopper = threading.Thread(target=s.grpc.stop, args=(5.0, 0.0))
-        stopper.start()
-        time.sleep(0.3)  # the stop is waiting on the held step, inside its grace
-        assert stopper.is_alive()
-        gated.gate.set()
-        t.join(5)
-        stopper.join(10)
-        assert not stopper.is_alive()
-        assert isinstance(out[0], pb.StepReply)  # the in-flight call finished normally
+        with HelpClient(s.address, deadline_s=1.0) as c, ThreadPoolExecutor(2) as pool:
+            step = features_request(make_steps(1)[0], "g", "e", 0)
+            reply = pool.submit(c.stub.ScoreStep, step, timeout=5.0)
+            assert gated.entered.wait(5)
+            stopped = pool.submit(s.grpc.stop, 5.0, 0.0)
+            time.sleep(0.3)
+            assert not stopped.done()  # the stop waits on the held step, inside its grace
+            gated.gate.set()
+            assert isinstance(reply.result(5), pb.StepReply)  # the in-flight call finished normally
+            stopped.result(10)
     finally:
         gated.gate.set()
-        c.close()
         s.core.close()
 
 
