@@ -6,10 +6,11 @@ unless a test asks for another runtime: most tests make a fresh checkpoint, and 
 tests (tests/core/test_runtime.py) and the README tour serves the shipped model with the default
 runtime (`auto`).
 
-`--heavy` adds the tests marked `heavy`: they build large virtual environments of real packages
-from the package index, once, under ~/.cache/insight-tests/ (LeRobot 0.4.4 with its own torch,
-about 8.5 GB; a fresh venv set up with the README's own commands, about 1.5 GB). `.ci/run` passes
-it; a developer's default run skips them and says so.
+`--heavy` adds the tests marked `heavy`, the share CI runs and a developer's default run skips
+(saying so): they build large virtual environments of real packages once, under
+~/.cache/insight-tests/ (LeRobot 0.4.4 with its own torch, about 8.5 GB; a fresh venv set up with
+the README's own commands, about 1.5 GB) or the container image, build the simulator benchmark,
+or load both cores for minutes (fifty robots, the scale-out replicas). `.ci/run` passes it.
 """
 
 import os
@@ -21,14 +22,14 @@ os.environ.setdefault("INSIGHT_RUNTIME", "eager")
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--heavy", action="store_true",
-                     help="also run the tests that build large real-package venvs (what CI runs)")
+                     help="also run the heavy tests: venvs, the image, long load runs (what CI runs)")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     if config.getoption("--heavy"):
         return
-    skip = pytest.mark.skip(reason="heavy: builds a large venv under ~/.cache/insight-tests "
-                                   "(run with --heavy)")
+    skip = pytest.mark.skip(reason="heavy (a large venv or image, a simulator build or a long load run): "
+                                   "run with --heavy, as CI does")
     for item in items:
         if "heavy" in item.keywords:
             item.add_marker(skip)

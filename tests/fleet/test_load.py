@@ -33,6 +33,7 @@ def _cpus() -> tuple[int | None, int | None]:
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # a minute of load on both cores
 def test_fifty_robots_at_ten_hz(checkpoint: Path, dataset: Path) -> None:
     sidecar_cpu, fleet_cpu = _cpus()
     ARTIFACTS.mkdir(parents=True, exist_ok=True)

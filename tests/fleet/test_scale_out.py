@@ -63,7 +63,7 @@ from insight_core.scoring import Scorer
 from insight_fleet.loadgen import step_template
 from insight_fleet.process import SidecarProcess, spawn_sidecar
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.heavy]  # several replicas under load: about 2 minutes
 
 ROOT = Path(__file__).resolve().parents[2]
 NGINX = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.access(p, os.X_OK)), None)

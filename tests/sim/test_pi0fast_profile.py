@@ -166,6 +166,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # two simulator builds with policy training: about 2 minutes
 def test_the_tiny_build_records_its_profile_and_carries_tens_of_tokens(tiny: tuple[Path, Path]) -> None:
     from insight_core.research.datasets import read_dataset
     from insight_sim.tasks import SETTINGS
@@ -191,6 +192,7 @@ def test_the_tiny_build_records_its_profile_and_carries_tens_of_tokens(tiny: tup
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # two simulator builds with policy training: about 2 minutes
 def test_the_tiny_build_is_deterministic_under_its_seed(tiny: tuple[Path, Path]) -> None:
     from insight_core.research.datasets import read_dataset
     from insight_sim.tasks import SETTINGS
