@@ -190,7 +190,6 @@ class Signals:
             self.on_force()
         os._exit(code)
 
-
     def announce(self) -> bool:
         """Whether the stop announces NOT_SERVING for drain_s first: not for SIGINT (`Sidecar.stop`)."""
         return self.signal != signal.SIGINT
