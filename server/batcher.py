@@ -39,6 +39,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -62,6 +63,41 @@ class _Item:
     deadline: float  # time.monotonic() after which nobody waits for the answer
     robot: str  # the lane it waits in
     future: Future = field(default_factory=Future)  # -> float logit
+
+
+Work = tuple[Scorer, np.ndarray, str]  # (scorer, model input, robot) of one step for `submit_many`
+
+
+def _all_done(futures: list[Future]) -> asyncio.Future:
+    """One asyncio future, done once every one of `futures` is (set by the last one's callback,
+    on whichever thread finished it)."""
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    left = [len(futures)]
+    lock = threading.Lock()
+
+    def finish() -> None:
+        if not done.done():
+            done.set_result(None)
+
+    def one_done(_: Future) -> None:
+        with lock:
+            left[0] -= 1
+            last = left[0] == 0
+        if last:
+            loop.call_soon_threadsafe(finish)
+
+    for f in futures:
+        f.add_done_callback(one_done)
+    return done
+
+
+def _outcome(f: Future) -> float | Exception:
+    """A finished step's logit, or its exception (a step dropped unscored: DeadlineExceeded)."""
+    if f.cancelled():
+        return DeadlineExceeded(_LATE)
+    exc = f.exception()
+    return float(f.result()) if exc is None else exc
 
 
 class MicroBatcher:
@@ -95,22 +131,41 @@ class MicroBatcher:
         return self._waiting
 
     def submit(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> Future:
-        item = _Item(scorer, features, deadline, robot)
         with self._cv:
-            lane = self._lanes.get(robot)
-            if self._waiting >= self._max_queue:
-                raise Overloaded(f"queue: expected fewer than {self._max_queue} waiting steps, "
-                                 "got a full queue (server overloaded)")
-            if lane is not None and len(lane) >= self._max_per_robot:
-                raise Overloaded(f"queue: expected fewer than {self._max_per_robot} waiting steps "
-                                 f"of robot {robot!r}, got its lane full (robot sends faster "
-                                 "than it is served)")
-            if lane is None:
-                lane = self._lanes[robot] = collections.deque()
-            lane.append(item)
-            self._waiting += 1
+            future = self._admit(_Item(scorer, features, deadline, robot))
             self._metrics.queue_depth.set(self._waiting)
             self._cv.notify()
+        return future
+
+    def submit_many(self, work: Sequence[Work], deadline: float) -> list[Future | Overloaded]:
+        """Queue several steps at once (one lock, one wake-up): each step's future, or the
+        `Overloaded` that refused it (a full queue or lane refuses the steps beyond its room)."""
+        out: list[Future | Overloaded] = []
+        with self._cv:
+            for scorer, features, robot in work:
+                try:
+                    out.append(self._admit(_Item(scorer, features, deadline, robot)))
+                except Overloaded as e:
+                    out.append(e)
+            self._metrics.queue_depth.set(self._waiting)
+            self._cv.notify()
+        return out
+
+    def _admit(self, item: _Item) -> Future:
+        """Put `item` in its robot's lane, or raise Overloaded (holds _cv)."""
+        robot = item.robot
+        lane = self._lanes.get(robot)
+        if self._waiting >= self._max_queue:
+            raise Overloaded(f"queue: expected fewer than {self._max_queue} waiting steps, "
+                             "got a full queue (server overloaded)")
+        if lane is not None and len(lane) >= self._max_per_robot:
+            raise Overloaded(f"queue: expected fewer than {self._max_per_robot} waiting steps "
+                             f"of robot {robot!r}, got its lane full (robot sends faster "
+                             "than it is served)")
+        if lane is None:
+            lane = self._lanes[robot] = collections.deque()
+        lane.append(item)
+        self._waiting += 1
         return item.future
 
     def score(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> float:
@@ -158,6 +213,31 @@ class MicroBatcher:
         except asyncio.CancelledError:
             cf.cancel()
             raise
+
+    async def score_many_async(self, work: Sequence[Work], deadline: float) -> list[float | Exception]:
+        """Several steps' logits for a coroutine, in order; a step's exception in its place
+        (Overloaded, DeadlineExceeded, ModelFailure). The steps are queued together, so the model
+        thread batches them (with other robots' steps); the caller waits on one future for all.
+        Cancelling the caller drops the steps still queued."""
+        if not work:
+            return []
+        self._arrived_at = time.monotonic()  # the next unary step is not lone: the model is busy
+        submitted = self.submit_many(work, deadline)
+        futures = [f for f in submitted if isinstance(f, Future)]
+        if futures:
+            all_done = _all_done(futures)
+            try:
+                await asyncio.wait_for(asyncio.shield(all_done),
+                                       timeout=max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                for f in futures:
+                    f.cancel()  # the ones still queued are dropped unscored
+                await all_done  # those already in the model: their answers are on the way
+            except asyncio.CancelledError:
+                for f in futures:
+                    f.cancel()
+                raise
+        return [f if isinstance(f, Exception) else _outcome(f) for f in submitted]
 
     def stop(self) -> None:
         """Score everything already queued, then end the model thread."""

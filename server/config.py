@@ -29,6 +29,7 @@ ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
 MAX_WORKERS = 254  # worker processes of one sidecar (far beyond any machine's useful count)
+MAX_STEPS_PER_CALL = 256  # steps of one ScoreSteps call, by default (--max-steps-per-call)
 
 
 @dataclass(frozen=True)
@@ -43,9 +44,10 @@ class CoreConfig:
     request_timeout_s: float = 1.0  # longest a step waits for the model (a shorter client deadline wins)
     keep_warm_s: float = 0.005  # idle model re-run on the latest step this often (0: off; batcher.py)
     inline_gap_s: float = 0.002  # a lone step (this long after the previous) scores on the loop (0: off)
+    max_steps_per_call: int = MAX_STEPS_PER_CALL  # most steps of one ScoreSteps call; beyond: refused
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "max_queue_per_robot"):
+        for name in ("max_batch", "max_queue", "max_queue_per_robot", "max_steps_per_call"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InsightError(name, "an integer >= 1", v)
@@ -126,6 +128,8 @@ class ServeConfig:
     max_batch: int = _f(16, "most steps per model forward pass")
     max_queue: int = _f(64, "most steps waiting for the model; beyond: RESOURCE_EXHAUSTED")
     max_queue_per_robot: int = _f(8, "most waiting steps of one robot (fairness); beyond: the same")
+    max_steps_per_call: int = _f(MAX_STEPS_PER_CALL, "most steps of one ScoreSteps call; beyond: "
+                                 "INVALID_ARGUMENT (steps beyond --max-queue's room: RESOURCE_EXHAUSTED)")
     batch_wait_s: float = _f(0.0, "extra time the batcher waits to fill a batch, seconds")
     keep_warm_s: float = _f(0.005, "while idle, re-run the model on the latest step this often, for "
                             "up to 1 s after it, so a robot's next step finds it warm (0: off)")

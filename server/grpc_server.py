@@ -10,7 +10,10 @@ The servicer only translates: bytes -> proto -> `insight_server.wire` -> `Scorin
 and any exception -> `core.failure` -> `context.abort(code, message)`. Requests arrive as raw
 bytes and are parsed here, so that an undecodable message is an INVALID_ARGUMENT (reason
 `malformed`, logged at most once a second) instead of a traceback inside gRPC. A step whose
-caller gave up (deadline, cancellation) is counted as reason `deadline`. Health reports SERVING
+caller gave up (deadline, cancellation) is counted as reason `deadline`. `ScoreSteps` answers
+each of its steps with a reply or an `Error` entry (`ScoringCore.score_steps_async`: the steps
+share forward passes); only a call over the size bound, undecodable or while draining fails as a
+whole. Health reports SERVING
 for the services once the server is built around a loaded model, NOT_SERVING while draining.
 """
 
@@ -20,7 +23,7 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import Any
 
 import grpc
@@ -80,13 +83,10 @@ class HelpServicer:
         f = self.core.failure(exc)  # every failure becomes a status with a message, never a traceback
         await context.abort(getattr(grpc.StatusCode, f.code), f.message)
 
-    async def _score(self, data: bytes, context: grpc.aio.ServicerContext, transport: str) -> pb.StepReply:
-        t0 = time.perf_counter()
+    async def _answered(self, context: grpc.aio.ServicerContext, work: Awaitable[Any]) -> Any:
+        """`work`'s reply; its exception as the call's status (a cancelled call is counted)."""
         try:
-            request = self.parse(pb.StepRequest, data)
-            result = await self.core.score_step_async(wire.step_from_proto(request), transport, t0,
-                                                      context.time_remaining())
-            return wire.reply_to_proto(result)
+            return await work
         except asyncio.CancelledError:  # the client cancelled, or its deadline passed: counted
             self.core.failure(DeadlineExceeded("deadline: expected the client to wait for the "
                                                "reply, got a cancelled call"))
@@ -97,8 +97,32 @@ class HelpServicer:
             await self._abort(context, e)
             raise  # not reached: abort raises
 
+    async def _score(self, data: bytes, context: grpc.aio.ServicerContext, transport: str) -> pb.StepReply:
+        return await self._answered(context, self._score_one(data, context, transport))
+
+    async def _score_one(self, data: bytes, context: grpc.aio.ServicerContext, transport: str
+                         ) -> pb.StepReply:
+        t0 = time.perf_counter()
+        request = self.parse(pb.StepRequest, data)
+        result = await self.core.score_step_async(wire.step_from_proto(request), transport, t0,
+                                                  context.time_remaining())
+        return wire.reply_to_proto(result)
+
+    async def _score_many(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ScoreStepsResponse:
+        # Parsed once; the size bound before any step is decoded; each step then decoded, checked
+        # and scored by the core (a bad step is its own error entry, the others are answered).
+        t0 = time.perf_counter()
+        request = self.parse(pb.ScoreStepsRequest, data)
+        self.core.check_call_size(len(request.steps))
+        results = await self.core.score_steps_async(request.steps, "grpc_batch", t0,
+                                                    context.time_remaining(), wire.step_from_proto)
+        return wire.steps_response_to_proto(results)
+
     async def ScoreStep(self, data: bytes, context):
         return await self._score(data, context, "grpc")
+
+    async def ScoreSteps(self, data: bytes, context):
+        return await self._answered(context, self._score_many(data, context))
 
     async def StreamSteps(self, requests: AsyncIterator[bytes], context):
         # One reply per request, in order; a bad step ends the stream with its status.

@@ -26,8 +26,9 @@ BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 STEP_BUCKETS = (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 377)
 TRIGGER_BUCKETS = (0, 1, 2, 3, 5, 8, 13, 21, 34, 55, 89)
 OTHER_ROBOTS = "_other"
-# The `transport` label values: grpc_server.py (unary, stream) and zenoh_bridge.py (query, pub/sub).
-TRANSPORTS = ("grpc", "grpc_stream", "zenoh_query", "zenoh_pubsub")
+# The `transport` label values: grpc_server.py (unary, stream, ScoreSteps) and zenoh_bridge.py
+# (query, pub/sub).
+TRANSPORTS = ("grpc", "grpc_stream", "grpc_batch", "zenoh_query", "zenoh_pubsub")
 RELOAD_RESULTS = ("ok", "failure")
 
 

@@ -14,7 +14,9 @@ import logging
 import math
 import secrets
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -132,17 +134,80 @@ class ScoringCore:
             logit = None
         return self._count(step, transport, self._decide(step, scorer, feats, state, logit, received))
 
+    async def score_steps_async(self, steps: Sequence[Any], transport: str, received: float,
+                                timeout_s: float | None = None,
+                                decode: Callable[[Any], StepInput] | None = None,
+                                ) -> list[StepResult | Failure]:
+        """Several steps of one call (ScoreSteps), queued together so that they share forward
+        passes: one result per step, in order, each a `StepResult` or the `Failure` that refused
+        it (counted as a refused unary step is); a refused step does not stop the others.
+
+        `decode` turns each of `steps` into a `StepInput` (a transport's message decoder; its
+        errors refuse that step alone); without it `steps` are StepInputs. The first step of each
+        robot and episode in the call is scored, a later one refused (its episode_state would be
+        the one the earlier step sent, not the one its reply returns). The whole call is refused
+        (raised) only while draining or when it holds more than `max_steps_per_call` steps."""
+        self._serving()
+        self.check_call_size(len(steps))
+        scorer = self.models.current
+        deadline = self._deadline(timeout_s)
+        out: list[StepResult | Failure | None] = [None] * len(steps)
+        begun: list[tuple[int, StepInput, Any, EpisodeState]] = []
+        work = []
+        first: dict[tuple[str, str], int] = {}
+        for i, raw in enumerate(steps):
+            try:
+                step = raw if decode is None else decode(raw)
+                earlier = first.setdefault((step.robot_id, step.episode_id), i)
+                if earlier != i:
+                    raise InsightError(f"steps[{i}]", "at most one step per robot and episode in a call",
+                                       f"a second step of robot {step.robot_id!r} episode "
+                                       f"{step.episode_id!r} (the first is steps[{earlier}])")
+                feats, state = self._open(step, scorer)
+                work.append((scorer, scorer.model_input(feats.values, state.context()), step.robot_id))
+                begun.append((i, step, feats, state))
+            except Exception as e:  # classified and counted, as a unary refusal is
+                out[i] = self.failure(e)
+        logits = await self.batcher.score_many_async(work, deadline)
+        for (i, step, feats, state), logit in zip(begun, logits, strict=True):
+            if isinstance(logit, ModelFailure) and self.config.fail_safe:
+                logit = None  # fail-safe help follows
+            if isinstance(logit, Exception):  # overloaded, expired, the model's failure
+                out[i] = self.failure(logit)
+                continue
+            try:
+                out[i] = self._count(step, transport, self._decide(step, scorer, feats, state, logit,
+                                                                   received))
+            except Exception as e:  # a non-finite score without the fail-safe
+                out[i] = self.failure(e)
+        return out  # type: ignore[return-value] - every entry is set above
+
+    def check_call_size(self, n: int) -> None:
+        """Refuse a ScoreSteps call of more than `max_steps_per_call` steps (before decoding any)."""
+        if n > self.config.max_steps_per_call:
+            raise InsightError("steps", f"at most {self.config.max_steps_per_call} steps per call",
+                               f"{n} steps")
+
     def _begin(self, step: StepInput, timeout_s: float | None):
+        self._serving()
+        scorer = self.models.current
+        return (scorer, *self._open(step, scorer), self._deadline(timeout_s))
+
+    def _serving(self) -> None:
         if self.draining:
             raise ShuttingDown("server: expected to be serving, got draining (shutting down)")
-        scorer = self.models.current
+
+    def _open(self, step: StepInput, scorer: Scorer) -> tuple[Any, EpisodeState]:
+        """The step's features (validated) and its episode's state (checked)."""
         feats = step_features(step, scorer.contract)
-        state = self.keys.open(step.episode_state, step.robot_id, step.episode_id, step.step_index)
+        return feats, self.keys.open(step.episode_state, step.robot_id, step.episode_id, step.step_index)
+
+    def _deadline(self, timeout_s: float | None) -> float:
         # The client's deadline when it is shorter; a call without one (or a long-lived stream,
         # whose deadline covers the whole stream) waits at most request_timeout_s per step.
         budget = self.config.request_timeout_s if timeout_s is None else min(timeout_s,
                                                                               self.config.request_timeout_s)
-        return scorer, feats, state, time.monotonic() + budget
+        return time.monotonic() + budget
 
     def _decide(self, step: StepInput, scorer: Scorer, feats, state: EpisodeState,
                 logit: float | None, received: float) -> StepResult:

@@ -19,6 +19,7 @@ from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
 from insight_core.scoring import Scorer
 from insight_server.episode_state import EpisodeState
+from insight_server.errors import Failure
 from insight_server.payload import FORMS, StepInput
 from insight_server.service import EpisodeEnd, StepResult
 
@@ -98,6 +99,17 @@ def reply_to_proto(r: StepResult) -> pb.StepReply:
         model_version=r.model_version, approximate=r.approximate,
         episode=episode_to_proto(r.episode), server_seconds=r.server_seconds,
         episode_state=r.episode_state)
+
+
+def error_to_proto(f: Failure) -> pb.Error:
+    return pb.Error(code=f.code, message=f.message, reason=f.reason)
+
+
+def steps_response_to_proto(results: list[StepResult | Failure]) -> pb.ScoreStepsResponse:
+    """ScoreSteps' answer: per step, in order, its reply or why it was refused."""
+    return pb.ScoreStepsResponse(results=[
+        pb.ScoreStepsResult(error=error_to_proto(r)) if isinstance(r, Failure)
+        else pb.ScoreStepsResult(reply=reply_to_proto(r)) for r in results])
 
 
 def summary_to_proto(end: EpisodeEnd) -> pb.EpisodeSummary:

@@ -144,7 +144,7 @@ class ZenohBridge:
 
     def _error(self, exc: BaseException, req: pb.StepRequest | None = None) -> pb.ZenohReply:
         f = self.core.failure(exc)
-        out = pb.ZenohReply(error=pb.Error(code=f.code, message=f.message, reason=f.reason))
+        out = pb.ZenohReply(error=wire.error_to_proto(f))
         if req is not None:
             out.robot_id, out.episode_id, out.step_index = req.robot_id, req.episode_id, req.step_index
         return out

@@ -59,10 +59,12 @@ def _scrape(port: int) -> str:
 
 
 def test_transports_are_the_ones_the_transports_pass() -> None:
-    """TRANSPORTS names exactly the literal transports grpc_server.py and zenoh_bridge.py score with."""
+    """TRANSPORTS names exactly the literal transports grpc_server.py (unary, stream, ScoreSteps)
+    and zenoh_bridge.py score with."""
     grpc_src = (SERVER / "grpc_server.py").read_text()
     zenoh_src = (SERVER / "zenoh_bridge.py").read_text()
     used = set(re.findall(r'_score\(data, context, "(\w+)"\)', grpc_src))
+    used |= set(re.findall(r'score_steps_async\(request\.steps, "(\w+)"', grpc_src))  # ScoreSteps
     used |= set(re.findall(r'self\.handle\(.*, "(\w+)", t0\)', zenoh_src))
     assert used == set(TRANSPORTS)
 

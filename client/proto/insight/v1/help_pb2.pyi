@@ -237,6 +237,26 @@ class ModelInfo(_message.Message):
     threshold_applies_to: ThresholdSpace
     def __init__(self, version: _Optional[str] = ..., kind: _Optional[str] = ..., contract: _Optional[_Union[FeatureContract, _Mapping]] = ..., threshold: _Optional[float] = ..., threshold_applies_to: _Optional[_Union[ThresholdSpace, str]] = ...) -> None: ...
 
+class ScoreStepsRequest(_message.Message):
+    __slots__ = ("steps",)
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    steps: _containers.RepeatedCompositeFieldContainer[StepRequest]
+    def __init__(self, steps: _Optional[_Iterable[_Union[StepRequest, _Mapping]]] = ...) -> None: ...
+
+class ScoreStepsResult(_message.Message):
+    __slots__ = ("reply", "error")
+    REPLY_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    reply: StepReply
+    error: Error
+    def __init__(self, reply: _Optional[_Union[StepReply, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class ScoreStepsResponse(_message.Message):
+    __slots__ = ("results",)
+    RESULTS_FIELD_NUMBER: _ClassVar[int]
+    results: _containers.RepeatedCompositeFieldContainer[ScoreStepsResult]
+    def __init__(self, results: _Optional[_Iterable[_Union[ScoreStepsResult, _Mapping]]] = ...) -> None: ...
+
 class ReloadModelRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

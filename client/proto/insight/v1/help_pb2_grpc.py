@@ -44,6 +44,11 @@ class HelpServiceStub:
                 request_serializer=insight_dot_v1_dot_help__pb2.StepRequest.SerializeToString,
                 response_deserializer=insight_dot_v1_dot_help__pb2.StepReply.FromString,
                 _registered_method=True)
+        self.ScoreSteps = channel.unary_unary(
+                '/insight.v1.HelpService/ScoreSteps',
+                request_serializer=insight_dot_v1_dot_help__pb2.ScoreStepsRequest.SerializeToString,
+                response_deserializer=insight_dot_v1_dot_help__pb2.ScoreStepsResponse.FromString,
+                _registered_method=True)
         self.StartEpisode = channel.unary_unary(
                 '/insight.v1.HelpService/StartEpisode',
                 request_serializer=insight_dot_v1_dot_help__pb2.StartEpisodeRequest.SerializeToString,
@@ -72,6 +77,14 @@ class HelpServiceServicer:
 
     def StreamSteps(self, request_iterator, context):
         """One reply per request, in order, for a robot that keeps a stream open.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ScoreSteps(self, request, context):
+        """Several steps scored together (they share forward passes), one result per step, in order;
+        a refused step does not fail the others.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -107,6 +120,11 @@ def add_HelpServiceServicer_to_server(servicer, server):
                     servicer.StreamSteps,
                     request_deserializer=insight_dot_v1_dot_help__pb2.StepRequest.FromString,
                     response_serializer=insight_dot_v1_dot_help__pb2.StepReply.SerializeToString,
+            ),
+            'ScoreSteps': grpc.unary_unary_rpc_method_handler(
+                    servicer.ScoreSteps,
+                    request_deserializer=insight_dot_v1_dot_help__pb2.ScoreStepsRequest.FromString,
+                    response_serializer=insight_dot_v1_dot_help__pb2.ScoreStepsResponse.SerializeToString,
             ),
             'StartEpisode': grpc.unary_unary_rpc_method_handler(
                     servicer.StartEpisode,
@@ -178,6 +196,33 @@ class HelpService:
             '/insight.v1.HelpService/StreamSteps',
             insight_dot_v1_dot_help__pb2.StepRequest.SerializeToString,
             insight_dot_v1_dot_help__pb2.StepReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ScoreSteps(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/insight.v1.HelpService/ScoreSteps',
+            insight_dot_v1_dot_help__pb2.ScoreStepsRequest.SerializeToString,
+            insight_dot_v1_dot_help__pb2.ScoreStepsResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -42,6 +42,10 @@ class HelpServiceStub:
     ScoreStep: _grpc.UnaryUnaryMultiCallable[_help_pb2.StepRequest, _help_pb2.StepReply]
     StreamSteps: _grpc.StreamStreamMultiCallable[_help_pb2.StepRequest, _help_pb2.StepReply]
     """One reply per request, in order, for a robot that keeps a stream open."""
+    ScoreSteps: _grpc.UnaryUnaryMultiCallable[_help_pb2.ScoreStepsRequest, _help_pb2.ScoreStepsResponse]
+    """Several steps scored together (they share forward passes), one result per step, in order;
+    a refused step does not fail the others.
+    """
     StartEpisode: _grpc.UnaryUnaryMultiCallable[_help_pb2.StartEpisodeRequest, _help_pb2.StartEpisodeReply]
     EndEpisode: _grpc.UnaryUnaryMultiCallable[_help_pb2.EndEpisodeRequest, _help_pb2.EpisodeSummary]
     GetModelInfo: _grpc.UnaryUnaryMultiCallable[_help_pb2.GetModelInfoRequest, _help_pb2.ModelInfo]
@@ -52,6 +56,10 @@ class HelpServiceAsyncStub(HelpServiceStub):
     ScoreStep: _aio.UnaryUnaryMultiCallable[_help_pb2.StepRequest, _help_pb2.StepReply]  # type: ignore[assignment]
     StreamSteps: _aio.StreamStreamMultiCallable[_help_pb2.StepRequest, _help_pb2.StepReply]  # type: ignore[assignment]
     """One reply per request, in order, for a robot that keeps a stream open."""
+    ScoreSteps: _aio.UnaryUnaryMultiCallable[_help_pb2.ScoreStepsRequest, _help_pb2.ScoreStepsResponse]  # type: ignore[assignment]
+    """Several steps scored together (they share forward passes), one result per step, in order;
+    a refused step does not fail the others.
+    """
     StartEpisode: _aio.UnaryUnaryMultiCallable[_help_pb2.StartEpisodeRequest, _help_pb2.StartEpisodeReply]  # type: ignore[assignment]
     EndEpisode: _aio.UnaryUnaryMultiCallable[_help_pb2.EndEpisodeRequest, _help_pb2.EpisodeSummary]  # type: ignore[assignment]
     GetModelInfo: _aio.UnaryUnaryMultiCallable[_help_pb2.GetModelInfoRequest, _help_pb2.ModelInfo]  # type: ignore[assignment]
@@ -71,6 +79,16 @@ class HelpServiceServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_abc.Iterator[_help_pb2.StepReply], _abc.AsyncIterator[_help_pb2.StepReply]]:
         """One reply per request, in order, for a robot that keeps a stream open."""
+
+    @_abc_1.abstractmethod
+    def ScoreSteps(
+        self,
+        request: _help_pb2.ScoreStepsRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_help_pb2.ScoreStepsResponse, _abc.Awaitable[_help_pb2.ScoreStepsResponse]]:
+        """Several steps scored together (they share forward passes), one result per step, in order;
+        a refused step does not fail the others.
+        """
 
     @_abc_1.abstractmethod
     def StartEpisode(
