@@ -67,6 +67,19 @@ class AsyncHelpClient(DecidingClient):
             return self.decider.failed(request, *status_of(e), time.monotonic() - start)
         return self.decider.answered(request, reply, time.monotonic() - start)
 
+    async def decide_steps(self, requests: Sequence[pb.StepRequest],
+                           deadline_s: float | None = None) -> list[HelpDecision]:
+        """`HelpClient.decide_steps` for asyncio: one ScoreSteps call, one decision per request."""
+        start = time.monotonic()
+        self.decider.prepare_all(requests)
+        try:
+            response = await self.stub.ScoreSteps(pb.ScoreStepsRequest(steps=requests),
+                                                  timeout=pick_deadline(self.deadline_s, deadline_s),
+                                                  metadata=self.metadata)
+        except grpc.RpcError as e:
+            return self.decider.failed_all(requests, *status_of(e), time.monotonic() - start)
+        return self.decider.decide_results(requests, response.results, time.monotonic() - start)
+
     def open_stream(self, deadline_s: float | None = None) -> AsyncHelpStream:
         return AsyncHelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.decider,
                                self.metadata)

@@ -22,6 +22,7 @@ import logging
 import math
 import threading
 from collections import Counter
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -264,6 +265,44 @@ class StepDecider:
         self.reports.restore(request)
         self.reports.note(code, fail_safe=code in UNANSWERED_CODES)
         return from_failure(request, self.fail_safe, code, message, latency_s, self.rejections, self.strict)
+
+    def prepare_all(self, requests: Sequence[pb.StepRequest]) -> None:
+        for request in requests:
+            self.prepare(request)
+
+    def failed_all(self, requests: Sequence[pb.StepRequest], code: str, message: str,
+                   latency_s: float) -> list[HelpDecision]:
+        """A ScoreSteps call that failed as a whole: every step's own `failed` decision, counted."""
+        return [self.failed(request, code, message, latency_s) for request in requests]
+
+    def decide_results(self, requests: Sequence[pb.StepRequest], results: Sequence[pb.ScoreStepsResult],
+                       latency_s: float) -> list[HelpDecision]:
+        """A ScoreSteps call's results, one decision per request, in order: a reply as `answered`,
+        an error entry as `failed` (a refusal is help, an unanswered step the fail-safe's)."""
+        return [self.answered(request, reply, latency_s) if reply is not None
+                else self.failed(request, code, message, latency_s)
+                for request, reply, code, message in batch_entries(requests, results)]
+
+
+def batch_entries(requests: Sequence[pb.StepRequest], results: Sequence[pb.ScoreStepsResult]
+                  ) -> Iterator[tuple[pb.StepRequest, pb.StepReply | None, str, str]]:
+    """Per request of a ScoreSteps call: (request, its reply, "", "") or (request, None, status
+    code name, message). An entry that is missing, empty or the reply of another step (a
+    sidecar's bug) is UNKNOWN: the fail-safe decides, and no state is learnt from it."""
+    for i, request in enumerate(requests):
+        entry = results[i] if i < len(results) else None
+        kind = None if entry is None else entry.WhichOneof("result")
+        if kind == "error":
+            yield request, None, entry.error.code, entry.error.message
+            continue
+        key = (request.robot_id, request.episode_id, request.step_index)
+        if kind == "reply" and (entry.reply.robot_id, entry.reply.episode_id, entry.reply.step_index) == key:
+            yield request, entry.reply, "", ""
+            continue
+        got = "nothing" if kind is None else (f"the reply of {entry.reply.robot_id!r} "
+                                              f"{entry.reply.episode_id!r} step {entry.reply.step_index}")
+        yield request, None, "UNKNOWN", (f"results[{i}]: expected the reply of {key[0]!r} {key[1]!r} "
+                                         f"step {key[2]}, got {got}")
 
 
 class DecidingClient:

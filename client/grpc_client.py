@@ -3,9 +3,10 @@
 Two layers on one channel:
 - `decide(request)` / `open_stream()` are for control loops: a per-call deadline
   (`DEFAULT_DEADLINE_S`), never an exception for an unanswered step, one `HelpDecision` per step,
-  from the sidecar or the fail-safe policy (see `insight_client.decision`).
-- `score`, `stream`, `start_episode`, `end_episode`, `model_info`, `reload_model` are the plain
-  RPCs (raise `grpc.RpcError`), for tools and tests.
+  from the sidecar or the fail-safe policy (see `insight_client.decision`); `decide_steps(requests)`
+  the same for many robots' steps in one ScoreSteps call (a fleet gateway, a batching policy server).
+- `score`, `score_steps`, `stream`, `start_episode`, `end_episode`, `model_info`, `reload_model` are
+  the plain RPCs (raise `grpc.RpcError`), for tools and tests.
 
 Both carry the episode's state for the caller (`insight_client.episodes`): a step goes out with
 the state of the episode's previous reply, and `end_episode` sends the last one.
@@ -30,6 +31,7 @@ from insight_client.decision import (
     DecidingClient,
     HelpDecision,
     StepDecider,
+    batch_entries,
     check_deadline,
     pick_deadline,
 )
@@ -161,6 +163,20 @@ class HelpClient(DecidingClient):
             return self.decider.failed(request, *status_of(e), time.monotonic() - start)
         return self.decider.answered(request, reply, time.monotonic() - start)
 
+    def decide_steps(self, requests: Sequence[pb.StepRequest],
+                     deadline_s: float | None = None) -> list[HelpDecision]:
+        """Several robots' steps in one ScoreSteps call (at most one per robot and episode), one
+        `HelpDecision` per request, in order, each as `decide` would give it; a call that fails
+        as a whole (timeout, outage, over the size bound) is the fail-safe's for every step."""
+        start = time.monotonic()
+        self.decider.prepare_all(requests)
+        try:
+            response = self.stub.ScoreSteps(pb.ScoreStepsRequest(steps=requests),
+                                            timeout=pick_deadline(self.deadline_s, deadline_s))
+        except grpc.RpcError as e:
+            return self.decider.failed_all(requests, *status_of(e), time.monotonic() - start)
+        return self.decider.decide_results(requests, response.results, time.monotonic() - start)
+
     def open_stream(self, deadline_s: float | None = None) -> HelpStream:
         """A long-lived StreamSteps call with a per-step deadline (`insight_client.grpc_stream`)."""
         return HelpStream(self.stub, pick_deadline(self.deadline_s, deadline_s), self.decider)
@@ -179,6 +195,24 @@ class HelpClient(DecidingClient):
             raise
         self.decider.accepted(request, reply)
         return reply
+
+    def score_steps(self, requests: Sequence[pb.StepRequest]) -> list[pb.ScoreStepsResult]:
+        """The plain ScoreSteps RPC (raises grpc.RpcError when the call fails as a whole): per
+        request, in order, its reply or its error entry; the episodes' states carried as `score`
+        carries them."""
+        self.decider.prepare_all(requests)
+        try:
+            response = self.stub.ScoreSteps(pb.ScoreStepsRequest(steps=requests), timeout=self.deadline_s)
+        except grpc.RpcError:
+            for request in requests:
+                self.decider.unsent(request)
+            raise
+        for request, reply, _, _ in batch_entries(requests, response.results):
+            if reply is None:
+                self.decider.unsent(request)
+            else:
+                self.decider.accepted(request, reply)
+        return list(response.results)
 
     def stream(self, requests: Iterable[pb.StepRequest],
                timeout_s: float | None = None) -> Iterator[pb.StepReply]:
