@@ -226,3 +226,55 @@ def test_rpc_layer_still_raises(sidecar, steps):
     with HelpClient(f"127.0.0.1:{free_port()}", deadline_s=0.2) as c, pytest.raises(grpc.RpcError) as e:
         c.score(_req(steps[0]))
     assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+
+
+@pytest.mark.parametrize("policy, help_", [("ask_for_help", True), ("proceed", False)])
+def test_decide_steps_fail_safe_per_step(sidecar, steps, policy, help_):
+    """ScoreSteps: nothing listening or a frozen sidecar makes every step of the call the
+    fail-safe's (counted once per step, its report kept for the next call); a healthy one answers
+    every robot's step and carries each episode's state, sync and asyncio alike."""
+    proc, _ = sidecar
+    n, deadline = 5, 0.2
+    with HelpClient(f"127.0.0.1:{free_port()}", deadline_s=deadline, fail_safe=policy) as c:
+        got, wall = _timed(c.decide_steps, [_req(steps[i], robot=f"down-{i}") for i in range(n)])
+        assert len(got) == n and wall < deadline + MARGIN_S
+        for d in got:
+            _assert_fail_safe(d, "UNAVAILABLE", help_, deadline)
+        assert c.decider.fail_safes["UNAVAILABLE"] == n == c.decider.reports.pending["UNAVAILABLE"]
+    with HelpClient(proc.grpc_address, deadline_s=deadline, fail_safe=policy) as c:
+        episodes = [uuid.uuid4().hex for _ in range(n)]
+
+        def batch(index: int) -> list:
+            return [features_request(steps[(index + i) % len(steps)], f"batch-{i}", episodes[i], index)
+                    for i in range(n)]
+
+        first = c.decide_steps(batch(0), deadline_s=5.0)  # connected and warm
+        assert all(d.scored and d.reply.episode.steps == 1 for d in first)
+        with stopped(proc):
+            got, wall = _timed(c.decide_steps, batch(1))
+        assert wall < deadline + MARGIN_S
+        for d in got:
+            _assert_fail_safe(d, "DEADLINE_EXCEEDED", help_, deadline)
+        assert c.decider.fail_safes["DEADLINE_EXCEEDED"] == n
+        # answered again: each robot's step 1 carries the state of its step 0 (the timed-out call
+        # left it), and the first request reports the fail-safes
+        again = _eventually_steps(c, batch)
+        assert all(d.scored and d.reply.episode.steps == 2 for d in again)
+        assert not c.decider.reports.pending
+
+    async def run() -> list[HelpDecision]:
+        async with AsyncHelpClient(proc.grpc_address, deadline_s=5.0) as ac:
+            return await ac.decide_steps([_req(steps[i], robot=f"aio-batch-{i}") for i in range(n)])
+
+    assert all(d.scored and d.source == "sidecar" for d in asyncio.run(run()))
+
+
+def _eventually_steps(c: HelpClient, batch) -> list[HelpDecision]:
+    """decide_steps of step 1 until the resumed sidecar answers every step (first calls may still
+    meet the reconnecting channel)."""
+    end = time.monotonic() + 15.0
+    while True:
+        got = c.decide_steps(batch(1), deadline_s=2.0)
+        if all(d.scored for d in got) or time.monotonic() > end:
+            return got
+        time.sleep(0.1)
