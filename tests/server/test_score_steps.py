@@ -231,3 +231,18 @@ def test_model_failure_per_step(checkpoint, fail_safe):
             assert s.counter("insight_requests_rejected_total", reason="internal") == 10
     finally:
         s.stop()
+
+
+def test_draining_refuses_the_whole_call_once(checkpoint):
+    s = serve(Scorer.from_checkpoint(checkpoint))
+    try:
+        s.core.drain()
+        with HelpClient(s.address, deadline_s=10.0) as c:
+            with pytest.raises(grpc.RpcError) as err:
+                c.score_steps(_good(3, "drain"))
+            assert err.value.code() == grpc.StatusCode.UNAVAILABLE
+            assert err.value.details().startswith("server: expected to be serving, got draining")
+            assert s.counter("insight_requests_rejected_total", reason="shutting_down") == 1
+            assert not c.decider.episodes  # nothing kept: the steps were not answered
+    finally:
+        s.stop()
