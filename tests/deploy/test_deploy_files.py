@@ -211,7 +211,7 @@ def test_dockerfile_is_multistage_cpu_nonroot_with_grpc_healthcheck() -> None:
 
     parser = DockerfileParser(path=str(DEPLOY / "Dockerfile"))
     instructions = [i["instruction"] for i in parser.structure]
-    assert instructions.count("FROM") == 2
+    assert instructions.count("FROM") >= 2  # build stages, and a final one without them
     users = [i["value"] for i in parser.structure if i["instruction"] == "USER"]
     assert users and users[-1] not in {"root", "0"}
     health = next(i["value"] for i in parser.structure if i["instruction"] == "HEALTHCHECK")
