@@ -43,7 +43,7 @@ from insight_client.payload import top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.default_model import default_model_path
-from insight_fleet.process import spawn_sidecar
+from insight_fleet.process import cpu_seconds, spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTION_TOKENS = 64
@@ -62,16 +62,6 @@ def templates(n: int = 16, seed: int = 0) -> list[pb.StepRequest]:
         ent = rng.uniform(0.1, 3.0, T_RAW).astype(np.float32)  # (T_raw,)
         out.append(top_k_request(logits, lse, ent, "template", "template", 0))
     return out
-
-
-def cpu_seconds(pids: list[int]) -> float:
-    """User + system CPU time so far of these processes (their threads included)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for pid in pids:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
-    return total / tick
 
 
 def own_cpu_seconds() -> float:

@@ -50,7 +50,7 @@ from insight_core.models import ModelConfig, build_model
 from insight_core.research.datasets import write_dataset
 from insight_core.research.synthetic import synthetic_replay_dataset
 from insight_core.scoring import Scorer
-from insight_fleet.process import spawn_sidecar
+from insight_fleet.process import cpu_seconds, spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,16 +136,6 @@ async def idle_streams(address: str, n: int = 1000, probes: int = 100) -> dict:
         await asyncio.gather(*(ch.close() for ch in chans))
 
 
-def _cpu_seconds(pids: list[int]) -> float:
-    """User + system CPU time so far of these processes (their threads included)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for pid in pids:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
-    return total / tick
-
-
 def _floor_server(port_q) -> None:
     """FLOOR PROBE, not a help trigger: the HelpService over grpc.aio whose handlers only parse
     each request and build a reply (no features, no model, no sessions). Its CPU per step is what
@@ -184,9 +174,9 @@ def grpc_floor(args, data: str, tmp: Path) -> dict:
     proc.start()
     try:
         address = f"127.0.0.1:{port_q.get(timeout=60)}"
-        cpu0 = _cpu_seconds([proc.pid])
+        cpu0 = cpu_seconds([proc.pid])
         r = run_fleet(address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
-        cpu = _cpu_seconds([proc.pid]) - cpu0
+        cpu = cpu_seconds([proc.pid]) - cpu0
     finally:
         proc.terminate()
         proc.join()
@@ -221,9 +211,9 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
             print(json.dumps({"engine": engine, "robots": robots, "achieved_rate_hz": r["achieved_rate_hz"],
                               "error_count": r["error_count"], "latency_ms": r["latency_ms"]}))
         pids = [sc.proc.pid, *sc.worker_pids]
-        cpu0 = _cpu_seconds(pids)
+        cpu0 = cpu_seconds(pids)
         r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
-        cpu = _cpu_seconds(pids) - cpu0
+        cpu = cpu_seconds(pids) - cpu0
         steps = r["completed_steps"]  # (the CPU window also holds the episodes' starts and ends)
         out["throughput"] = {"robots": args.throughput_robots, "transport": "stream",
                              "steps_per_s": r["achieved_rate_hz"], "error_count": r["error_count"],

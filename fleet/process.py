@@ -62,6 +62,17 @@ class SidecarProcess:
         return total
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time so far of these processes, their threads included (Linux /proc):
+    a sidecar's (parent and workers) CPU per step, as the benchmarks read it."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / tick
+
+
 @contextlib.contextmanager
 def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
                   v1_tree: str | Path | None = None) -> Iterator[SidecarProcess]:
