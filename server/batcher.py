@@ -18,6 +18,10 @@ One model thread runs every batched forward pass; one lock keeps the model to on
   about a millisecond) the loop answers nothing else; a model slow enough for that to matter
   wants `inline_gap_s` = 0.
 
+`score_many_async` (ScoreSteps) queues a call's steps together, under one lock and with one
+wake-up, never inline, and awaits one future for all of them; a step the queue or its lane has
+no room for is refused alone (its `Overloaded` in its place).
+
 Fairness: every robot has its own lane (at most `max_per_robot` waiting steps) and batches take
 one step per robot in turn, so one flooding robot fills its own lane, not the queue. Bucketing:
 a batch holds steps of similar token count (within `BUCKET_TOKENS`), so padding stays small; the
