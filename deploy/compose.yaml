@@ -16,6 +16,8 @@ secrets:
     file: ${INSIGHT_SECRETS:-./secrets}/ca.crt
   auth_token:
     file: ${INSIGHT_SECRETS:-./secrets}/auth-token
+  state_key:
+    file: ${INSIGHT_SECRETS:-./secrets}/state.key
 
 services:
   sidecar:
@@ -23,12 +25,14 @@ services:
       context: ..
       dockerfile: deploy/Dockerfile
     image: insight-sidecar:latest
-    secrets: [tls_crt, tls_key, ca_crt, auth_token]
+    secrets: [tls_crt, tls_key, ca_crt, auth_token, state_key]
     environment:
       INSIGHT_TLS_CERT: /run/secrets/tls_crt
       INSIGHT_TLS_KEY: /run/secrets/tls_key
       INSIGHT_TLS_CLIENT_CA: /run/secrets/ca_crt
       INSIGHT_AUTH_TOKEN_FILE: /run/secrets/auth_token
+      # the key that signs each episode's state: a read-only root has nowhere to generate one
+      INSIGHT_STATE_KEY_FILE: /run/secrets/state_key
       INSIGHT_ZENOH_ENDPOINT: tls/0.0.0.0:7447
       INSIGHT_ALLOW_INSECURE: metrics
       INSIGHT_PROBE_CA: /run/secrets/ca_crt

@@ -2,7 +2,8 @@
 # Throwaway development PKI for deploy/compose.yaml (never for production: see SECURITY.md).
 #   deploy/make-dev-certs.sh deploy/secrets
 # Writes ca.crt/ca.key, sidecar.crt/.key (server + client auth; names sidecar, localhost,
-# 127.0.0.1), robot.crt/.key (client auth) and a random auth-token, all mode 0600.
+# 127.0.0.1), robot.crt/.key (client auth), a random auth-token and state.key (the episode-state key), all
+# mode 0600.
 set -eu
 out=${1:-deploy/secrets}
 mkdir -p "$out"
@@ -19,4 +20,5 @@ issue() {  # name, CN, extendedKeyUsage, subjectAltName
 issue sidecar insight-sidecar serverAuth,clientAuth "DNS:sidecar,DNS:insight-sidecar,DNS:localhost,IP:127.0.0.1"
 issue robot robot-1 clientAuth "DNS:robot-1"
 openssl rand -hex 32 > auth-token
-echo "wrote $(pwd): ca.crt sidecar.crt/.key robot.crt/.key auth-token"
+openssl rand 32 > state.key  # signs episode states (--state-key-file); one per fleet
+echo "wrote $(pwd): ca.crt sidecar.crt/.key robot.crt/.key auth-token state.key"

@@ -67,8 +67,9 @@ spec:
               containerPort: 7447
             - name: metrics
               containerPort: 9464
-          # Three probes, three questions. startupProbe: has the first start finished (torch,
-          # the model and its compiled runtime, built on first start: minutes)? Until it
+          # Three probes, three questions. startupProbe: has the first start finished (torch and
+          # the model; the image carries the compiled runtime for its build machine's CPU, a node
+          # with other CPU flags compiles or serves eager: up to minutes)? Until it
           # succeeds the other two do not run. readinessProbe: should robots be sent here? gRPC
           # health SERVING; NOT_SERVING while draining on SIGTERM, so the pod leaves the Service.
           # livenessProbe: does the process answer at all? GET /livez on the metrics listener,

@@ -323,7 +323,8 @@ def test_public_service_carries_no_metrics_and_the_network_policy_limits_who_rea
 def test_compose_sidecar_uses_tls_secrets_and_a_token() -> None:
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
     env = compose["services"]["sidecar"]["environment"]
-    needed = {"INSIGHT_TLS_CERT", "INSIGHT_TLS_KEY", "INSIGHT_TLS_CLIENT_CA", "INSIGHT_AUTH_TOKEN_FILE"}
+    needed = {"INSIGHT_TLS_CERT", "INSIGHT_TLS_KEY", "INSIGHT_TLS_CLIENT_CA", "INSIGHT_AUTH_TOKEN_FILE",
+              "INSIGHT_STATE_KEY_FILE"}
     assert needed <= set(env)
     assert env["INSIGHT_ZENOH_ENDPOINT"].startswith("tls/")
     assert set(compose["services"]["sidecar"]["secrets"]) <= set(compose["secrets"])
