@@ -126,7 +126,8 @@ def model_info_to_proto(scorer: Scorer) -> pb.ModelInfo:
             top_k=c.top_k, evidence_floor=c.evidence_floor, max_tokens=c.max_tokens,
             entropy_vocab=c.entropy_vocab),
         threshold=scorer.meta.threshold.value,
-        threshold_applies_to=SPACE[scorer.meta.threshold.applies_to])
+        threshold_applies_to=SPACE[scorer.meta.threshold.applies_to],
+        runtime=scorer.runtime.name)
 
 
 def outcome_from_proto(value: int) -> str:

@@ -272,8 +272,9 @@ def test_scores_steps_with_the_project_client_and_ends_the_episode(container: di
 
 def test_serves_the_compiled_model_built_into_the_image(container: dict) -> None:
     info = json.loads(_insight("client", "info", "--address", container["address"]).stdout)
+    assert info["runtime"] == "compiled", info  # what `insight client info` says it serves
     records = _records(container["name"])
-    # ModelInfo has no runtime field: every worker logs the runtime it serves at warm-up.
+    # ... and every worker (a new connection may reach either) logs the same at warm-up.
     warmed = [r for r in records if r.get("msg") == "model warmed up"]
     assert warmed and {r["runtime"] for r in warmed} == {"compiled"}, warmed
     assert {r["version"] for r in warmed} == {info["version"]}

@@ -311,3 +311,17 @@ def test_steps_outside_the_models_token_range_are_scored_and_counted(tmp_path):
         assert s.counter("insight_steps_scored_total", transport="grpc") == 6
     finally:
         s.stop()
+
+
+def test_model_info_says_which_runtime_serves(tmp_path):
+    """GetModelInfo names the forward this process runs (the container test checks `compiled`)."""
+    path = write_checkpoint(tmp_path / "ck", seed=1)
+    scorer = Scorer.from_checkpoint(path, runtime="eager")
+    s = serve(scorer, path)
+    try:
+        with HelpClient(s.address, deadline_s=5.0) as c:
+            info = c.model_info()
+        assert info.runtime == scorer.runtime.name == "eager"
+        assert info.version == scorer.version
+    finally:
+        s.stop()

@@ -224,18 +224,20 @@ class FeatureContract(_message.Message):
     def __init__(self, feature_names: _Optional[_Iterable[str]] = ..., head_trim: _Optional[int] = ..., tail_trim: _Optional[int] = ..., top_k: _Optional[int] = ..., evidence_floor: _Optional[float] = ..., max_tokens: _Optional[int] = ..., entropy_vocab: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("version", "kind", "contract", "threshold", "threshold_applies_to")
+    __slots__ = ("version", "kind", "contract", "threshold", "threshold_applies_to", "runtime")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     CONTRACT_FIELD_NUMBER: _ClassVar[int]
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     THRESHOLD_APPLIES_TO_FIELD_NUMBER: _ClassVar[int]
+    RUNTIME_FIELD_NUMBER: _ClassVar[int]
     version: str
     kind: str
     contract: FeatureContract
     threshold: float
     threshold_applies_to: ThresholdSpace
-    def __init__(self, version: _Optional[str] = ..., kind: _Optional[str] = ..., contract: _Optional[_Union[FeatureContract, _Mapping]] = ..., threshold: _Optional[float] = ..., threshold_applies_to: _Optional[_Union[ThresholdSpace, str]] = ...) -> None: ...
+    runtime: str
+    def __init__(self, version: _Optional[str] = ..., kind: _Optional[str] = ..., contract: _Optional[_Union[FeatureContract, _Mapping]] = ..., threshold: _Optional[float] = ..., threshold_applies_to: _Optional[_Union[ThresholdSpace, str]] = ..., runtime: _Optional[str] = ...) -> None: ...
 
 class ScoreStepsRequest(_message.Message):
     __slots__ = ("steps",)
