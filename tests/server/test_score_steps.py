@@ -37,10 +37,11 @@ def _call(client: HelpClient, requests: list[pb.StepRequest], timeout: float = 1
 @pytest.mark.parametrize("max_batch", [1, 16])
 def test_batch_answers_each_step_as_the_unary_rpc(checkpoint, max_batch):
     """Same robots, episodes and steps, one client per RPC (each keeps its own states): the
-    replies are equal field for field, episode_state bytes included, step after step. With
-    --max-batch 1 both RPCs run batch-1 forward passes and every byte is equal; batched, the
-    float32 forward of a padded batch may differ from a batch-1 one in the last bits (as unary
-    steps that meet in a batch do), so the logit is compared to 1e-5."""
+    replies are equal field for field, episode_state bytes included, step after step, except the
+    score: two float32 forward passes of the same step may differ in the last bits, batched (a
+    padded batch against a batch-1 pass, as unary steps that meet in a batch do) and even at
+    --max-batch 1 (the kernel a pass gets depends on its thread and its buffers' alignment: 7e-9
+    apart once in a full CI run), so the logit is compared to 1e-5."""
     s = serve(Scorer.from_checkpoint(checkpoint), config=CoreConfig(max_batch=max_batch))
     steps = make_steps(ROBOTS * 3, seed=11)
     episodes = [uuid.uuid4().hex for _ in range(ROBOTS)]
@@ -57,10 +58,8 @@ def test_batch_answers_each_step_as_the_unary_rpc(checkpoint, max_batch):
                     got = d.reply
                     assert (got.robot_id, got.episode_id, got.step_index) == (u.robot_id, u.episode_id,
                                                                               index)
-                    if max_batch == 1:
-                        assert (got.probability, got.logit) == (u.probability, u.logit)
-                    else:
-                        assert got.logit == pytest.approx(u.logit, abs=1e-5)
+                    assert got.logit == pytest.approx(u.logit, abs=1e-5)
+                    assert got.probability == pytest.approx(u.probability, abs=1e-5)
                     assert got.help == u.help
                     assert got.episode_state == u.episode_state and got.episode == u.episode
                     assert got.episode.steps == index + 1
