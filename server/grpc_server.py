@@ -109,11 +109,10 @@ class HelpServicer:
         return wire.reply_to_proto(result)
 
     async def _score_many(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ScoreStepsResponse:
-        # Parsed once; the size bound before any step is decoded; each step then decoded, checked
-        # and scored by the core (a bad step is its own error entry, the others are answered).
+        # Parsed once; the core checks the size bound before it decodes any step, then decodes,
+        # checks and scores each (a bad step is its own error entry, the others are answered).
         t0 = time.perf_counter()
         request = self.parse(pb.ScoreStepsRequest, data)
-        self.core.check_call_size(len(request.steps))
         results = await self.core.score_steps_async(request.steps, "grpc_batch", t0,
                                                     context.time_remaining(), wire.step_from_proto)
         return wire.steps_response_to_proto(results)

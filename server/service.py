@@ -148,7 +148,7 @@ class ScoringCore:
         the one the earlier step sent, not the one its reply returns). The whole call is refused
         (raised) only while draining or when it holds more than `max_steps_per_call` steps."""
         self._serving()
-        self.check_call_size(len(steps))
+        self._check_call_size(len(steps))
         scorer = self.models.current
         deadline = self._deadline(timeout_s)
         out: list[StepResult | Failure | None] = [None] * len(steps)
@@ -182,7 +182,7 @@ class ScoringCore:
                 out[i] = self.failure(e)
         return out  # type: ignore[return-value] - every entry is set above
 
-    def check_call_size(self, n: int) -> None:
+    def _check_call_size(self, n: int) -> None:
         """Refuse a ScoreSteps call of more than `max_steps_per_call` steps (before decoding any)."""
         if n > self.config.max_steps_per_call:
             raise InsightError("steps", f"at most {self.config.max_steps_per_call} steps per call",
