@@ -1,0 +1,1 @@
+"""The help desk: a person answers each help request (docs/desk.md)."""
