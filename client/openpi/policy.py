@@ -13,8 +13,12 @@ Where a step's tokens come from, first match wins:
   exact top-K payload (`insight_top_k`, `insight_log_normalizer`, `insight_entropy`, optional
   `insight_chosen_logit`). `decode_failed` (bool) may accompany either.
 The observation may carry `insight_robot_id`, `insight_episode_id` (a new id starts a new
-episode: step indices restart at 0) and `insight_task`; they are removed before the inner policy
-sees the observation.
+episode: step indices restart at 0), `insight_task` and `insight_frame_jpeg` (the camera frame a
+desk request carries); they are removed before the inner policy sees the observation.
+
+With `desk` (an `insight_client.desk.DeskClient`), a help decision raises a request with the help
+desk and the reply says where it stands and what the person answered (`DeskGate`, DESK_FIELDS);
+while the request is open the chunk stays withheld.
 """
 
 from __future__ import annotations
@@ -25,14 +29,16 @@ from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 from insight_client.decision import HelpDecision
+from insight_client.desk import DeskClient, check_frame
 from insight_client.openpi.contract import OPENPI_KEYS, openpi_request
+from insight_client.openpi.desk_gate import DESK_FIELDS, DeskGate
 from insight_client.payload import top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
 
 TOP_K_KEYS = ("insight_top_k", "insight_log_normalizer", "insight_entropy", "insight_chosen_logit")
 TOKEN_KEYS = (*OPENPI_KEYS, *TOP_K_KEYS, "decode_failed")
-OBS_KEYS = ("insight_robot_id", "insight_episode_id", "insight_task")
+OBS_KEYS = ("insight_robot_id", "insight_episode_id", "insight_task", "insight_frame_jpeg")
 HELP_FIELDS = ("insight_help", "insight_scored", "insight_reason", "insight_probability",
                "insight_model_version", "insight_step_index", "insight_episode_id", "insight_error",
                "insight_score_ms", "insight_episode_state")
@@ -74,8 +80,10 @@ class HelpGatedPolicy:
 
     def __init__(self, policy: Any, client: Decides, robot_id: str = "robot",
                  tokens: Callable[[], Mapping[str, Any]] | None = None,
-                 metadata: Mapping[str, Any] | None = None):
+                 metadata: Mapping[str, Any] | None = None, desk: DeskClient | None = None):
         self._policy, self._client, self._tokens = policy, client, tokens
+        self.desk = desk  # shared by every connection; each gets its own DeskGate
+        self._gate = DeskGate(desk) if desk is not None else None
         self.robot_id = robot_id  # default when the observation names none
         self._metadata = dict(metadata if metadata is not None else getattr(policy, "metadata", {}) or {})
         self._episode = uuid.uuid4().hex[:12]
@@ -83,18 +91,26 @@ class HelpGatedPolicy:
 
     @property
     def metadata(self) -> dict[str, Any]:
-        return {**self._metadata, "insight_help_fields": list(HELP_FIELDS)}
+        fields = [*HELP_FIELDS, *(DESK_FIELDS if self.desk is not None else ())]
+        return {**self._metadata, "insight_help_fields": fields}
 
     def for_connection(self) -> HelpGatedPolicy:
         """A wrapper with its own episode state over the same policy and client (the openpi server
         gives each websocket connection one: a bad frame on one never affects another)."""
-        return HelpGatedPolicy(self._policy, self._client, self.robot_id, self._tokens, self._metadata)
+        return HelpGatedPolicy(self._policy, self._client, self.robot_id, self._tokens, self._metadata,
+                               self.desk)
 
     def infer(self, obs: dict) -> dict:
         obs = dict(obs)
         robot = str(obs.pop("insight_robot_id", self.robot_id))
         episode = obs.pop("insight_episode_id", None)
         task = str(obs.pop("insight_task", ""))
+        frame = obs.pop("insight_frame_jpeg", None)
+        if frame is not None and self.desk is not None:
+            try:
+                frame = check_frame(frame, self.desk.max_frame_bytes)
+            except InsightError as e:
+                raise InsightError("insight_frame_jpeg", e.expected, e.got) from None
         # The episode changes only once a step of it was not refused: a refused id changes nothing.
         episode_id, step = self._episode, self._step
         if episode is not None and str(episode) != self._episode:
@@ -110,6 +126,8 @@ class HelpGatedPolicy:
         scored_at = time.monotonic()
         decision = self._client.decide(request)
         out.update(help_fields(decision, (time.monotonic() - scored_at) * 1e3))
+        if self._gate is not None:
+            out.update(self._gate.step(decision, robot, episode_id, task, frame))
         if decision.reason != "rejected":  # a refused step (a bad id, say) is not part of the episode
             self._episode, self._step = episode_id, step + 1
         return out
@@ -117,5 +135,7 @@ class HelpGatedPolicy:
     def reset(self) -> None:
         """A new episode (fresh id, step 0) and the inner policy's reset."""
         self._episode, self._step = uuid.uuid4().hex[:12], 0
+        if self._gate is not None:
+            self._gate.reset()
         if hasattr(self._policy, "reset"):
             self._policy.reset()
