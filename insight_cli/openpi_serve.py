@@ -3,7 +3,9 @@ openpi's websocket protocol, each reply gated by the sidecar's help decision.
 
 `MODULE:FACTORY` names a callable returning an object with `infer(obs) -> dict` (and optionally
 `metadata`, `reset()`); `--policy-arg KEY=VALUE` (repeatable) are passed to it as strings. With
-`--sidecar none` the policy is served as it is (a plain openpi server). Once listening, one JSON
+`--sidecar none` the policy is served as it is (a plain openpi server). With `--desk-url`, a help
+decision raises a request with the help desk (`insight desk`) and the reply carries its id and,
+once a person answered, the answer (insight_client.openpi.desk_gate). Once listening, one JSON
 line `{"listening": true, "host": ..., "port": ...}` is printed on stdout.
 """
 
@@ -43,6 +45,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sidecar-ca", help="PEM CA of the sidecar's TLS certificate (gRPC: implies TLS)")
     p.add_argument("--sidecar-cert", help="PEM client certificate for the sidecar (mutual TLS)")
     p.add_argument("--sidecar-key", help="PEM private key of --sidecar-cert")
+    p.add_argument("--desk-url", help="the help desk (http(s)://HOST:PORT): help decisions raise requests")
+    p.add_argument("--desk-token-file", help="file with the desk's robot token")
+    p.add_argument("--desk-ca", help="PEM CA of the desk's TLS certificate (https)")
+    p.add_argument("--desk-retry", type=float, default=0.5,
+                   help="seconds between attempts to raise a request while the desk is unreachable")
     p.set_defaults(func=_serve)
 
 
@@ -69,8 +76,10 @@ def _serve(args: argparse.Namespace) -> int:
     from insight_client.openpi.server import PolicyServer, server_ssl_context
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    if args.desk_url and args.sidecar == "none":
+        raise InsightError("--desk-url", "a sidecar (help decisions raise desk requests)", "--sidecar none")
     policy = load_factory(args.policy)(**_kwargs(args.policy_arg))
-    client = None
+    client = desk = None
     if args.sidecar != "none":
         if args.transport == "zenoh":
             from insight_client.zenoh_client import ZenohHelpClient, ZenohTls
@@ -87,7 +96,12 @@ def _serve(args: argparse.Namespace) -> int:
                                 root_cert=args.sidecar_ca, client_cert=args.sidecar_cert,
                                 client_key=args.sidecar_key,
                                 token=read_token(args.sidecar_token_file, "--sidecar-token-file"))
-        policy = HelpGatedPolicy(policy, client, robot_id=args.robot_id)
+        if args.desk_url:
+            from insight_client.desk import DeskClient
+
+            desk = DeskClient(args.desk_url, token=read_token(args.desk_token_file, "--desk-token-file"),
+                              ca_file=args.desk_ca, retry_s=args.desk_retry)
+        policy = HelpGatedPolicy(policy, client, robot_id=args.robot_id, desk=desk)
 
     def listening(port: int) -> None:
         print(json.dumps({"listening": True, "host": args.host, "port": port}), flush=True)
@@ -100,4 +114,6 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         if client is not None:
             client.close()
+        if desk is not None:
+            desk.close()
     return 0
