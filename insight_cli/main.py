@@ -53,6 +53,7 @@ COMMANDS = (
     Command("demo", "insight_cli.demo", "sim,openpi",
             "a sidecar, an openpi-style policy server and an openpi-client robot in Meta-World"),
     Command("sim", "insight_cli.sim", "sim", "Meta-World reference rollouts (FAST-tokenized policy)"),
+    Command("desk", "insight_cli.desk", "desk", "the help desk: operators answer robots' help requests"),
 )
 
 _TRAIN = ("numpy", "torch", "scipy", "safetensors", "pyarrow", "tqdm", "matplotlib")
@@ -64,6 +65,7 @@ EXTRA_MODULES = {
     "openpi": ("grpc", "websockets", "msgpack"),
     "sim": (*_TRAIN, "metaworld", "tokenizers"),
     "hf": ("transformers",),
+    "desk": ("aiohttp", "psycopg", "prometheus_client"),
 }
 
 

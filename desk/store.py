@@ -1,0 +1,413 @@
+"""The desk's database: help requests on SQLite (one file, the default) or PostgreSQL (several
+desk replicas), behind one Store chosen by the `--db` URL (docs/desk.md, "Database").
+
+Why a real database: a request, once acknowledged to the robot, must survive a restart or a
+SIGKILL of the desk, and several replicas must share one queue. So every write is one committed
+statement before the caller returns (SQLite: WAL, synchronous=FULL; PostgreSQL: autocommit), and
+answering is one conditional UPDATE (`... WHERE state = 'open'`): of two operators clicking at
+once, exactly one wins.
+
+The Store is blocking and thread-safe (one connection per thread); the aiohttp app calls it from
+a thread pool, never on its event loop. Schema migrations are numbered (`schema_migrations`) and
+applied in one transaction on open; on PostgreSQL under `pg_advisory_xact_lock`, so replicas
+starting together migrate once.
+
+Errors: InsightError (bad input, from insight_desk.validate), NotFound (404), Conflict (409),
+DatabaseError (the database did not answer: 503).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from insight_core.errors import InsightError
+from insight_desk import validate
+from insight_desk.validate import NewRequest
+
+DEFAULT_DB = "sqlite:///insight-desk.sqlite3"
+# Any constant of our own: replicas migrating at once serialise on it.
+MIGRATION_LOCK_KEY = 0x1D35C0DE
+
+# Columns but the frame, in the order of the rows' dicts.
+COLUMNS = ("request_id", "robot_id", "episode_id", "step", "probability", "reason", "task",
+           "model_version", "decisions", "raised_at", "state", "answer", "note", "answered_by",
+           "answered_at")
+_SELECT = ", ".join(COLUMNS) + ", frame IS NOT NULL AS has_frame"
+# The content that makes a raise a retry (same) or a conflict (different).
+_CONTENT = ("robot_id", "episode_id", "step", "probability", "reason", "task", "model_version", "decisions")
+
+# (version, what it does, SQL statements with {real} / {blob} for the dialect's types)
+MIGRATIONS: tuple[tuple[int, str, tuple[str, ...]], ...] = (
+    (1, "the requests table", (
+        """CREATE TABLE requests (
+            request_id TEXT PRIMARY KEY,
+            robot_id TEXT NOT NULL,
+            episode_id TEXT NOT NULL,
+            step INTEGER NOT NULL,
+            probability {real},
+            reason TEXT NOT NULL,
+            task TEXT NOT NULL,
+            model_version TEXT NOT NULL,
+            decisions TEXT NOT NULL,
+            frame {blob},
+            raised_at {real} NOT NULL,
+            state TEXT NOT NULL CHECK (state IN ('open', 'answered')),
+            answer TEXT CHECK (answer IN ('take_over', 'resume', 'abort')),
+            note TEXT NOT NULL DEFAULT '',
+            answered_by TEXT,
+            answered_at {real}
+        )""",
+        "CREATE INDEX requests_open ON requests (state, raised_at)",
+        "CREATE INDEX requests_answered ON requests (answered_at, request_id)",
+    )),
+)
+
+
+class NotFound(InsightError):
+    """No request with this id (HTTP 404)."""
+
+
+class Conflict(InsightError):
+    """The id holds different content, or the request is already answered (HTTP 409).
+    `row`: the request as stored."""
+
+    def __init__(self, field: str, expected: str, got: object, row: dict[str, Any] | None = None):
+        super().__init__(field, expected, got)
+        self.row = row
+
+
+class DatabaseError(InsightError):
+    """The database did not answer (HTTP 503); nothing was acknowledged."""
+
+
+def _row(values: Iterable[Any]) -> dict[str, Any]:
+    row = dict(zip((*COLUMNS, "has_frame"), values))
+    row["decisions"] = json.loads(row["decisions"])
+    row["has_frame"] = bool(row["has_frame"])
+    return row
+
+
+class _Sqlite:
+    name = "sqlite"
+    real, blob = "REAL", "BLOB"
+    errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
+
+    def __init__(self, path: str):
+        if path in ("", ":memory:"):
+            raise InsightError("db", "sqlite:///PATH of a file (every thread opens it)", f"sqlite:///{path}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.inode: tuple[int, int] | None = None
+
+    def connect(self) -> Any:
+        conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")  # a commit is on disk before the robot hears 201
+        conn.execute("PRAGMA busy_timeout=30000")
+        st = os.stat(self.path)
+        self.inode = self.inode or (st.st_dev, st.st_ino)
+        return conn
+
+    def sql(self, text: str) -> str:
+        return text
+
+    def begin_migration(self, conn: Any) -> None:
+        conn.execute("BEGIN IMMEDIATE")  # one writer: a second desk waits, then sees the new version
+
+    def ping(self, conn: Any) -> None:
+        # A file deleted or replaced under a running desk would take every later commit with it.
+        try:
+            st = os.stat(self.path)
+        except OSError as e:
+            raise sqlite3.OperationalError(f"{self.path}: {e.strerror}") from None
+        if self.inode is not None and (st.st_dev, st.st_ino) != self.inode:
+            raise sqlite3.OperationalError(f"{self.path} was replaced under the desk")
+        conn.execute("SELECT 1").fetchone()
+
+    def broken(self, exc: BaseException) -> bool:
+        return False
+
+
+class _Postgres:
+    name = "postgresql"
+    real, blob = "DOUBLE PRECISION", "BYTEA"
+
+    def __init__(self, url: str):
+        import psycopg
+
+        self.psycopg = psycopg
+        self.url = url
+        self.errors = (psycopg.Error,)
+
+    def connect(self) -> Any:
+        return self.psycopg.connect(self.url, autocommit=True, connect_timeout=5)
+
+    def sql(self, text: str) -> str:
+        return text.replace("?", "%s")
+
+    def begin_migration(self, conn: Any) -> None:
+        conn.execute("BEGIN")
+        conn.execute("SELECT pg_advisory_xact_lock(%s)", (MIGRATION_LOCK_KEY,))
+
+    def ping(self, conn: Any) -> None:
+        conn.execute("SELECT 1").fetchone()
+
+    def broken(self, exc: BaseException) -> bool:
+        return isinstance(exc, self.psycopg.OperationalError | self.psycopg.InterfaceError)
+
+
+def _dialect(url: str) -> _Sqlite | _Postgres:
+    if url.startswith("sqlite:///"):
+        return _Sqlite(url[len("sqlite:///"):])
+    if url.startswith(("postgresql://", "postgres://")):
+        return _Postgres(url)
+    raise InsightError("db", "sqlite:///PATH or postgresql://user@host:port/db", url)
+
+
+def redact(url: str) -> str:
+    """`url` with any password replaced by ***, for logs and errors."""
+    scheme, sep, rest = url.partition("://")
+    creds, at, host = rest.rpartition("@")
+    if not at or ":" not in creds:
+        return url
+    return f"{scheme}{sep}{creds.split(':', 1)[0]}:***@{host}"
+
+
+class Store:
+    """Help requests in a database; every method commits before it returns."""
+
+    def __init__(self, url: str = DEFAULT_DB, *, max_frame_bytes: int = validate.DEFAULT_MAX_FRAME_BYTES,
+                 clock: Callable[[], float] = time.time):
+        self.url = url
+        self.max_frame_bytes = max_frame_bytes
+        self.clock = clock
+        self._db = _dialect(url)
+        self._local = threading.local()
+        self._all: list[Any] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self.migrate()
+
+    @property
+    def dialect(self) -> str:
+        return self._db.name
+
+    # --- connections ----------------------------------------------------------------------------
+
+    def _conn(self) -> Any:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            if self._closed:
+                raise DatabaseError("database", "an open store", "closed")
+            conn = self._db.connect()
+            self._local.conn = conn
+            with self._lock:
+                self._all.append(conn)
+        return conn
+
+    def _drop(self) -> None:
+        conn = getattr(self._local, "conn", None)
+        self._local.conn = None
+        if conn is not None:
+            with self._lock:
+                if conn in self._all:
+                    self._all.remove(conn)
+            with contextlib.suppress(Exception):  # already broken
+                conn.close()
+
+    def _run(self, fn: Callable[[Any], Any]) -> Any:
+        """fn(connection), with a database failure as DatabaseError (and a broken connection dropped,
+        so the next call reconnects)."""
+        try:
+            return fn(self._conn())
+        except InsightError:
+            raise
+        except self._db.errors as e:
+            if self._db.broken(e):
+                self._drop()
+            raise DatabaseError("database", f"{self._db.name} answering",
+                                f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e) else ''}"
+                                ) from None
+        except OSError as e:
+            self._drop()
+            raise DatabaseError("database", f"{self._db.name} answering", f"{e}") from None
+
+    def _q(self, conn: Any, sql: str, params: tuple[Any, ...] = ()) -> Any:
+        return conn.execute(self._db.sql(sql), params)
+
+    def close(self) -> None:
+        self._closed = True
+        with self._lock:
+            conns, self._all = self._all, []
+        for conn in conns:
+            with contextlib.suppress(Exception):
+                conn.close()
+        self._local = threading.local()
+
+    # --- schema ---------------------------------------------------------------------------------
+
+    def migrate(self) -> list[int]:
+        """Apply the migrations this database lacks, in one transaction; the versions applied."""
+
+        def go(conn: Any) -> list[int]:
+            self._db.begin_migration(conn)
+            try:
+                self._q(conn, "CREATE TABLE IF NOT EXISTS schema_migrations (version INTEGER PRIMARY KEY, "
+                              f"description TEXT NOT NULL, applied_at {self._db.real} NOT NULL)")
+                have = {r[0] for r in self._q(conn, "SELECT version FROM schema_migrations").fetchall()}
+                applied = []
+                for version, description, statements in MIGRATIONS:
+                    if version in have:
+                        continue
+                    for statement in statements:
+                        self._q(conn, statement.format(real=self._db.real, blob=self._db.blob))
+                    self._q(conn, "INSERT INTO schema_migrations (version, description, applied_at) "
+                                  "VALUES (?, ?, ?)", (version, description, self.clock()))
+                    applied.append(version)
+                conn.execute("COMMIT")
+                return applied
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+
+        return self._run(go)
+
+    def schema_version(self) -> int:
+        return self._run(lambda c: self._q(c, "SELECT max(version) FROM schema_migrations").fetchone()[0])
+
+    # --- robots ---------------------------------------------------------------------------------
+
+    def raise_request(self, req: NewRequest) -> tuple[dict[str, Any], bool]:
+        """Commit a new request: (the row, True); the same id with the same content again (a retry):
+        (the stored row, False); the same id with different content: Conflict."""
+        if req.frame is not None:
+            validate.jpeg(req.frame, self.max_frame_bytes)
+        values = (req.request_id, req.robot_id, req.episode_id, req.step, req.probability, req.reason,
+                  req.task, req.model_version, req.decisions_json, req.frame, self.clock())
+
+        def go(conn: Any) -> tuple[dict[str, Any], bool, bytes | None]:
+            cur = self._q(conn, "INSERT INTO requests (request_id, robot_id, episode_id, step, probability, "
+                                "reason, task, model_version, decisions, frame, raised_at, state, note) "
+                                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', '') "
+                                "ON CONFLICT (request_id) DO NOTHING", values)
+            created = cur.rowcount == 1
+            row = self._get(conn, req.request_id)
+            frame = self._q(conn, "SELECT frame FROM requests WHERE request_id = ?",
+                            (req.request_id,)).fetchone()[0]
+            return row, created, (bytes(frame) if frame is not None else None)
+
+        row, created, frame = self._run(go)
+        if not created:
+            same = {k: row[k] for k in _CONTENT} == {
+                **{k: getattr(req, k) for k in _CONTENT if k != "decisions"}, "decisions": req.decisions}
+            if not same or frame != req.frame:
+                differ = next((k for k in _CONTENT if row[k] != (req.decisions if k == "decisions"
+                                                                 else getattr(req, k))), "frame_jpeg_b64")
+                raise Conflict("request_id", "a new id, or a retry with the same content",
+                               f"{req.request_id} already raised with a different {differ}", row)
+        return row, created
+
+    def _get(self, conn: Any, rid: str) -> dict[str, Any] | None:
+        r = self._q(conn, f"SELECT {_SELECT} FROM requests WHERE request_id = ?", (rid,)).fetchone()
+        return None if r is None else _row(r)
+
+    def get(self, rid: str) -> dict[str, Any]:
+        """One request (no frame); NotFound when unknown."""
+        rid = validate.request_id(rid)
+        row = self._run(lambda c: self._get(c, rid))
+        if row is None:
+            raise NotFound("request_id", "the id of a raised request", rid)
+        return row
+
+    def answers_of(self, rids: Iterable[str]) -> dict[str, dict[str, Any]]:
+        """The answered requests among `rids` (one query: what the long-poll watcher rereads)."""
+        rids = list(rids)
+        if not rids:
+            return {}
+        marks = ", ".join("?" * len(rids))
+        rows = self._run(lambda c: self._q(
+            c, f"SELECT {_SELECT} FROM requests WHERE state = 'answered' AND request_id IN ({marks})",
+            tuple(rids)).fetchall())
+        return {r["request_id"]: r for r in map(_row, rows)}
+
+    def frame(self, rid: str) -> bytes | None:
+        """The request's JPEG frame, None when it has none; NotFound when unknown."""
+        rid = validate.request_id(rid)
+        r = self._run(lambda c: self._q(c, "SELECT frame FROM requests WHERE request_id = ?",
+                                        (rid,)).fetchone())
+        if r is None:
+            raise NotFound("request_id", "the id of a raised request", rid)
+        return None if r[0] is None else bytes(r[0])
+
+    # --- operators ------------------------------------------------------------------------------
+
+    def list(self, state: str = "open", limit: int = 200) -> list[dict[str, Any]]:
+        """Open requests oldest first, answered ones newest answered first, `all`: newest raised first."""
+        state = validate.state(state)
+        limit = validate.integer("limit", limit, 1, 1000)
+        where, order = {"open": ("WHERE state = 'open'", "raised_at, request_id"),
+                        "answered": ("WHERE state = 'answered'", "answered_at DESC, request_id"),
+                        "all": ("", "raised_at DESC, request_id")}[state]
+        rows = self._run(lambda c: self._q(c, f"SELECT {_SELECT} FROM requests {where} ORDER BY {order} "
+                                              "LIMIT ?", (limit,)).fetchall())
+        return [_row(r) for r in rows]
+
+    def answer(self, rid: str, answer: str, note: str, operator: str) -> dict[str, Any]:
+        """Answer an open request, once: the answered row; Conflict (with the stored row) when it was
+        already answered; NotFound when unknown."""
+        rid = validate.request_id(rid)
+        answer, note = validate.answer({"answer": answer, "note": note})
+        operator = validate.operator_name(operator)
+
+        def go(conn: Any) -> tuple[bool, dict[str, Any] | None]:
+            cur = self._q(conn, "UPDATE requests SET state = 'answered', answer = ?, note = ?, "
+                                "answered_by = ?, answered_at = ? WHERE request_id = ? AND state = 'open'",
+                          (answer, note, operator, self.clock(), rid))
+            return cur.rowcount == 1, self._get(conn, rid)
+
+        won, row = self._run(go)
+        if row is None:
+            raise NotFound("request_id", "the id of a raised request", rid)
+        if not won:
+            raise Conflict("request_id", "an open request",
+                           f"already answered {row['answer']} by {row['answered_by']}", row)
+        return row
+
+    def answered(self, since: float | None = None, after_id: str = "",
+                 limit: int | None = None) -> list[dict[str, Any]]:
+        """Answered requests in answer order (answered_at, then request_id), for label export.
+
+        `since`, `after_id`: only those answered after this point (exclusive; pass the last row's
+        answered_at and request_id to page on); `limit`: at most this many (None: all)."""
+        clauses, params = ["state = 'answered'"], []
+        if since is not None:
+            clauses.append("(answered_at > ? OR (answered_at = ? AND request_id > ?))")
+            params += [float(since), float(since), after_id]
+        tail = ""
+        if limit is not None:
+            tail = " LIMIT ?"
+            params.append(validate.integer("limit", limit, 1, 1_000_000))
+        rows = self._run(lambda c: self._q(
+            c, f"SELECT {_SELECT} FROM requests WHERE {' AND '.join(clauses)} "
+               f"ORDER BY answered_at, request_id{tail}", tuple(params)).fetchall())
+        return [_row(r) for r in rows]
+
+    # --- health and metrics ---------------------------------------------------------------------
+
+    def open_stats(self) -> tuple[int, float | None]:
+        """(number of open requests, the oldest one's raised_at or None)."""
+        n, oldest = self._run(lambda c: self._q(
+            c, "SELECT count(*), min(raised_at) FROM requests WHERE state = 'open'").fetchone())
+        return int(n), oldest
+
+    def ping(self) -> None:
+        """DatabaseError unless the database answers a query now."""
+        self._run(self._db.ping)
