@@ -84,7 +84,8 @@
 
   function plot(request) {
     const W = 260, H = 64, PAD = 3;
-    const decisions = decisionsOf(request).filter((d) => Array.isArray(d) && d.length >= 3);
+    const decisions = decisionsOf(request).filter((d) => Array.isArray(d) && d.length >= 3)
+      .sort((a, b) => Number(a[0]) - Number(b[0]));
     const root = svg("svg", { viewBox: `0 0 ${W} ${H}`, width: W, height: H, role: "img", class: "plot-svg" });
     const scored = decisions.filter((d) => d[1] !== null && d[1] !== undefined);
     const helps = decisions.filter((d) => d[2]).length;
@@ -105,13 +106,30 @@
       const points = scored.map((d) => `${x(d[0]).toFixed(1)},${y(d[1]).toFixed(1)}`).join(" ");
       root.appendChild(svg("polyline", { points, class: "plot-line" }));
     }
+    // Steps that asked for help: a red bar along the top, one rect per run of consecutive steps
+    // (a long episode stays a few nodes); fail-safe decisions (no probability) a tick at the bottom.
+    const cell = Math.max(1.5, Math.min(6, (W - 2 * PAD) / (hi - lo)));  // one step's width, px
+    const joins = Math.max(1, (hi - lo) / W);                              // steps closer than a pixel
+    let run = null;                                                        // [first step, last step]
+    const flush = () => {
+      if (run) {
+        root.appendChild(svg("rect", { x: x(run[0]) - cell / 2, y: 0, width: x(run[1]) - x(run[0]) + cell,
+          height: 4, class: "plot-help-run" }));
+      }
+      run = null;
+    };
     for (const d of decisions) {
-      if (d[1] === null || d[1] === undefined) {      // fail-safe decision: no probability
-        root.appendChild(svg("rect", { x: x(d[0]) - 1, y: H - PAD - 6, width: 2, height: 6, class: "plot-failsafe" }));
-      } else if (d[2]) {
-        root.appendChild(svg("circle", { cx: x(d[0]), cy: y(d[1]), r: 2.5, class: "plot-help" }));
+      const at = Number(d[0]);
+      if (!d[2]) flush();
+      else if (run && at - run[1] <= joins) run[1] = at;
+      else { flush(); run = [at, at]; }
+      if (d[1] === null || d[1] === undefined) {
+        root.appendChild(svg("rect", { x: x(at) - 1, y: H - PAD - 6, width: 2, height: 6, class: "plot-failsafe" }));
+      } else if (d[2] && decisions.length <= 120) {
+        root.appendChild(svg("circle", { cx: x(at), cy: y(d[1]), r: 2.2, class: "plot-help" }));
       }
     }
+    flush();
     root.appendChild(svg("line", { x1: x(request.step), x2: x(request.step), y1: 0, y2: H, class: "plot-now" }));
     root.setAttribute("aria-label", title.textContent);
     return root;

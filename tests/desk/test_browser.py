@@ -182,6 +182,12 @@ def request_state(desk: Desk, request: DeskRequest) -> dict:
     return reply
 
 
+def answer_of(desk: Desk, request: DeskRequest) -> DeskAnswer:
+    """The answer as the desk holds it."""
+    r = request_state(desk, request)
+    return DeskAnswer(r["answer"], r["note"], r["answered_by"], r["answered_at"])
+
+
 def card(page, request: DeskRequest):
     return page.locator(f'#open li[data-request-id="{request.request_id}"]')
 
@@ -214,6 +220,10 @@ def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path)
 
     # Without a session the page sends the operator to the login form.
     page.goto(f"{desk.url}/")
+    assert page.url.startswith(f"{desk.url}/login")
+    page.get_by_label("Operator token").fill("not-a-token")
+    page.get_by_role("button", name="Log in").click()
+    sync_api.expect(page.get_by_role("alert")).not_to_be_empty()
     assert page.url.startswith(f"{desk.url}/login")
     page.get_by_label("Operator token").fill(desk.operators["ada"])
     page.get_by_role("button", name="Log in").click()
@@ -271,7 +281,7 @@ def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path)
     assert request_state(desk, shelf)["state"] == "open"
 
     # The docs' screenshot: three open requests with frames, one answered.
-    raise_help(robot, "arm-02", "stack the blue block on the green one", 12, frames[3], 2)
+    blocks = raise_help(robot, "arm-02", "stack the blue block on the green one", 12, frames[3], 2)
     sync_api.expect(page.locator("#open li.request")).to_have_count(3, timeout=LIVE_S * 1000)
     page.wait_for_function("[...document.querySelectorAll('#open img:not([hidden])')]"
                            ".every(i => i.complete && i.naturalWidth > 0)", timeout=LIVE_S * 1000)
@@ -293,6 +303,29 @@ def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path)
     sync_api.expect(page.locator("#live")).to_have_attribute("data-state", "ok", timeout=LIVE_S * 1000)
     answered = request_state(desk, shelf)
     assert (answered["answer"], answered["answered_by"]) == ("take_over", "bob")
+
+    # The other answers by keyboard: j/k move the selection; abort takes a second press.
+    for _ in range(3):
+        page.keyboard.press("k")
+    sync_api.expect(card(page, xss)).to_have_class("request selected")
+    page.keyboard.press("j")
+    sync_api.expect(card(page, blocks)).to_have_class("request selected")
+    page.keyboard.press("a")
+    sync_api.expect(page.locator("#message")).to_contain_text("again")
+    assert request_state(desk, blocks)["state"] == "open"
+    page.keyboard.press("a")
+    assert robot.wait_for_answer(blocks, 60) == answer_of(desk, blocks)
+    assert (blocks.answer.answer, blocks.answer.answered_by) == ("abort", "ada")
+    sync_api.expect(card(page, blocks)).to_have_count(0, timeout=LIVE_S * 1000)
+    page.keyboard.press("ArrowUp")
+    sync_api.expect(card(page, xss)).to_have_class("request selected")
+    page.keyboard.press("t")
+    assert robot.wait_for_answer(xss, 60) == answer_of(desk, xss)
+    assert (xss.answer.answer, xss.answer.note) == ("take_over", "")
+    sync_api.expect(page.locator("#empty")).to_be_visible(timeout=LIVE_S * 1000)
+    row = page.locator(f'#answered tr[data-request-id="{xss.request_id}"]')
+    sync_api.expect(row).to_have_count(1, timeout=LIVE_S * 1000)
+    assert row.locator("td").nth(5).text_content() == XSS_TASK
 
     # Nothing reloaded, nothing ran, the CSP was never violated.
     assert page.evaluate("window.__notReloaded === true")
