@@ -11,7 +11,7 @@ from insight_cli.train import add_train_args, train_config_from_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from insight_core.research.eval_config import METHODS, SPLITS, EvalConfig, default_jobs
+    from insight_core.research.eval_config import BASELINES, METHODS, SPLITS, EvalConfig, default_jobs
 
     c = EvalConfig()
     p = sub.add_parser("evaluate", help="the paper's protocol: k folds, INSIGHT vs CP, tables and figures")
@@ -43,6 +43,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="folds trained in parallel worker processes (default: this machine's cores)",
     )
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run")
+    p.add_argument(
+        "--baselines",
+        nargs="+",
+        choices=[*BASELINES, "none"],
+        default=list(BASELINES),
+        help="trivial baselines fitted on each fold's training episodes beside the methods (default: all; "
+        "none: no baseline)",
+    )
     p.add_argument("--beta", type=float, default=c.beta, help="CP missed-help level")
     p.add_argument(
         "--cp-rule",
@@ -97,6 +105,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         seed=args.fold_seed,
         splits=args.splits,
         methods=tuple(args.methods),
+        baselines=() if args.baselines == ["none"] else tuple(args.baselines),
         train=train_config_from_args(args, "strong"),
         beta=args.beta,
         cp_rule=args.cp_rule,

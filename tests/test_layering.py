@@ -27,9 +27,9 @@ CORE = ROOT / "insight_core"
 RUNTIME = ("errors", "contract", "context", "features", "logit_stats", "model_config", "models",
            "checkpoint", "config_io", "scoring", "runtime", "official", "default_model", "recordings")
 RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batches", "train_config",
-            "eval_config", "train", "conformal", "baselines", "metrics", "ranking_metrics", "evalstats",
-            "evaluate", "fold_store", "pipeline", "report", "plots", "synthetic", "from_recordings",
-            "lerobot_io", "promote")
+            "eval_config", "train", "conformal", "baselines", "baseline_runs", "metrics", "ranking_metrics",
+            "evalstats", "evaluate", "fold_store", "pipeline", "report", "plots", "synthetic",
+            "from_recordings", "lerobot_io", "promote")
 # The robot SDK may use these three numpy-only runtime modules and nothing else of the project's
 # (logit_stats: the one numpy routine of the token statistics, shared with insight_core.features).
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors", "insight_core.logit_stats")

@@ -20,12 +20,21 @@ METHODS = (
     "cp-w-entropy",
     "cp-w-perplexity",
 )
+# The trivial baselines every run adds beside INSIGHT and CP (`insight_core.research.baseline_runs`):
+# asking always, and per supervision (-s: step labels, -w: episode outcomes) the task prior, the
+# step length, logistic regression on a step's mean features and the windowed-entropy detector.
+BASELINES = ("ask-always", *(f"{m}-{s}" for m in ("task-prior", "step-length", "logistic", "windowed-entropy")
+                             for s in ("s", "w")))
 TEST_LABELS = ("strong", "weak")
 SPLITS = ("project", "release")
 
 
 def train_labels(method: str) -> str:
-    """Which labels a method learns from: strong (step labels) or weak (episode outcomes)."""
+    """Which labels a method learns from: strong (step labels), weak (episode outcomes) or none."""
+    if method == "ask-always":
+        return "none"
+    if method in BASELINES:
+        return "strong" if method.endswith("-s") else "weak"
     return "strong" if method in ("insight-strong", "cp-s-entropy", "cp-s-perplexity") else "weak"
 
 
@@ -65,6 +74,9 @@ class EvalConfig:
     # threshold. Each fold's result is the same ensemble, so a paired test against the single
     # fold models asks whether deploying all of them beats deploying one.
     ensemble: bool = False
+    # Trivial baselines fitted on each fold's training episodes beside the methods (`BASELINES`);
+    # they are not stored in the fold files, so they leave a run's fold fingerprint unchanged.
+    baselines: tuple[str, ...] = BASELINES
 
     def __post_init__(self) -> None:
         if self.splits not in SPLITS:
@@ -81,6 +93,10 @@ class EvalConfig:
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise InsightError("methods", f"a non-empty subset of {list(METHODS)}", list(self.methods))
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad or len(set(self.baselines)) != len(self.baselines):
+            raise InsightError("baselines", f"distinct names from {list(BASELINES)}", list(self.baselines))
+        object.__setattr__(self, "baselines", tuple(self.baselines))
         ConformalConfig(beta=self.beta, alpha=self.alpha, rule=self.cp_rule, control=self.cp_control)
 
     def conformal(self, method: str) -> ConformalConfig:

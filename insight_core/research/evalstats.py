@@ -7,8 +7,8 @@ the paper, whose policy has no such steps).
 Rows: one per method x test labels, with `per_fold` (metric -> list over folds), `mean` and
 `std` (population std over folds, NaN folds skipped) and `pooled` (metrics of the summed
 confusion matrix over folds). Wilcoxon: paired two-sided signed-rank test across folds between
-each INSIGHT model and each baseline, per test labels and metric (p = 1 when every paired
-difference is 0). NaN values are written to JSON as null.
+each INSIGHT model and each baseline (CP and the trivial baselines), per test labels and metric
+(p = 1 when every paired difference is 0). NaN values are written to JSON as null.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.stats import wilcoxon
 
-from insight_core.research.eval_config import TEST_LABELS, train_labels
+from insight_core.research.eval_config import BASELINES, TEST_LABELS, train_labels
 from insight_core.research.fold_store import FoldPredictions
 from insight_core.research.metrics import (
     CLASSIFICATION,
@@ -116,7 +116,7 @@ def paired_wilcoxon(a: Sequence[float], b: Sequence[float]) -> tuple[float, floa
 def wilcoxon_tests(rows: Sequence[dict]) -> list[dict]:
     by_key = {(r["method"], r["test_labels"]): r for r in rows}
     ours = [m for m, _ in by_key if m.startswith("insight-")]
-    baselines = [m for m, _ in by_key if m.startswith("cp-")]
+    baselines = [m for m, _ in by_key if m.startswith("cp-") or m in BASELINES]
     tests = []
     for labels in TEST_LABELS:
         for a in dict.fromkeys(ours):

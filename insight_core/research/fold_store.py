@@ -103,8 +103,9 @@ def trained_elsewhere(run: Path, fold: int, method: str, key: str):
 
 
 def run_config(config: EvalConfig) -> dict:
-    """The config as a run's fold files record it: all of it but `save_models`, JSON-ready."""
-    doc = {k: v for k, v in to_dict(config).items() if k != "save_models"}
+    """The config as a run's fold files record it: all of it but `save_models` and `baselines`
+    (neither changes a fold file), JSON-ready."""
+    doc = {k: v for k, v in to_dict(config).items() if k not in ("save_models", "baselines")}
     return json.loads(json.dumps(doc, default=str))
 
 

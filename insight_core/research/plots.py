@@ -1,10 +1,12 @@
-"""Figures of an evaluation (matplotlib, Agg backend, PNG): box plots and an episode timeline.
+"""Figures of an evaluation (matplotlib, Agg backend, PNG): box plots, ROC curves, an episode timeline.
 
 `box_plots`: per test labels, one panel per metric; a box per method across folds with the mean
 (dashed) and median (solid) lines and a +-1 std error bar, as in the paper's figure; brackets with
 stars mark the paired Wilcoxon tests between an INSIGHT model and a baseline (* p < 0.05,
 ** p < 0.01). `timeline`: one episode step by step: its four features (token means), its help
-labels (shaded), every method's score and flags.
+labels (shaded), every method's score and flags. `roc_figure` (runs with `threshold_free`): every
+method's ROC curve over the pooled test steps of all folds on one figure, its per-fold mean
+ROC-AUC in the legend.
 
 Both are written as 256-colour palette PNGs (`_save`): about a third of matplotlib's RGBA file, so
 the committed runs' figures stay small (issue 33); the plots' flat colours are kept exactly and
@@ -79,6 +81,32 @@ def _stars(ax, tests: list[dict], labels: str, metric: str, methods: list[str]) 
         level += 1
     if level:
         ax.set_ylim(top=top + 0.06 * level + 0.05)
+
+
+def roc_figure(results: dict, path: Path) -> Path | None:
+    """One ROC figure of every method with a curve (None when no method has one)."""
+    tf = results["threshold_free"]
+    curves = {m: c for m, c in tf.get("roc", {}).items() if c}
+    if not curves:
+        return None
+    auc = {r["method"]: r["mean"].get("step_roc_auc") for r in tf["rows"]}
+    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    styles = ["-", "--", "-.", ":"]
+    for i, (m, c) in enumerate(curves.items()):
+        a = auc.get(m)
+        label = f"{NAMES.get(m, m)} ({'n/a' if a is None else f'{a:.3f}'})"
+        width = 2.2 if m.startswith("insight-") else 1.1
+        ax.plot(c["fpr"], c["tpr"], styles[i % len(styles)], lw=width, label=label)
+    ax.plot([0, 1], [0, 1], color="gray", lw=0.6)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("false-ask rate (labelled no-help steps)")
+    ax.set_ylabel("help-step recall")
+    ax.legend(fontsize=7, loc="lower right", title="method (mean step ROC-AUC over folds)", title_fontsize=7)
+    ax.set_title("ROC of every method, test steps of all folds pooled", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    return path
 
 
 def timeline(view: dict, path: Path) -> Path:

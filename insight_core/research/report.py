@@ -1,7 +1,10 @@
 """Tables of an evaluation, shaped like the paper's appendix tables: Markdown and LaTeX.
 
 Cells are `mean ± std` over folds; the best mean of each column is bold (lower is better for
-time to first help, flags on successes and the success flag rate; higher elsewhere).
+time to first help, flags on successes and the success flag rate; higher elsewhere). A results
+document with `threshold_free` (runs since issue 30) gets two more tables: the metrics without a
+threshold and at the matched operating point, and their Wilcoxon tests against INSIGHT; an older
+document's tables are what they were.
 """
 
 from __future__ import annotations
@@ -15,6 +18,15 @@ NAMES = {
     "cp-s-perplexity": "CP-S (perplex)",
     "cp-w-entropy": "CP-W (entropy)",
     "cp-w-perplexity": "CP-W (perplex)",
+    "ask-always": "Ask always",
+    "task-prior-s": "Task prior (S)",
+    "task-prior-w": "Task prior (W)",
+    "step-length-s": "Step length (S)",
+    "step-length-w": "Step length (W)",
+    "logistic-s": "Logistic (S)",
+    "logistic-w": "Logistic (W)",
+    "windowed-entropy-s": "Windowed entropy (S)",
+    "windowed-entropy-w": "Windowed entropy (W)",
 }
 HELP_COLUMNS = (
     ("accuracy", "Acc."),
@@ -34,7 +46,21 @@ REALTIME_COLUMNS = (
     ("success_purity", "Success purity"),
     ("failure_detection", "Failure detection"),
 )
-LOWER_IS_BETTER = {"ttfh", "ttfh_normalized", "flags_per_success", "flag_rate_success"}
+THRESHOLD_FREE_COLUMNS = (
+    ("step_roc_auc", "ROC-AUC"),
+    ("step_pr_auc", "PR-AUC"),
+    ("within_step_roc_auc", "ROC-AUC in task"),
+    ("episode_roc_auc", "Ep. ROC-AUC"),
+    ("within_episode_roc_auc", "Ep. ROC-AUC in task"),
+    ("op_help_step_recall", "Help rec. @op"),
+    ("op_failure_recall", "Fail rec. @op"),
+    ("op_false_ask_rate", "False ask @op"),
+    ("lead_to_help", "Lead to help"),
+    ("lead_to_end", "Lead to end"),
+)
+LOWER_IS_BETTER = {"ttfh", "ttfh_normalized", "flags_per_success", "flag_rate_success", "op_false_ask_rate"}
+# Detection lead is reported, not ranked: a larger lead is earlier, but asking always is earliest.
+NOT_RANKED = {"lead_to_help", "lead_to_end"}
 
 
 def _cell(mean, std, latex: bool) -> str:
@@ -47,6 +73,8 @@ def _cell(mean, std, latex: bool) -> str:
 def _table(rows: list[dict], columns, caption: str, latex: bool) -> str:
     best = {}
     for key, _ in columns:
+        if key in NOT_RANKED:
+            continue
         values = [r["mean"].get(key) for r in rows if r["mean"].get(key) is not None]
         values = [v for v in values if not math.isnan(v)]
         if values:
@@ -131,6 +159,37 @@ def decode_rule_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def threshold_free_tables(results: dict, latex: bool) -> list[str]:
+    """The threshold-free / matched-operating-point table and (Markdown) its Wilcoxon tests."""
+    tf = results.get("threshold_free")
+    if not tf:
+        return []
+    share = f"{100 * tf['max_success_ask']:.0f} %"
+    caption = (f"Without a threshold (step ROC/PR-AUC; in task: macro mean over tasks with both classes) "
+               f"and at the matched operating point (@op: at most {share} of success episodes ask, chosen "
+               f"on the test scores); lead: mean steps from the first flag (the method's own threshold) "
+               f"to the first labelled help step and to the end of flagged failed episodes. "
+               f"Mean ± std over folds.")
+    if latex:
+        caption = caption.replace("±", r"$\pm$").replace("%", r"\%")
+    parts = [_table(tf["rows"], THRESHOLD_FREE_COLUMNS, caption, latex)]
+    if not latex and tf.get("wilcoxon"):
+        lines = [
+            "**Paired two-sided Wilcoxon across folds, INSIGHT against every baseline (difference: "
+            "INSIGHT minus baseline, mean over folds; * p < 0.05, ** p < 0.01)**",
+            "",
+            "| Metric | Model | Baseline | difference | p | |",
+            "|---|---|---|---|---|---|",
+        ]
+        for t in tf["wilcoxon"]:
+            p = "n/a" if t["p_value"] is None else f"{t['p_value']:.4f}"
+            d = "n/a" if t["mean_difference"] is None else f"{t['mean_difference']:+.3f}"
+            lines.append(f"| {t['metric']} | {NAMES.get(t['method'], t['method'])} | "
+                         f"{NAMES.get(t['baseline'], t['baseline'])} | {d} | {p} | {t['stars']} |")
+        parts.append("\n".join(lines) + "\n")
+    return parts
+
+
 def tables(results: dict, latex: bool) -> str:
     """All tables of a results document, in Markdown or LaTeX."""
     beta = results["config"]["beta"]
@@ -175,4 +234,5 @@ def tables(results: dict, latex: bool) -> str:
                 f"{NAMES[t['baseline']]} | {p} | {t['stars']} |"
             )
         parts.append("\n".join(lines) + "\n")
+    parts += threshold_free_tables(results, latex)
     return "\n".join(parts)

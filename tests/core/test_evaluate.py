@@ -11,7 +11,9 @@ import torch
 from scipy.stats import wilcoxon
 
 from insight_cli.main import main
+from insight_core.research.baseline_runs import WILCOXON_METRICS
 from insight_core.research.datasets import write_dataset
+from insight_core.research.eval_config import BASELINES, METHODS
 from insight_core.research.evalstats import paired_wilcoxon, stars
 from insight_core.research.metrics import pr_auc, realtime, roc_auc
 from insight_core.research.splits import episode_folds
@@ -56,11 +58,13 @@ def test_evaluate_writes_every_artifact(datasets, tmp_path, capsys):
         "boxplot_test_strong.png",
         "boxplot_test_weak.png",
         "timeline.png",
+        "roc.png",
     ):
         assert (out / name).stat().st_size > 0, name
     assert (out / "timeline.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     res = json.loads((out / "results.json").read_text())
-    assert len(res["rows"]) == 12  # 6 methods x 2 test labels
+    assert res["baselines"]["methods"] == list(BASELINES) and res["baselines"]["skipped"] == {}
+    assert len(res["rows"]) == 2 * (6 + len(BASELINES))  # (methods + baselines) x 2 test labels
     n_labelled = sum(int((ep.labels >= 0).sum()) for ep in a.episodes)
     for row in res["rows"]:
         assert set(row) >= {"method", "train_labels", "test_labels", "per_fold", "mean", "std", "pooled"}
@@ -70,7 +74,17 @@ def test_evaluate_writes_every_artifact(datasets, tmp_path, capsys):
         assert total == (n_labelled if row["test_labels"] == "strong" else len(a.episodes))
         assert row["mean"]["f1"] == pytest.approx(np.mean(row["per_fold"]["f1"]))
     assert {r["train_labels"] for r in res["rows"] if r["method"].startswith("cp-w")} == {"weak"}
-    assert len(res["wilcoxon"]) == 2 * 2 * 4 * 6  # test labels x ours x baselines x metrics
+    assert {r["train_labels"] for r in res["rows"] if r["method"].endswith("-s")} == {"strong"}
+    assert len(res["wilcoxon"]) == 2 * 2 * (4 + len(BASELINES)) * 6  # labels x ours x baselines x metrics
+    tf = res["threshold_free"]
+    assert [r["method"] for r in tf["rows"]] == [*METHODS, *BASELINES]
+    assert all(len(v) == 3 for r in tf["rows"] for v in r["per_fold"].values())
+    always = next(r for r in tf["rows"] if r["method"] == "ask-always")
+    assert always["mean"]["step_roc_auc"] == 0.5 and always["mean"]["op_help_step_recall"] == 0.0
+    assert len(tf["wilcoxon"]) == 2 * (4 + len(BASELINES)) * len(WILCOXON_METRICS)
+    assert set(tf["roc"]) == {*METHODS, *BASELINES}
+    md = (out / "tables.md").read_text()
+    assert "| Ask always |" in md and "Help rec. @op" in md
     assert {r["method"] for r in res["realtime"]} == {r["method"] for r in res["rows"]}
     assert res["timeline"]["outcome"] == 1
     assert len(list((out / "models").glob("fold_*/insight-*/model.safetensors"))) == 6
