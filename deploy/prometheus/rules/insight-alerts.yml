@@ -144,3 +144,65 @@ groups:
             is too tight for the latency (check score latency and the robots' network),
             UNAVAILABLE or RESOURCE_EXHAUSTED mean replicas are down or overloaded (scale out), a
             refusal code means a client sends bad requests.
+  # The help desk (`insight desk`, docs/desk.md): a robot that asked for help is stopped until a
+  # person answers. Its job is insight-desk (scrape the desk's /metrics, port 8470 by default).
+  - name: insight-desk-alerts
+    interval: 5s
+    rules:
+      - alert: InsightDeskRequestWaiting
+        # The queue gauge is read from the desk's database at scrape, the same on every replica:
+        # max() over replicas is the oldest open request.
+        expr: max(insight_desk_oldest_open_request_age_seconds) > 60
+        labels:
+          severity: critical
+        annotations:
+          summary: "A help request has waited {{ $value | humanizeDuration }} for an operator"
+          description: >-
+            The oldest open help request on the desk is more than a minute old; its robot is
+            stopped in its safe state until someone answers.
+          runbook: >-
+            Open the desk's page and answer it (take over, resume or abort); if nobody is on
+            shift, page the on-call operator. insight_desk_open_requests says how many wait.
+      - alert: InsightDeskDown
+        expr: up{job="insight-desk"} == 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Help desk {{ $labels.instance }} is down"
+          description: >-
+            Prometheus could not scrape the desk at {{ $labels.instance }} for a minute; robots
+            that ask for help there keep retrying and stay stopped.
+          runbook: >-
+            Check the desk's process or pod logs (`insight desk serve` logs one line when it
+            listens); its requests are in the database, so a restart loses none (docs/operations.md,
+            "Running the desk").
+      - alert: InsightDeskDatabaseDown
+        expr: insight_desk_database_up == 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Help desk {{ $labels.instance }} cannot reach its database"
+          description: >-
+            The desk answers but its database does not: it refuses new help requests (503) and
+            /readyz fails, so robots keep retrying and stay stopped.
+          runbook: >-
+            Check the database the desk's --db names (PostgreSQL up, credentials, disk; for
+            SQLite the file and its directory); the desk reconnects by itself.
+      - alert: InsightDeskErrors
+        # Server-side failures: database errors, internal errors and refused long polls (too many
+        # waiters). Client mistakes (bad_request, unauthorized, ...) are in the same counter.
+        expr: sum(rate(insight_desk_errors_total{cause=~"database|internal|overloaded"}[5m])) > 0
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "The help desk failed {{ $value | humanize }} requests/s over 5 minutes"
+          description: >-
+            The desk answered database, internal or overloaded errors for five minutes; robots
+            retry, but requests and answers are delayed.
+          runbook: >-
+            insight_desk_errors_total by cause: database points at the database (see
+            InsightDeskDatabaseDown), overloaded at more concurrent long polls than --max-waiters
+            (raise it or add replicas), internal at a bug (the desk logs each with a traceback).

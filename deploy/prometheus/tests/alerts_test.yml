@@ -320,3 +320,94 @@ tests:
       - eval_time: 55m
         alertname: InsightClientFailSafesHigh
         exp_alerts: []
+
+  # The desk: a request raised at minute 0 is answered at minute 3 (the age drops to 0).
+  - interval: 1m
+    input_series:
+      - series: 'insight_desk_oldest_open_request_age_seconds{job="insight-desk", instance="desk-a"}'
+        values: '0 30 90 0 0 0'
+      - series: 'insight_desk_oldest_open_request_age_seconds{job="insight-desk", instance="desk-b"}'
+        values: '0 30 90 0 0 0'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: InsightDeskRequestWaiting
+        exp_alerts: []
+      - eval_time: 2m
+        alertname: InsightDeskRequestWaiting
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+            exp_annotations:
+              description: "The oldest open help request on the desk is more than a minute old; its robot is stopped in its safe state until someone answers."
+              runbook: "Open the desk's page and answer it (take over, resume or abort); if nobody is on shift, page the on-call operator. insight_desk_open_requests says how many wait."
+              summary: "A help request has waited 1m 30s for an operator"
+      - eval_time: 4m
+        alertname: InsightDeskRequestWaiting
+        exp_alerts: []
+
+  # The desk is down from minute 5 to 10, then its database from minute 15 to 20.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="insight-desk", instance="desk-a"}'
+        values: '1x4 0x5 1x20'
+      - series: 'insight_desk_database_up{job="insight-desk", instance="desk-a"}'
+        values: '1x4 _x5 1x4 0x5 1x10'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: InsightDeskDown
+        exp_alerts: []
+      - eval_time: 8m
+        alertname: InsightDeskDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-desk
+              instance: desk-a
+            exp_annotations:
+              description: "Prometheus could not scrape the desk at desk-a for a minute; robots that ask for help there keep retrying and stay stopped."
+              runbook: "Check the desk's process or pod logs (`insight desk serve` logs one line when it listens); its requests are in the database, so a restart loses none (docs/operations.md, \"Running the desk\")."
+              summary: "Help desk desk-a is down"
+      - eval_time: 12m
+        alertname: InsightDeskDown
+        exp_alerts: []
+      - eval_time: 14m
+        alertname: InsightDeskDatabaseDown
+        exp_alerts: []
+      - eval_time: 18m
+        alertname: InsightDeskDatabaseDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: insight-desk
+              instance: desk-a
+            exp_annotations:
+              description: "The desk answers but its database does not: it refuses new help requests (503) and /readyz fails, so robots keep retrying and stay stopped."
+              runbook: "Check the database the desk's --db names (PostgreSQL up, credentials, disk; for SQLite the file and its directory); the desk reconnects by itself."
+              summary: "Help desk desk-a cannot reach its database"
+      - eval_time: 22m
+        alertname: InsightDeskDatabaseDown
+        exp_alerts: []
+
+  # Database errors at 1/s from minute 10 to 20.
+  - interval: 1m
+    input_series:
+      - series: 'insight_desk_errors_total{cause="database", job="insight-desk", instance="desk-a"}'
+        values: '0x10 0+60x10 600x20'
+      - series: 'insight_desk_errors_total{cause="bad_request", job="insight-desk", instance="desk-a"}'
+        values: '0+60x40'
+    alert_rule_test:
+      - eval_time: 12m
+        alertname: InsightDeskErrors
+        exp_alerts: []
+      - eval_time: 19m
+        alertname: InsightDeskErrors
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              description: "The desk answered database, internal or overloaded errors for five minutes; robots retry, but requests and answers are delayed."
+              runbook: "insight_desk_errors_total by cause: database points at the database (see InsightDeskDatabaseDown), overloaded at more concurrent long polls than --max-waiters (raise it or add replicas), internal at a bug (the desk logs each with a traceback)."
+              summary: "The help desk failed 1 requests/s over 5 minutes"
+      - eval_time: 30m
+        alertname: InsightDeskErrors
+        exp_alerts: []
