@@ -1,4 +1,5 @@
-"""`insight label import FILE.csv --recording DIR [--recording DIR ...]`: strong labels, offline.
+"""`insight label import FILE.csv --recording DIR [--recording DIR ...]`: strong labels, offline;
+`insight label import --desk DB --recording DIR ...`: the help desk's answers as labels.
 
 One CSV row per interval, header `robot_id,episode_id,first_step,last_step,help[,labeller]`
 (`help`: 1/0, true/false, yes/no; steps inclusive). Every row is checked against the recording
@@ -8,6 +9,14 @@ workers of one fleet), the check is against all of them joined: an episode's ste
 any. Accepted rows are appended as a new file `labels/import-<ns>-<random>.jsonl` of the first
 folder (the recording is never rewritten); `insight dataset from-recordings` over the same
 folders finds them there.
+
+With `--desk DB` (the desk's database URL, `sqlite:///PATH` or `postgresql://...`, read through
+`insight_desk.store`), every answered request becomes a one-step label: *resume* help false,
+*take over* and *abort* help true, labeller `desk:<operator>`, time the answer's; an *abort* also
+carries the outcome `failure` (`LabelRecord.outcome`: the episode failed). Requests whose episode
+or step is not in the recordings are counted and named, not fatal (the desk also serves robots
+whose sidecar did not record). Importing again is idempotent: a label already in the recordings
+(the same request's answer gives the same LabelRecord) is not written twice.
 """
 
 from __future__ import annotations
@@ -27,7 +36,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("label", help="strong step labels for a sidecar recording")
     cmds = p.add_subparsers(dest="label_command", required=True, metavar="ACTION")
     imp = cmds.add_parser("import", help="append labelled step intervals from a CSV file")
-    imp.add_argument("csv", help="CSV, one row per interval: robot_id,episode_id,first_step,last_step,help")
+    imp.add_argument("csv", nargs="?", help="CSV, one row per interval: robot_id,episode_id,first_step,"
+                                            "last_step,help (or --desk)")
+    imp.add_argument("--desk", metavar="DB", help="the help desk's database (sqlite:///PATH or "
+                                                 "postgresql://...): its answered requests as labels")
     imp.add_argument("--recording", required=True, action="append",
                      help="recording folder (insight serve --record DIR); repeat for every folder of a "
                           "fleet: rows are checked against all, written into the first")
@@ -68,6 +80,14 @@ def read_label_csv(path: Path, default_labeller: str, time_ns: int) -> list:
 def _import(args: argparse.Namespace) -> int:
     from insight_core.recordings import LABELS, check_label, import_labels_name, read_recordings
 
+    if (args.csv is None) == (args.desk is None):
+        raise InsightError("label import", "a CSV file or --desk DB (one of them)",
+                           "both" if args.csv else "neither")
+    if args.desk is not None:
+        if args.labeller is not None:
+            raise InsightError("--labeller", "no labeller with --desk (each answer names its operator)",
+                               args.labeller)
+        return _import_desk(args)
     path = Path(args.csv)
     if not path.is_file():
         raise InsightError("csv", "a readable CSV file", args.csv)
@@ -83,4 +103,69 @@ def _import(args: argparse.Namespace) -> int:
         fh.writelines(lab.to_line() for lab in labels)
     print(f"appended {len(labels)} labelled intervals ({sum(b.last_step - b.first_step + 1 for b in labels)} "
           f"steps) to {out}")
+    return 0
+
+
+NAMED_MAX = 100  # requests not in the recordings named in the output (all counted)
+
+
+def desk_labels(rows: list[dict]) -> list:
+    """Answered desk requests (`insight_desk.store.Store.answered`) as one-step LabelRecords."""
+    from insight_core.recordings import LabelRecord
+
+    return [LabelRecord(r["robot_id"], r["episode_id"], int(r["step"]), int(r["step"]),
+                        r["answer"] != "resume", f"desk:{r['answered_by']}",
+                        round(float(r["answered_at"]) * 1e9), "failure" if r["answer"] == "abort" else "")
+            for r in rows]
+
+
+def _open_desk(url: str):
+    from insight_desk.store import Store
+
+    if not url.startswith(("sqlite:///", "postgresql://", "postgres://")):
+        raise InsightError("--desk", "the desk's database URL: sqlite:///PATH or postgresql://...", url)
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).is_file():
+        raise InsightError("--desk", "an existing desk database (sqlite:///PATH of insight desk --db)", url)
+    return Store(url)
+
+
+def _import_desk(args: argparse.Namespace) -> int:
+    from collections import Counter
+
+    from insight_core.recordings import LABELS, import_labels_name, label_misfit, read_recordings
+
+    rec = read_recordings(args.recording)
+    store = _open_desk(args.desk)
+    try:
+        rows = store.answered()
+    finally:
+        store.close()
+    steps, have = rec.episode_steps(), set(rec.labels)
+    new, again, missing = [], 0, []
+    for row, lab in zip(rows, desk_labels(rows), strict=True):
+        misfit = label_misfit(lab, steps)
+        if misfit is not None:
+            missing.append(f"request {row['request_id']} ({lab.robot_id}/{lab.episode_id} step "
+                           f"{row['step']}, {row['answer']} by {row['answered_by']}): {misfit[0]}: expected "
+                           f"{misfit[1]}, got {misfit[2]}")
+        elif lab in have:
+            again += 1
+        else:
+            new.append((row, lab))
+            have.add(lab)
+    kinds = Counter(row["answer"] for row, _ in new)
+    where = "nothing written"
+    if new:
+        out = Path(args.recording[0]) / LABELS / import_labels_name(time.time_ns())
+        out.parent.mkdir(exist_ok=True)
+        with out.open("x") as fh:
+            fh.writelines(lab.to_line() for _, lab in new)
+        where = f"appended to {out}"
+    print(f"{len(rows)} answered desk requests: {len(new)} new labels ({kinds['resume']} resume, "
+          f"{kinds['take_over']} take_over, {kinds['abort']} abort: the episode failed), {again} already "
+          f"imported, {len(missing)} not in the recordings; {where}")
+    for line in missing[:NAMED_MAX]:
+        print(f"not in the recordings: {line}")
+    if len(missing) > NAMED_MAX:
+        print(f"not in the recordings: ... and {len(missing) - NAMED_MAX} more")
     return 0

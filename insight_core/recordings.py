@@ -10,7 +10,9 @@ read):
   worker id and the recorder instance.
 - `labels/<source>.jsonl`: strong labels, one JSON object per line (`LabelRecord`), append-only;
   a later label wins where intervals overlap. `<source>` is `w<worker>-<instance>` (the LabelSteps
-  RPC) or `import-<ns>-<random>` (`insight label import`).
+  RPC) or `import-<ns>-<random>` (`insight label import`). A label may also carry the episode's
+  `outcome` (a help desk's *abort*: the episode failed): it replaces the outcome of the episode's
+  end rows as read (`apply_outcomes`; the later label wins), never the recording on disk.
 
 Names unique across a fleet: `<instance>` (`new_instance`) is `<host>.<random>`, the host name's
 first label (characters other than letters and digits as `_`, at most 32) and 48 random bits
@@ -213,8 +215,11 @@ class LabelRecord:
     help: bool  # True: these steps should have asked for help
     labeller: str  # who gave it (an operator id, a credential's subject, "import:<file>")
     time_ns: int = 0  # when it was given (Unix ns); later labels win where intervals overlap
+    outcome: str = ""  # "" (says nothing of the outcome) or the episode's outcome (OUTCOMES)
 
     def __post_init__(self) -> None:
+        if self.outcome not in ("", *OUTCOMES):
+            raise InsightError("outcome", f"'' or one of {list(OUTCOMES)}", repr(self.outcome))
         for name in ("robot_id", "episode_id", "labeller"):
             v = getattr(self, name)
             if not isinstance(v, str) or not v:
@@ -231,7 +236,10 @@ class LabelRecord:
             raise InsightError("help", "true or false", repr(self.help))
 
     def to_line(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True, separators=(",", ":")) + "\n"
+        fields = asdict(self)
+        if not self.outcome:  # lines without an outcome stay as they always were
+            del fields["outcome"]
+        return json.dumps(fields, sort_keys=True, separators=(",", ":")) + "\n"
 
 
 def read_labels(directory: str | Path) -> tuple[list[LabelRecord], int]:
@@ -354,8 +362,21 @@ def read_recordings(directories: Iterable[str | Path]) -> Recording:
         bad, n_labels = bad + n_bad, n_labels + len(found)
         labels.update(dict.fromkeys(found))
     ordered = sorted(labels, key=lambda lab: lab.time_ns)
+    table = apply_outcomes(table, ordered)
     return Recording(table, tuple(contracts), tuple(scans), tuple(ordered), bad,
                      tuple(str(f) for f in folders), duplicates, n_labels - len(ordered))
+
+
+def apply_outcomes(table: pa.Table, labels: Iterable[LabelRecord]) -> pa.Table:
+    """`table` with the outcome of each labelled episode's end rows replaced by its latest
+    outcome label (`labels` in time order); unchanged where no label carries an outcome."""
+    outcomes = {(lab.robot_id, lab.episode_id): lab.outcome for lab in labels if lab.outcome}
+    if not outcomes:
+        return table
+    cols = [table[c].to_pylist() for c in ("kind", "robot_id", "episode_id", "outcome")]
+    new = [outcomes.get((r, e), o) if k == "end" else o for k, r, e, o in zip(*cols, strict=True)]
+    i = table.schema.get_field_index("outcome")
+    return table.set_column(i, table.schema.field(i), pa.array(new, pa.string()))
 
 
 def _rows(table: pa.Table | None) -> int:
