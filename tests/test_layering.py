@@ -6,6 +6,7 @@
     insight_core.research  ->  insight_core (the runtime)        insight_sim  ->  insight_core.research
     insight_server  ->  insight_core, insight_client (the generated proto; the clients its probe drives)
     insight_client  ->  insight_core.contract, .errors, .logit_stats   insight_sim.demo  ->  insight_client
+    insight_desk  ->  insight_core.errors, insight_client.net (a service of its own: no sidecar, no torch)
 
 Nothing of the product imports insight_fleet (the load generator, the child-process helpers) but
 insight_cli (`insight fleet`, `insight demo`): each package's rule below leaves it out. Benchmarks
@@ -33,6 +34,9 @@ RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batche
 # The robot SDK may use these three numpy-only runtime modules and nothing else of the project's
 # (logit_stats: the one numpy routine of the token statistics, shared with insight_core.features).
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors", "insight_core.logit_stats")
+# The help desk (insight_desk) may use these light modules and nothing else of the project's; never
+# torch or the sidecar (it runs beside them, with its own database).
+DESK_MAY_USE = ("insight_desk", "insight_core.errors", "insight_core.contract", "insight_client.net")
 # What of the project's the load generator and the child-process helpers may use.
 FLEET_MAY_USE = ("insight_fleet", "insight_server", "insight_client", "insight_core")
 
@@ -104,6 +108,14 @@ def test_fleet_imports_the_sidecar_the_sdk_and_the_core_only(path: Path) -> None
 
 
 
+@pytest.mark.parametrize("path", modules("desk"), ids=ids)
+def test_desk_imports_only_light_modules_and_no_torch(path: Path) -> None:
+    names = imported(path)
+    bad = {n for n in project(names) if not under(n, *DESK_MAY_USE)}
+    bad |= {n for n in names if under(n, "torch")}
+    assert not bad, f"{ids(path)} (desk) imports {sorted(bad)}"
+
+
 @pytest.mark.parametrize("path", modules("sim"), ids=ids)
 def test_sim_imports_no_server_or_cli_and_only_its_demo_uses_the_sdk(path: Path) -> None:
     names = project(imported(path))
@@ -118,6 +130,6 @@ def test_the_command_table_names_only_insight_cli_modules() -> None:
     assert all(c.module.startswith("insight_cli.") and (ROOT / "insight_cli" / f"{c.module[12:]}.py").exists()
                for c in COMMANDS), [c.module for c in COMMANDS]
     # and no command module is left outside the CLI package
-    strays = [ids(p) for folder in ("insight_core", "server", "client", "sim", "fleet")
+    strays = [ids(p) for folder in ("insight_core", "server", "client", "sim", "fleet", "desk")
               for p in modules(folder) if "def add_parser(" in p.read_text()]
     assert not strays, strays
