@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+
 def _pg_bin() -> Path:
     """Debian's PostgreSQL binaries: 15 (bookworm) when there, else the newest installed."""
     found = sorted(Path("/usr/lib/postgresql").glob("*/bin/postgres"),
