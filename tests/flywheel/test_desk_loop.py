@@ -28,6 +28,7 @@ from insight_client.decision import HelpDecision  # noqa: E402
 from insight_client.desk import DeskClient  # noqa: E402
 from insight_client.grpc_client import HelpClient  # noqa: E402
 from insight_client.payload import features_request  # noqa: E402
+from insight_core.errors import InsightError  # noqa: E402
 from insight_core.recordings import LABELS, read_recording  # noqa: E402
 from insight_core.research.datasets import read_dataset, write_dataset  # noqa: E402
 from insight_core.scoring import Scorer  # noqa: E402
@@ -196,3 +197,13 @@ def test_record_answer_build_train_promote(checkpoint, steps, tmp_path, capsys):
         with HelpClient(address, deadline_s=5.0) as client:
             assert client.model_info().version == candidate
     print(json.dumps({"answers": kinds, "desk": stats.__dict__}))
+
+
+def test_an_outcome_label_is_checked_and_old_lines_stay_as_they_were():
+    from insight_core.recordings import LabelRecord
+
+    with pytest.raises(InsightError) as e:
+        LabelRecord("r", "e", 0, 0, True, "desk:ana", 1, outcome="lost")
+    assert e.value.field == "outcome"
+    assert "outcome" not in json.loads(LabelRecord("r", "e", 0, 0, True, "x", 1).to_line())
+    assert json.loads(LabelRecord("r", "e", 0, 0, True, "x", 1, "failure").to_line())["outcome"] == "failure"
