@@ -167,7 +167,7 @@
     li.addEventListener("click", (ev) => {
       if (!ev.target.closest("button, textarea")) select(request.request_id, true);
     });
-    li.querySelector(".note").addEventListener("focus", () => select(request.request_id, false));
+    li.addEventListener("focusin", () => { if (selectedId !== request.request_id) select(request.request_id, false); });
     return { li, request, busy: false };
   }
 
@@ -254,12 +254,16 @@
   }
 
   function armAbort(id) {
+    disarmAbort();
     const card = cards.get(id);
     abortArmed = { id, until: Date.now() + ABORT_CONFIRM_MS };
     card.li.querySelector("button.abort").classList.add("armed");
     say(`Press a (or the abort button) again to abort robot ${card.request.robot_id}'s episode.`, "warn");
     setTimeout(() => {
-      if (abortArmed && abortArmed.id === id && Date.now() >= abortArmed.until) disarmAbort();
+      if (abortArmed && abortArmed.id === id && Date.now() >= abortArmed.until) {
+        disarmAbort();
+        say(`Abort of robot ${card.request.robot_id}'s episode not confirmed.`, "");
+      }
     }, ABORT_CONFIRM_MS + 50);
   }
 

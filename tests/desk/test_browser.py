@@ -205,9 +205,10 @@ def test_operator_answers_in_a_real_browser(desk: Desk, tmp_path: Path) -> None:
 def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path) -> None:
     context = browser.new_context(viewport={"width": 1280, "height": 900}, device_scale_factor=1)
     page = context.new_page()
-    dialogs, console_errors, navigations = [], [], []
+    dialogs, console_errors, navigations, script_errors = [], [], [], []
     page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
     page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: script_errors.append(str(e)))
 
     frames = [draw_frame(page, hue, step) for hue, step in ((0, 57), (120, 31), (220, 88), (40, 12))]
 
@@ -327,10 +328,11 @@ def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path)
     sync_api.expect(row).to_have_count(1, timeout=LIVE_S * 1000)
     assert row.locator("td").nth(5).text_content() == XSS_TASK
 
-    # Nothing reloaded, nothing ran, the CSP was never violated.
+    # Nothing reloaded, nothing ran, the page's script never threw, the CSP was never violated.
     assert page.evaluate("window.__notReloaded === true")
     assert navigations == []
     assert dialogs == []
+    assert script_errors == []
     assert [e for e in console_errors if "Content Security Policy" in e] == []
 
     # Logout ends the session: the page is the login form again and the API refuses the cookie.
