@@ -7,9 +7,13 @@ checked at raise time, and TLS with a CA file works."""
 from __future__ import annotations
 
 import json
+import re
+import subprocess
+import sys
 import threading
 import time
 import urllib.request
+from pathlib import Path
 
 import pytest
 
@@ -218,3 +222,39 @@ def test_bad_settings_are_refused():
         with pytest.raises(InsightError) as e:
             DeskClient(**kwargs)
         assert e.value.field == field
+
+
+def test_the_integration_doc_desk_loop_runs_as_pasted(sidecar, tmp_path):
+    """docs/robot-integration.md's help-desk block, saved and run by a fresh Python against a real
+    sidecar and desk (only the addresses change), while an operator resumes every request."""
+    text = (Path(__file__).resolve().parents[2] / "docs" / "robot-integration.md").read_text()
+    section = text[text.index("## Asking a person: the help desk"):]
+    lang, code = re.search(r"```(\w*)\n(.*?)```", section, re.S).groups()
+    assert lang == "python" and code.count('"127.0.0.1:50051"') == code.count('"http://127.0.0.1:8470"') == 1
+    with DeskThread(tmp_path / "desk.sqlite3", robot_tokens=None) as desk:
+        address = sidecar[0].grpc_address
+        code = code.replace('"127.0.0.1:50051"', f'"{address}"')
+        code = code.replace('"http://127.0.0.1:8470"', f'"{desk.url}"')
+        (tmp_path / "loop.py").write_text(code)
+        stop, answered = threading.Event(), []
+
+        def operator() -> None:
+            while not stop.is_set():
+                for r in open_requests(desk.url):
+                    answered.append(answer(desk.url, r["request_id"], "resume")["step"])
+                stop.wait(0.05)
+
+        t = threading.Thread(target=operator, daemon=True)
+        t.start()
+        try:
+            done = subprocess.run([sys.executable, "loop.py"], capture_output=True, text=True, timeout=300,
+                                  cwd=tmp_path)
+        finally:
+            stop.set()
+            t.join(30)
+    assert done.returncode == 0, done.stderr
+    lines = re.findall(r"^step (\d+): (.*)$", done.stdout, re.M)
+    assert [int(n) for n, _ in lines] == list(range(6)), done.stdout
+    resumed = [int(n) for n, what in lines if what == f"resume by {OPERATOR}"]
+    assert resumed == answered != []  # the sidecar asked for help at least once, and the desk answered
+    assert all(what in ("proceed", f"resume by {OPERATOR}") for _, what in lines)
