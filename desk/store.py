@@ -113,6 +113,9 @@ class _Sqlite:
         conn.execute("PRAGMA synchronous=FULL")  # a commit is on disk before the robot hears 201
         conn.execute("PRAGMA busy_timeout=30000")
         st = os.stat(self.path)
+        if self.inode is not None and (st.st_dev, st.st_ino) != self.inode:
+            conn.close()  # a new thread would otherwise write into a fresh, empty file
+            raise sqlite3.OperationalError(f"{self.path} was replaced under the desk")
         self.inode = self.inode or (st.st_dev, st.st_ino)
         return conn
 
