@@ -92,6 +92,10 @@ class DeskConfig:
         validate.integer("max_body_bytes", self.max_body_bytes, least, 256 << 20)
         validate.integer("max_waiters", self.max_waiters, 1, 1_000_000)
         validate.integer("port", self.port, 0, 65535)
+        shared = set(self.robot_tokens or ()) & set(self.operators or {})
+        if shared:
+            raise InsightError("operator_token_file", "tokens other than the robots'",
+                               f"{len(shared)} token(s) in both --robot-token-file and --operator-token-file")
         problem = auth.exposure_problem(self.host, tls=self.tls, robot_tokens=self.robot_tokens is not None,
                                         operator_tokens=self.operators is not None,
                                         allow_insecure=self.allow_insecure)

@@ -139,5 +139,10 @@ def test_the_command_refuses_unsafe_or_broken_settings(tmp_path: Path) -> None:
     assert out.returncode == 2 and "db: expected sqlite:///PATH" in out.stderr
     out = _serve("--db", db, "--max-body-bytes", "1000")
     assert out.returncode == 2 and "max_body_bytes" in out.stderr
+    (tmp_path / "robot").write_text("same-token-0123456789\n")
+    (tmp_path / "ops").write_text("ada:same-token-0123456789\n")
+    out = _serve("--db", db, "--robot-token-file", str(tmp_path / "robot"),
+                 "--operator-token-file", str(tmp_path / "ops"))
+    assert out.returncode == 2 and "tokens other than the robots'" in out.stderr
     out = _serve("--db", db, "--tls-cert", "x.pem")
     assert out.returncode == 2 and "tls_key" in out.stderr
