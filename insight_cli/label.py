@@ -107,6 +107,7 @@ def _import(args: argparse.Namespace) -> int:
 
 
 NAMED_MAX = 100  # requests not in the recordings named in the output (all counted)
+DESK_PAGE = 10_000  # answered requests read per query
 
 
 def desk_labels(rows: list[dict]) -> list:
@@ -117,6 +118,18 @@ def desk_labels(rows: list[dict]) -> list:
                         r["answer"] != "resume", f"desk:{r['answered_by']}",
                         round(float(r["answered_at"]) * 1e9), "failure" if r["answer"] == "abort" else "")
             for r in rows]
+
+
+def answered_rows(store, page: int = DESK_PAGE) -> list[dict]:
+    """Every answered request, in answer order, read `page` rows at a time."""
+    rows: list[dict] = []
+    while True:
+        last = rows[-1] if rows else None
+        got = store.answered(None if last is None else last["answered_at"],
+                             "" if last is None else last["request_id"], page)
+        rows += got
+        if len(got) < page:
+            return rows
 
 
 def _open_desk(url: str):
@@ -137,7 +150,7 @@ def _import_desk(args: argparse.Namespace) -> int:
     rec = read_recordings(args.recording)
     store = _open_desk(args.desk)
     try:
-        rows = store.answered()
+        rows = answered_rows(store)
     finally:
         store.close()
     steps, have = rec.episode_steps(), set(rec.labels)

@@ -23,6 +23,7 @@ import pytest
 
 pytest.importorskip("aiohttp")
 
+from insight_cli.label import answered_rows  # noqa: E402
 from insight_cli.main import main  # noqa: E402
 from insight_client.decision import HelpDecision  # noqa: E402
 from insight_client.desk import DeskClient  # noqa: E402
@@ -32,6 +33,7 @@ from insight_core.errors import InsightError  # noqa: E402
 from insight_core.recordings import LABELS, read_recording  # noqa: E402
 from insight_core.research.datasets import read_dataset, write_dataset  # noqa: E402
 from insight_core.scoring import Scorer  # noqa: E402
+from insight_desk.store import Store  # noqa: E402
 from insight_fleet.process import spawn_sidecar  # noqa: E402
 from tests.client.desk_server import OPERATOR, ROBOT_TOKEN, DeskThread, answer, open_requests  # noqa: E402
 
@@ -75,6 +77,10 @@ def test_desk_answers_become_labels_once(checkpoint, steps, tmp_path, capsys):
         rc.end("r1", "e2", "unknown")  # the robot was aborted: it does not know; the operator does
         rc.close()
         url = f"sqlite:///{db}"
+        store = Store(url)
+        paged = [r["request_id"] for r in answered_rows(store, page=2)]  # pages of 2: the same rows
+        assert paged == [r["request_id"] for r in store.answered()] and len(paged) == 4
+        store.close()
         capsys.readouterr()
         assert main(["label", "import", "--desk", url, "--recording", str(rec)]) == 0
         out = capsys.readouterr().out
