@@ -298,7 +298,10 @@ class DeskClient:
                     break
                 request._settled.wait(left)
                 continue
-            if not self._poll(request, min(left, MAX_WAIT_S)):
+            wait_s, polled_at = min(left, MAX_WAIT_S), time.monotonic()
+            reached = self._poll(request, wait_s)
+            # unreachable, or "open" long before wait_s (a desk shutting down): pause, never spin
+            if not reached or (request.answer is None and time.monotonic() - polled_at < wait_s / 2):
                 self._closed.wait(min(self.retry_s, max(deadline - time.monotonic(), 0)))
         return request.answer
 
@@ -450,7 +453,7 @@ class DeskClient:
             if not ready:
                 self._closed.wait(self.retry_s)
                 continue
-            wait_s = min(1.0, self.retry_s) if len(ready) == 1 else 0.0
+            wait_s, polled_at = (min(1.0, self.retry_s) if len(ready) == 1 else 0.0), time.monotonic()
             reached = all([self._poll(r, wait_s) for r in ready])
-            if not reached or len(ready) > 1:
+            if not reached or len(ready) > 1 or time.monotonic() - polled_at < wait_s / 2:
                 self._closed.wait(self.retry_s)

@@ -266,7 +266,7 @@ def import_labels_name(time_ns: int) -> str:
 class Recording:
     """Every complete row of one or more recording folders, merged over workers, in time order."""
 
-    table: pa.Table  # columns SCHEMA, sorted by time_ns
+    table: pa.Table  # columns SCHEMA, sorted by time_ns (end rows: outcome labels applied, apply_outcomes)
     contracts: tuple[FeatureContract, ...]  # distinct contracts found, oldest first
     segments: tuple[SegmentScan, ...]  # the segments read (a duplicate copy not among them)
     labels: tuple[LabelRecord, ...]  # in time order, each distinct label once
