@@ -2,6 +2,9 @@
 
 Layout of `OUT/`:
 - `policy/`: the FAST tokenizer and the behaviour-cloned policy (`insight_sim.bc`).
+- `policy_ood/` (profiles with `ood_policy_tasks`, e.g. `mixed`): a second policy, trained with
+  seed + 1 on its own demonstrations of other tasks, that rolls out the `ood` setting (the
+  paper's Sim-OOD: a different policy on other tasks).
 - `datasets/<setting>/`: one rollout dataset per setting (`insight_core.research.datasets` format).
 - `parts/`: the shards collection resumes from (safe to delete once the build is done).
 - `build.json`: the profile, sizes, seeds, package versions, wall times, per setting the policy's
@@ -27,7 +30,7 @@ from insight_core.research.datasets import read_dataset
 from insight_sim.bc import POLICY_JSON, BCConfig
 from insight_sim.collect import CollectConfig, collect
 from insight_sim.signal import setting_figures
-from insight_sim.tasks import OOD_TASKS, SETTINGS, TRAIN_TASKS
+from insight_sim.tasks import OOD_TASKS, SETTINGS, TRAIN_TASKS, check_tasks
 
 log = logging.getLogger(__name__)
 BUILD_JSON = "build.json"
@@ -80,10 +83,21 @@ class BuildConfig:
     cached_decoding: bool = False
     # Length-bucketed behaviour-cloning batches (`BCConfig.bucketed`).
     bucketed_bc: bool = False
+    # The policy's training tasks (in_distribution and shift run them); () for TRAIN_TASKS.
+    tasks: tuple[str, ...] = ()
+    # Non-empty: the `ood` setting is rolled out on these tasks (their own instructions) by a
+    # second policy trained on their demonstrations with seed + 1 (`policy_ood/`); () for the
+    # held-out tasks of OOD_TASKS run by the one policy with the nearest training task's instruction.
+    ood_policy_tasks: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILE_NAMES:
             raise InsightError("profile", f"one of {list(PROFILE_NAMES)}", self.profile)
+        object.__setattr__(self, "tasks", check_tasks(self.tasks, "tasks"))
+        object.__setattr__(self, "ood_policy_tasks", check_tasks(self.ood_policy_tasks, "ood_policy_tasks"))
+        if set(self.ood_policy_tasks) & set(self.tasks or TRAIN_TASKS):
+            raise InsightError("ood_policy_tasks", "tasks the first policy does not train on",
+                               sorted(set(self.ood_policy_tasks) & set(self.tasks or TRAIN_TASKS)))
         for name in ("demos_per_task", "demo_stride", "bc_steps", "d_model", "n_layers", "d_ff",
                      "max_fast_tokens", "in_distribution", "shift", "ood",
                      "budget", "workers", "shard_size", "horizon", "fast_vocab"):
@@ -102,7 +116,7 @@ class BuildConfig:
                           alphabet=self.fast_alphabet, relaxed_decoding=self.fast_relaxed_decoding)
 
 
-PROFILE_NAMES = ("default", "pi0fast-like")
+PROFILE_NAMES = ("default", "pi0fast-like", "mixed")
 
 
 # A tiny build for tests and CI (about a minute on 2 idle cores): a narrow policy, short episodes.
@@ -118,13 +132,32 @@ PI0FAST_LIKE = BuildConfig(profile="pi0fast-like", horizon=30, fast_scale=40.0, 
                            fast_max_token=256, fast_alphabet="unicode", fast_vocab=1024, max_fast_tokens=128,
                            fast_relaxed_decoding=True, execute_steps=10, cached_decoding=True,
                            bucketed_bc=True)
-PROFILES = {"default": BuildConfig(), "pi0fast-like": PI0FAST_LIKE}
+# mixed (issue 30): a benchmark where every in-distribution task both succeeds and fails, so that
+# telling success from failure is not telling the task. The default build's (10, 4) chunks, all
+# executed (its policy succeeds at 57-100 % per task), with pi0-FAST-like token counts from finer
+# quantisation (scale 40, FAST's characters over a 257-value range) and a small BPE vocabulary
+# (264: 8 merges over the 256 bytes, so tens of tokens per step; on expert chunks vocabulary 300 /
+# 280 / 270 gave a median of 16 / 19 / 21); relaxed decoding, cached decoding, bucketed BC as
+# pi0fast-like. The training tasks replace drawer-open (100 % in the default build, the only task
+# pi0fast-like solved) by sweep-into. The ood set is a different policy (seed + 1, its own
+# demonstrations) on four other tasks with their own instructions.
+MIXED = BuildConfig(profile="mixed", horizon=10, fast_scale=40.0, fast_min_token=-128, fast_max_token=128,
+                    fast_alphabet="unicode", fast_vocab=264, max_fast_tokens=96, fast_relaxed_decoding=True,
+                    cached_decoding=True, bucketed_bc=True,
+                    tasks=("push-v3", "pick-place-v3", "door-open-v3", "sweep-into-v3"),
+                    ood_policy_tasks=tuple(OOD_TASKS))
+PROFILES = {"default": BuildConfig(), "pi0fast-like": PI0FAST_LIKE, "mixed": MIXED}
 # The tiny build of each profile (tests): the default's is SMALL; the others keep their tokenizer.
 SMALL_PROFILES = {
     "default": SMALL,
     "pi0fast-like": dataclasses.replace(PI0FAST_LIKE, demos_per_task=3, bc_steps=60, d_model=64, n_layers=2,
                                         d_ff=256, in_distribution=4, shift=4, ood=4, budget=60, shard_size=2),
+    "mixed": dataclasses.replace(MIXED, demos_per_task=3, bc_steps=60, d_model=64, n_layers=2, d_ff=256,
+                                 in_distribution=4, shift=4, ood=4, budget=60, shard_size=2),
 }
+# What the mixed profile is built to be (checked on its build, recorded as `targets` in build.json).
+MIXED_TARGETS = {"in_distribution_task_success": (0.3, 0.8), "shift_success_above": 0.1,
+                 "fast_tokens_median": (23, 60)}
 
 
 def _versions() -> dict[str, str]:
@@ -137,8 +170,10 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def build_policy(cfg: BuildConfig, folder: Path) -> dict:
-    """Demonstrations -> FAST tokenizer -> behaviour cloning; saved to `folder`."""
+def build_policy(cfg: BuildConfig, folder: Path, tasks: tuple[str, ...] = (),
+                 seed: int | None = None) -> dict:
+    """Demonstrations of `tasks` (default: the config's) -> FAST tokenizer -> behaviour cloning,
+    under `seed` (default: the config's); saved to `folder`."""
     import torch
 
     from insight_sim.bc import save_policy, train_policy
@@ -148,15 +183,41 @@ def build_policy(cfg: BuildConfig, folder: Path) -> dict:
 
     torch.set_num_threads(1)  # faster than 2 threads on a busy 2-core machine
     fast = cfg.fast_config()
-    demos = collect_demonstrations(cfg.demos_per_task, fast.horizon, cfg.demo_stride, cfg.budget, cfg.seed)
+    seed = cfg.seed if seed is None else seed
+    demos = collect_demonstrations(cfg.demos_per_task, fast.horizon, cfg.demo_stride, cfg.budget, seed,
+                                   tasks or cfg.tasks)
     tok = FastTokenizer.train(demos.chunks, fast)
     shape = PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1], d_model=cfg.d_model,
                          n_layers=cfg.n_layers, d_ff=cfg.d_ff, max_fast_tokens=cfg.max_fast_tokens,
                          execute_steps=cfg.execute_steps, cached_decoding=cfg.cached_decoding)
-    bc = BCConfig(steps=cfg.bc_steps, seed=cfg.seed, bucketed=cfg.bucketed_bc)
+    bc = BCConfig(steps=cfg.bc_steps, seed=seed, bucketed=cfg.bucketed_bc)
     model, record = train_policy(demos, tok, bc, shape)
     save_policy(folder, model, tok, record)
     return record
+
+
+def mixed_targets(settings: dict, figures: dict) -> dict:
+    """Whether a build meets `MIXED_TARGETS`: every in-distribution task's success rate in range,
+    every shifted task's above the floor and below its in-distribution rate, the median FAST
+    tokens per decoded step in range in every setting."""
+    lo, hi = MIXED_TARGETS["in_distribution_task_success"]
+    floor = MIXED_TARGETS["shift_success_above"]
+    ind = settings["in_distribution"]["success_rate_by_task"]
+    shift = settings["shift"]["success_rate_by_task"]
+    tlo, thi = MIXED_TARGETS["fast_tokens_median"]
+    tokens = {s: _decoded_median(f) for s, f in figures.items()}
+    checks = {
+        "in_distribution_task_success": all(lo <= v <= hi for v in ind.values()),
+        "shift_task_success": all(floor < v < ind.get(t, 1.0) for t, v in shift.items()),
+        "fast_tokens_median": all(v is not None and tlo <= v <= thi for v in tokens.values()),
+    }
+    return {"wanted": MIXED_TARGETS, "met": checks, "all_met": all(checks.values()),
+            "decoded_fast_tokens_median": tokens}
+
+
+def _decoded_median(fig: dict) -> float | None:
+    v = fig.get("fast_tokens_per_decoded_step") or {}
+    return v.get("median")
 
 
 def build(cfg: BuildConfig, out: str | Path, progress: bool = True) -> dict:
@@ -170,13 +231,28 @@ def build(cfg: BuildConfig, out: str | Path, progress: bool = True) -> dict:
         build_policy(cfg, policy)
     times["policy_seconds"] = round(time.perf_counter() - t0, 1)
     training = json.loads((policy / POLICY_JSON).read_text())["training"]
+    ood_policy, ood_training = policy, None
+    if cfg.ood_policy_tasks:
+        ood_policy = out / "policy_ood"
+        t2 = time.perf_counter()
+        if not (ood_policy / POLICY_JSON).exists():
+            build_policy(cfg, ood_policy, cfg.ood_policy_tasks, cfg.seed + 1)
+        times["ood_policy_seconds"] = round(time.perf_counter() - t2, 1)
+        ood_training = json.loads((ood_policy / POLICY_JSON).read_text())["training"]
     settings = {}
-    common = {"seed": str(cfg.seed), "train_tasks": ",".join(TRAIN_TASKS),
-              "ood_tasks": ",".join(f"{k}->{v}" for k, v in OOD_TASKS.items())}
+    train_tasks = cfg.tasks or TRAIN_TASKS
+    if cfg.ood_policy_tasks:
+        ood_desc = ",".join(cfg.ood_policy_tasks) + f" (policy_ood, seed {cfg.seed + 1}, own instructions)"
+    else:
+        ood_desc = ",".join(f"{k}->{v}" for k, v in OOD_TASKS.items())
+    common = {"seed": str(cfg.seed), "train_tasks": ",".join(train_tasks), "ood_tasks": ood_desc}
     for setting in SETTINGS:
         t1 = time.perf_counter()
-        ccfg = CollectConfig(policy=str(policy), setting=setting, episodes=getattr(cfg, setting),
-                             seed=cfg.seed, workers=cfg.workers, shard_size=cfg.shard_size, budget=cfg.budget)
+        other = setting == "ood" and bool(cfg.ood_policy_tasks)
+        ccfg = CollectConfig(policy=str(ood_policy if other else policy), setting=setting,
+                             episodes=getattr(cfg, setting), seed=cfg.seed, workers=cfg.workers,
+                             shard_size=cfg.shard_size, budget=cfg.budget,
+                             tasks=cfg.ood_policy_tasks if other else cfg.tasks)
         settings[setting] = collect(ccfg, out, out / "datasets" / setting, common, progress=progress)
         times[f"{setting}_seconds"] = round(time.perf_counter() - t1, 1)
     times["total_seconds"] = round(time.perf_counter() - t0, 1)
@@ -184,14 +260,17 @@ def build(cfg: BuildConfig, out: str | Path, progress: bool = True) -> dict:
     result = {
         "profile": cfg.profile,
         "config": to_dict(cfg),
-        "train_tasks": list(TRAIN_TASKS),
-        "ood_tasks": OOD_TASKS,
+        "train_tasks": list(train_tasks),
+        "ood_tasks": list(cfg.ood_policy_tasks) if cfg.ood_policy_tasks else OOD_TASKS,
         "policy_training": training,
+        **({"ood_policy_training": ood_training} if ood_training is not None else {}),
         "settings": settings,
         "figures": figures,
         "wall_times": times,
         "note": "wall times include stages skipped on resume as ~0 s",
         "versions": _versions(),
     }
+    if cfg.profile == "mixed":
+        result["targets"] = mixed_targets(settings, figures)
     (out / BUILD_JSON).write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -23,7 +23,7 @@ from insight_core.errors import InsightError
 from insight_core.research.datasets import DatasetWriter, read_dataset, write_dataset
 from insight_core.research.records import RolloutDataset
 from insight_sim.rollout import RolloutConfig
-from insight_sim.tasks import SETTINGS
+from insight_sim.tasks import SETTINGS, check_tasks
 
 log = logging.getLogger(__name__)
 SUMMARY = "summary.json"
@@ -47,10 +47,14 @@ class CollectConfig:
     shard_size: int = 8
     # Step budget per episode.
     budget: int = 150
+    # The policy's own training tasks, each run with its own instruction (`insight_sim.tasks.
+    # episode_spec`); () for the setting's default tasks and instructions.
+    tasks: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.setting not in SETTINGS:
             raise InsightError("setting", f"one of {list(SETTINGS)}", self.setting)
+        object.__setattr__(self, "tasks", check_tasks(self.tasks))
         for name in ("episodes", "workers", "shard_size", "budget"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -83,7 +87,7 @@ def _run_shard(job: tuple[CollectConfig, int, str, FeatureContract]) -> dict:
     episodes, summaries = [], []
     for i in range(first, min(first + cfg.shard_size, cfg.episodes)):
         rng = np.random.default_rng([cfg.seed, SETTINGS.index(cfg.setting), i])
-        spec = episode_spec(cfg.setting, i, rng, envs)
+        spec = episode_spec(cfg.setting, i, rng, envs, cfg.tasks)
         record, summary = run_episode(agent, envs(spec.env_name), spec, f"{cfg.setting}-{i:05d}",
                                       cfg.setting, _WORKER["policy_id"], RolloutConfig(cfg.budget), contract)
         episodes.append(record)

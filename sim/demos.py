@@ -23,7 +23,7 @@ class Demonstrations:
     """Behaviour-cloning samples."""
 
     obs: np.ndarray  # (N, 39) float32 observation at the chunk's first step
-    task: np.ndarray  # (N,) int64 index into TRAIN_TASKS
+    task: np.ndarray  # (N,) int64 index into the policy's tasks (TRAIN_TASKS by default)
     chunks: np.ndarray  # (N, H, 4) float32 expert actions, clipped to [-1, 1]
     episode: np.ndarray  # (N,) int64 demonstration episode each sample came from
     expert_success: float  # share of expert episodes that succeeded within the budget
@@ -36,23 +36,24 @@ class Demonstrations:
 
 
 def collect_demonstrations(
-    episodes_per_task: int, horizon: int, stride: int, budget: int, seed: int
+    episodes_per_task: int, horizon: int, stride: int, budget: int, seed: int, tasks: tuple[str, ...] = ()
 ) -> Demonstrations:
-    """Run the experts; deterministic under `seed`."""
+    """Run the experts on `tasks` (default: TRAIN_TASKS); deterministic under `seed`."""
     with warnings.catch_warnings():
         # The experts' gains exceed 1 on purpose; Meta-World warns about it on every action.
         warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
-        return _collect(episodes_per_task, horizon, stride, budget, seed)
+        return _collect(episodes_per_task, horizon, stride, budget, seed, tuple(tasks))
 
 
-def _collect(episodes_per_task: int, horizon: int, stride: int, budget: int, seed: int) -> Demonstrations:
+def _collect(episodes_per_task: int, horizon: int, stride: int, budget: int, seed: int,
+             task_list: tuple[str, ...]) -> Demonstrations:
     envs = EnvCache()
     rng = np.random.default_rng([seed, 0xDE70])
     obs_rows, tasks, chunks, eps = [], [], [], []
     successes = 0
-    n_total = episodes_per_task * len(TRAIN_TASKS)
+    n_total = episodes_per_task * len(task_list or TRAIN_TASKS)
     for index in range(n_total):
-        spec = episode_spec("in_distribution", index, rng, envs)
+        spec = episode_spec("in_distribution", index, rng, envs, task_list)
         env, expert = envs(spec.env_name), expert_policy(spec.env_name)
         obs = reset(env, spec)
         trace_obs, trace_act = [], []

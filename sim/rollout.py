@@ -18,7 +18,7 @@ from insight_core.features import features_from_stats, token_stats
 from insight_core.research.records import EpisodeRecord, StepRecord
 from insight_sim.agent import Agent
 from insight_sim.labels import ProgressAnnotator, potential, run_chunk
-from insight_sim.tasks import TRAIN_TASKS, EpisodeSpec, reset
+from insight_sim.tasks import EpisodeSpec, reset
 
 
 @dataclass(frozen=True)
@@ -67,5 +67,5 @@ def run_episode(agent: Agent, env, spec: EpisodeSpec, episode_id: str, split: st
     summary = {"env_steps": t, "steps": len(steps), "success": success, "decode_failures": failures,
                "repaired_steps": repaired,
                "help_steps": int(sum(s.label for s in steps)),
-               "instruction": TRAIN_TASKS[spec.task_id]}
+               "instruction": spec.instructed}
     return record, summary

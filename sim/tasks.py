@@ -8,6 +8,11 @@ Settings (mirroring the paper's deployments):
   away from its usual pose (a robot that was not homed exactly).
 - `ood`: held-out tasks the policy never saw (a wall in the way, a different object or motion),
   run with the instruction (task id) of the most similar training task.
+
+A build may give its policy other training tasks (`tasks`, from `TASK_POOL`); the `mixed` profile
+does, and its `ood` setting is rolled out by a second policy trained on the held-out tasks (its
+own instructions: `task_id` indexes that policy's task list), as the paper's Sim-OOD set is a
+different policy on other tasks.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ OOD_TASKS = {
     "door-close-v3": "door-open-v3",
     "window-open-v3": "drawer-open-v3",
 }
+# Every task a build may train a policy on or hold out (each has a scripted expert).
+TASK_POOL = (*TRAIN_TASKS, *OOD_TASKS, "sweep-into-v3", "basketball-v3", "hammer-v3", "plate-slide-v3",
+             "coffee-push-v3")
 # Meta-World re-draws a goal closer than this (xy) to the object, which a frozen draw cannot do.
 _MIN_OBJ_GOAL_XY = 0.15
 _SHIFT_WIDEN = 0.5  # the shifted box adds this fraction of the range's width on each side
@@ -47,12 +55,20 @@ class EpisodeSpec:
     rand_vec: tuple[float, ...]
     # Offset added to the arm's start position (metres).
     hand_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # The instruction the policy is given (the task it is told it is doing); "" for the default
+    # task list's TRAIN_TASKS[task_id].
+    instruction: str = ""
 
     def __post_init__(self) -> None:
-        if self.env_name not in TRAIN_TASKS and self.env_name not in OOD_TASKS:
-            raise InsightError("env_name", f"one of {list(TRAIN_TASKS) + list(OOD_TASKS)}", self.env_name)
+        if self.env_name not in TASK_POOL:
+            raise InsightError("env_name", f"one of {list(TASK_POOL)}", self.env_name)
         if not 0 <= self.task_id < len(TRAIN_TASKS):
             raise InsightError("task_id", f"an index in [0, {len(TRAIN_TASKS)})", self.task_id)
+
+    @property
+    def instructed(self) -> str:
+        """The task the policy was told it is doing."""
+        return self.instruction or TRAIN_TASKS[self.task_id]
 
 
 class EnvCache:
@@ -111,18 +127,36 @@ def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: 
     raise InsightError("reset range", "a drawable start state", f"box {low}..{high}")
 
 
-def episode_spec(setting: str, index: int, rng: np.random.Generator, get_env) -> EpisodeSpec:
+def episode_spec(setting: str, index: int, rng: np.random.Generator, get_env,
+                 tasks: tuple[str, ...] = ()) -> EpisodeSpec:
     """The `index`-th episode of a setting (tasks in turn), drawn with `rng`.
 
     `get_env(env_name)` returns an environment of that task (only its reset range is read).
+    `tasks`: the policy's own training tasks (default: the setting's, `env_names`), each run with
+    its own instruction (task id = its index); `ood` then draws from the in-distribution ranges.
     """
-    env_name = env_names(setting)[index % len(env_names(setting))]
-    task = OOD_TASKS.get(env_name, env_name)
+    names = list(tasks) if tasks else env_names(setting)
+    env_name = names[index % len(names)]
     space = get_env(env_name)._random_reset_space
     vec = _draw(space.low, space.high, rng, outside=setting == "shift")
     offset = rng.uniform(-_HAND_OFFSET, _HAND_OFFSET, 3) if setting == "shift" else np.zeros(3)
-    return EpisodeSpec(env_name, TRAIN_TASKS.index(task), tuple(float(v) for v in vec),
-                       tuple(float(v) for v in offset))
+    if tasks:
+        task_id, instruction = names.index(env_name), env_name
+    else:
+        task_id, instruction = TRAIN_TASKS.index(OOD_TASKS.get(env_name, env_name)), ""
+    return EpisodeSpec(env_name, task_id, tuple(float(v) for v in vec), tuple(float(v) for v in offset),
+                       instruction)
+
+
+def check_tasks(tasks: tuple[str, ...], name: str = "tasks") -> tuple[str, ...]:
+    """A policy's training tasks: len(TRAIN_TASKS) distinct names from TASK_POOL (the policy's task
+    embedding has that many rows), or () for the default."""
+    tasks = tuple(tasks)
+    if tasks and (len(tasks) != len(TRAIN_TASKS) or len(set(tasks)) != len(tasks)
+                  or any(t not in TASK_POOL for t in tasks)):
+        raise InsightError(name, f"{len(TRAIN_TASKS)} distinct tasks from {list(TASK_POOL)} (or none)",
+                           list(tasks))
+    return tasks
 
 
 def env_names(setting: str) -> list[str]:
