@@ -13,7 +13,7 @@ ARG BUILD_IMAGE=${PYTHON_IMAGE}
 # ---- requirements: the project's, from pyproject.toml alone ----------------------------------
 FROM ${BUILD_IMAGE} AS requirements
 COPY pyproject.toml deploy/requirements.py /tmp/
-RUN python3 /tmp/requirements.py /tmp/pyproject.toml server > /requirements.txt
+RUN python3 /tmp/requirements.py /tmp/pyproject.toml server desk > /requirements.txt
 
 # ---- deps: a virtual environment with torch and every requirement, not the project ------------
 FROM ${BUILD_IMAGE} AS deps
@@ -70,7 +70,8 @@ RUN python -c "import pathlib, shutil, torch; root = pathlib.Path(torch.__file__
 
 # ---- runtime: no compiler, no pip cache, no build tree ----------------------------------------
 FROM ${PYTHON_IMAGE} AS runtime
-RUN useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nologin insight
+RUN useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nologin insight \
+ && install -d -o 10001 -g 10001 -m 0700 /var/lib/insight-desk
 COPY --from=venv /opt/insight/venv /opt/insight/venv
 COPY --from=build /opt/insight/app /opt/insight/app
 COPY --from=compile /opt/insight/runtime /opt/insight/runtime
@@ -80,7 +81,9 @@ USER 10001
 # endpoint) or it refuses to start; INSIGHT_ALLOW_INSECURE names listeners exempted (SECURITY.md).
 # The state key comes from a mounted file (--state-key-file; SCALING.md): the root file system
 # may be read-only and HOME does not exist.
-EXPOSE 50051 7447 9464
+# The same image runs the help desk (`insight desk serve`, port 8470; its SQLite file under the
+# volume /var/lib/insight-desk, owned by the service user).
+EXPOSE 50051 7447 9464 8470
 ENV PATH=/opt/insight/app/bin:/opt/insight/venv/bin:$PATH \
     PYTHONPATH=/opt/insight/app \
     INSIGHT_RUNTIME_CACHE=/opt/insight/runtime \

@@ -1,7 +1,9 @@
-# Local fleet: sidecar, Prometheus (with the rules), Grafana (provisioned) and the fleet simulator.
+# Local fleet: sidecar, help desk, Prometheus (with the rules), Grafana (provisioned) and the fleet
+# simulator.
 #   deploy/make-dev-certs.sh deploy/secrets     # throwaway CA, sidecar + robot certs, tokens
 #   docker compose -f deploy/compose.yaml up --build
-# Grafana: http://localhost:3000 (anonymous viewer), Prometheus: http://localhost:9090.
+# Grafana: http://localhost:3000 (anonymous viewer), Prometheus: http://localhost:9090, the desk's
+# operator page: https://localhost:8470 (log in with the token in secrets/desk-operators).
 # The sidecar serves gRPC and Zenoh over mutual TLS with a scoring token (deploy/SECURITY.md);
 # its ports are published on the host's loopback only. Metrics are plaintext on the compose
 # network for Prometheus (allowed with INSIGHT_ALLOW_INSECURE=metrics).
@@ -18,6 +20,17 @@ secrets:
     file: ${INSIGHT_SECRETS:-./secrets}/auth-token
   state_key:
     file: ${INSIGHT_SECRETS:-./secrets}/state.key
+  desk_crt:
+    file: ${INSIGHT_SECRETS:-./secrets}/desk.crt
+  desk_key:
+    file: ${INSIGHT_SECRETS:-./secrets}/desk.key
+  desk_robot_token:
+    file: ${INSIGHT_SECRETS:-./secrets}/desk-robot-token
+  desk_operators:
+    file: ${INSIGHT_SECRETS:-./secrets}/desk-operators
+
+volumes:
+  desk-data:  # the desk's SQLite file: requests survive a restart of the container
 
 services:
   sidecar:
@@ -45,6 +58,26 @@ services:
       - "127.0.0.1:9464:9464"
     stop_grace_period: 15s
 
+  desk:
+    # The help desk (docs/desk.md): robots raise help requests, operators answer on its page. One
+    # replica on a SQLite file; several replicas need --db postgresql://... (docs/operations.md).
+    image: insight-sidecar:latest
+    depends_on:
+      - sidecar  # which builds the image
+    entrypoint: ["insight", "desk", "serve"]
+    command: ["--host", "0.0.0.0", "--port", "8470", "--db", "sqlite:////var/lib/insight-desk/desk.sqlite3",
+              "--tls-cert", "/run/secrets/desk_crt", "--tls-key", "/run/secrets/desk_key",
+              "--robot-token-file", "/run/secrets/desk_robot_token",
+              "--operator-token-file", "/run/secrets/desk_operators"]
+    secrets: [desk_crt, desk_key, desk_robot_token, desk_operators]
+    volumes:
+      - desk-data:/var/lib/insight-desk
+    ports:
+      - "127.0.0.1:8470:8470"
+    healthcheck:
+      disable: true  # the image's check probes the sidecar's gRPC health; the desk has /livez
+    stop_grace_period: 10s
+
   prometheus:
     image: prom/prometheus:v2.53.0
     command:
@@ -53,10 +86,12 @@ services:
     volumes:
       - ./prometheus/compose-prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ./prometheus/rules:/etc/prometheus/rules:ro
+    secrets: [ca_crt]  # the desk's /metrics is served over its TLS
     ports:
       - "127.0.0.1:9090:9090"
     depends_on:
       - sidecar
+      - desk
 
   grafana:
     image: grafana/grafana:11.1.0

@@ -1,4 +1,4 @@
-# Prometheus config inside deploy/compose.yaml: same rules, the sidecar's service name as target.
+# Prometheus config inside deploy/compose.yaml: same rules, the services' names as targets.
 global:
   scrape_interval: 5s
   evaluation_interval: 5s
@@ -10,3 +10,12 @@ scrape_configs:
   - job_name: insight-sidecar
     static_configs:
       - targets: ["sidecar:9464"]
+  # The desk's alerts match this job name (rules/insight-alerts.yml, InsightDeskDown); the desk
+  # serves /metrics on its TLS port.
+  - job_name: insight-desk
+    scheme: https
+    tls_config:
+      ca_file: /run/secrets/ca_crt
+      server_name: desk
+    static_configs:
+      - targets: ["desk:8470"]

@@ -1,6 +1,6 @@
 # Prometheus scrape config for the INSIGHT sidecar fleet.
 # Local use: `prometheus --config.file=deploy/prometheus/prometheus.yml` beside `insight serve`
-# (metrics on 127.0.0.1:9464 by default). In compose and Kubernetes the targets differ (see
+# (metrics on 127.0.0.1:9464 by default) and `insight desk serve` (127.0.0.1:8470). In compose and Kubernetes the targets differ (see
 # deploy/compose.yaml and the ServiceMonitor in deploy/k8s/).
 global:
   scrape_interval: 5s
@@ -16,3 +16,8 @@ scrape_configs:
     metrics_path: /metrics
     static_configs:
       - targets: ["127.0.0.1:9464"]
+  # The desk's alerts match this job name (rules/insight-alerts.yml, InsightDeskDown).
+  - job_name: insight-desk
+    metrics_path: /metrics
+    static_configs:
+      - targets: ["127.0.0.1:8470"]

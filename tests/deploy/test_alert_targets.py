@@ -1,7 +1,8 @@
 """The sidecar-down alerts match the targets as each shipped scrape setup labels them: the compose
 and local Prometheus configs (job_name) and the Prometheus Operator's ServiceMonitor (the job from
 the metrics Service's label named by jobLabel, else the Service's name); alerts_test.yml fires
-InsightSidecarDown on each of those label sets (promtool runs it in test_deploy_files.py)."""
+InsightSidecarDown on each of those label sets (promtool runs it in test_deploy_files.py). The help
+desk's job (`insight-desk`, read by InsightDeskDown) is in both configs and is no sidecar's."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import yaml
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 PROM = DEPLOY / "prometheus"
 TARGET_ALERTS = ("InsightSidecarDown", "InsightSidecarAbsent")
+DESK_JOB = "insight-desk"
 
 
 def _load(path: Path) -> dict:
@@ -39,9 +41,13 @@ def _operator_jobs() -> set[str]:
     return {labels.get(monitor["spec"].get("jobLabel", ""), name), name}
 
 
+def _jobs_of(config: str) -> set[str]:
+    return {c["job_name"] for c in _load(PROM / config)["scrape_configs"]}
+
+
 def _config_jobs() -> set[str]:
-    return {c["job_name"] for f in ("prometheus.yml", "compose-prometheus.yml")
-            for c in _load(PROM / f)["scrape_configs"]}
+    """The sidecar's jobs in the local and compose configs."""
+    return (_jobs_of("prometheus.yml") | _jobs_of("compose-prometheus.yml")) - {DESK_JOB}
 
 
 def test_the_target_alerts_match_every_shipped_job_label() -> None:
@@ -73,3 +79,10 @@ def test_promtool_cases_cover_compose_and_operator_labels() -> None:
     operator_keys = {"namespace", "service", "pod", "container", "endpoint"}
     operator_jobs = {a["job"] for a in fired if operator_keys <= a.keys()}
     assert operator_jobs == _operator_jobs()
+
+
+def test_both_configs_scrape_the_desk_as_its_alert_reads_it() -> None:
+    assert _alert("InsightDeskDown")["expr"] == f'up{{job="{DESK_JOB}"}} == 0'
+    assert all(DESK_JOB in _jobs_of(f) for f in ("prometheus.yml", "compose-prometheus.yml"))
+    for name in TARGET_ALERTS:
+        assert not _job_regex(_alert(name)["expr"]).fullmatch(DESK_JOB)  # a desk is no sidecar

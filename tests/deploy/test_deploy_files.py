@@ -203,7 +203,7 @@ def test_compose_file_matches_the_compose_spec() -> None:
     )
     assert done.returncode == 0, done.stdout + done.stderr
     services = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]
-    assert set(services) == {"sidecar", "prometheus", "grafana", "fleet"}
+    assert set(services) == {"sidecar", "desk", "prometheus", "grafana", "fleet"}
 
 
 def test_dockerfile_is_multistage_cpu_nonroot_with_grpc_healthcheck() -> None:
@@ -366,3 +366,53 @@ def test_dev_certs_script_gives_a_pki_the_probe_and_clients_accept(tmp_path) -> 
 
     assert asyncio.run(main()) == (True, True, False)
     assert len((s / "auth-token").read_text().strip()) == 64
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not installed")
+def test_the_compose_desk_command_serves_over_tls_with_the_dev_pki(tmp_path) -> None:
+    """The desk service's command as compose runs it (its /run/secrets files and volume pointed at
+    make-dev-certs.sh's output and a temp folder): it binds beyond loopback, so it needs TLS and both
+    tokens; Prometheus' job (the CA, server name `desk`) scrapes it; a robot's token raises."""
+    import re
+    import ssl
+    import time
+    import urllib.request
+
+    from tests.desk.deskutil import body, new_id
+
+    assert run("sh", str(DEPLOY / "make-dev-certs.sh"), str(tmp_path)).returncode == 0
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    desk = compose["services"]["desk"]
+    assert set(desk["secrets"]) <= set(compose["secrets"]) and "--allow-insecure" not in desk["command"]
+    assert all(p.startswith("127.0.0.1:") for p in desk["ports"])
+    files = {f"/run/secrets/{k}": str(tmp_path / Path(v["file"]).name) for k, v in compose["secrets"].items()}
+    args = [files.get(a, a).replace("/var/lib/insight-desk", str(tmp_path)) for a in desk["command"]]
+    args[args.index("--port") + 1] = "0"
+    args[args.index("--host") + 1] = "0.0.0.0"  # noqa: S104 (as in the container)
+    log = tmp_path / "desk.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "insight_cli.main", "desk", "serve", *args],
+                                stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while not (m := re.search(r"listening on https://[^:]+:(\d+)", log.read_text())):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        url = f"https://localhost:{m.group(1)}"
+        job = next(c for c in yaml.safe_load((DEPLOY / "prometheus" / "compose-prometheus.yml").read_text())
+                   ["scrape_configs"] if c["job_name"] == "insight-desk")
+        assert job["scheme"] == "https" and job["tls_config"]["server_name"] == "desk"
+        ctx = ssl.create_default_context(cafile=str(tmp_path / "ca.crt"))
+        with urllib.request.urlopen(url + "/metrics", context=ctx, timeout=10) as r:
+            assert b"insight_desk_open_requests" in r.read()
+        token = (tmp_path / "desk-robot-token").read_text().strip()
+        req = urllib.request.Request(url + f"/api/v1/requests/{new_id()}", method="PUT",
+                                     data=json.dumps(body()).encode(),
+                                     headers={"Authorization": f"Bearer {token}",
+                                              "Content-Type": "application/json"})
+        with urllib.request.urlopen(req, context=ctx, timeout=10) as r:
+            assert r.status == 201
+        assert re.fullmatch(r"operator:[0-9a-f]{64}\n", (tmp_path / "desk-operators").read_text())
+    finally:
+        proc.terminate()
+        proc.wait(30)

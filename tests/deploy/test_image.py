@@ -296,3 +296,47 @@ def test_sigterm_drains_and_exits_zero(container: dict) -> None:
     state = json.loads(run(*PODMAN, "inspect", name).stdout)[0]["State"]
     assert state["ExitCode"] == 0 and not state["OOMKilled"], _logs(name)
     assert "sidecar draining" in {r.get("msg") for r in _records(name)}, _logs(name)
+
+
+def test_the_image_runs_the_desk_and_its_database_survives_a_new_container(image: str) -> None:
+    """`insight desk serve` from the same image, read-only root, its SQLite file on a volume that
+    the image's /var/lib/insight-desk (owned by the service user) seeds: a request raised in one
+    container is still open in the next."""
+    from tests.desk.deskutil import Http, body, new_id
+
+    volume = f"insight-desk-test-{os.getpid()}"
+    run(*PODMAN, "volume", "create", volume)
+    rid = new_id()
+
+    def desk(port: int) -> str:
+        name = f"{volume}-{port}"
+        run(*PODMAN, "run", "-d", "--name", name, *LIMITS, "--read-only", "--cap-drop", "all",
+            "--security-opt", "no-new-privileges", "-v", f"{volume}:/var/lib/insight-desk",
+            "-p", f"127.0.0.1:{port}:8470", "--entrypoint", "insight", image, "desk", "serve",
+            "--host", "0.0.0.0", "--db", "sqlite:////var/lib/insight-desk/desk.sqlite3",
+            # published on the host's loopback only, as the sidecar above
+            "--allow-insecure")
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2).status == 200:
+                    return name
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, f"desk not ready after 60 s:\n{_logs(name)}"
+            time.sleep(0.25)
+
+    try:
+        port = _free_port()
+        first = desk(port)
+        assert Http(f"http://127.0.0.1:{port}").put(rid, body(), token=None).status == 201
+        run(*PODMAN, "stop", "-t", "10", first, timeout=60)
+        assert json.loads(run(*PODMAN, "inspect", first).stdout)[0]["State"]["ExitCode"] == 0, _logs(first)
+        port = _free_port()
+        desk(port)
+        got = Http(f"http://127.0.0.1:{port}").call("GET", f"/api/v1/requests/{rid}")
+        assert got.status == 200 and got.json["state"] == "open", got.raw
+    finally:
+        for name in run(*PODMAN, "ps", "-aq", "--filter", f"name={volume}", check=False).stdout.split():
+            run(*PODMAN, "rm", "-f", "-t", "0", name, check=False)
+        run(*PODMAN, "volume", "rm", "-f", volume, check=False)

@@ -1,4 +1,5 @@
-"""A real Prometheus scraping a real sidecar driven by the fleet simulator.
+"""A real Prometheus scraping a real sidecar driven by the fleet simulator, and a real help desk
+(`insight_desk` on a SQLite file) with one request refused, one raised and answered.
 
 Every PromQL expression of the Grafana dashboard and of the recording rules must return data;
 every series an alert reads must exist and every alert expression must evaluate. Uses Debian's
@@ -24,6 +25,7 @@ import yaml
 from insight_client.grpc_client import HelpClient
 from insight_client.payload import features_request
 from insight_fleet.loadgen import FleetConfig, run_fleet
+from tests.desk.deskutil import DeskThread, body, new_id
 
 from .conftest import sidecar_process, wait_for
 
@@ -70,9 +72,12 @@ def _rules() -> list[dict]:
 
 @pytest.mark.slow
 def test_dashboard_and_rules_find_data(checkpoint: Path, dataset: Path, tmp_path: Path) -> None:
+    from insight_desk.store import Store
+
     model = tmp_path / "model"
     shutil.copytree(checkpoint, model)
-    with sidecar_process(model, "--robot-label-cap", "8") as sidecar:
+    store = Store(f"sqlite:///{tmp_path / 'desk.sqlite3'}")
+    with sidecar_process(model, "--robot-label-cap", "8") as sidecar, DeskThread(store) as desk:
         config = {
             "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
             "rule_files": [str(f) for f in RULES],
@@ -80,7 +85,8 @@ def test_dashboard_and_rules_find_data(checkpoint: Path, dataset: Path, tmp_path
                 {
                     "job_name": "insight-sidecar",
                     "static_configs": [{"targets": [f"127.0.0.1:{sidecar.metrics_port}"]}],
-                }
+                },
+                {"job_name": "insight-desk", "static_configs": [{"targets": [desk.url.removeprefix("http://")]}]},
             ],
         }
         (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
@@ -98,6 +104,7 @@ def test_dashboard_and_rules_find_data(checkpoint: Path, dataset: Path, tmp_path
         try:
             wait_for(lambda: _ready(port), 30, "Prometheus did not become ready")
             wait_for(lambda: _query(port, 'up{job="insight-sidecar"} == 1'), 30, "no scrape")
+            wait_for(lambda: _query(port, 'up{job="insight-desk"} == 1'), 30, "no desk scrape")
             fleet = threading.Thread(
                 target=run_fleet,
                 args=(
@@ -115,6 +122,12 @@ def test_dashboard_and_rules_find_data(checkpoint: Path, dataset: Path, tmp_path
                 (model / "insight.json").write_text("{broken")
                 assert not client.reload_model().reloaded
                 (model / "insight.json").write_text(meta)
+            # Data for the desk's series, raised after its first scrape so that rates see them: a
+            # refused request (errors), a raised one answered (time to answer, answers by kind).
+            assert desk.http.put(new_id(), body(step=-1)).status == 400
+            rid = new_id()
+            assert desk.http.put(rid, body()).status == 201
+            assert desk.http.answer(rid, "resume").status == 200
             fleet.join(timeout=60)
             wait_for(lambda: _query(port, "insight:score_duration_seconds:p99_5m"), 30, "no recorded rules")
             missing = [e for e in _dashboard_exprs() if not _query(port, e)]
