@@ -89,8 +89,9 @@ def test_evaluate_writes_every_artifact(datasets, tmp_path, capsys):
     assert res["timeline"]["outcome"] == 1
     assert len(list((out / "models").glob("fold_*/insight-*/model.safetensors"))) == 6
     (out / "tables.md").unlink()
+    (out / "roc.png").unlink()
     assert main(["report", str(out)]) == 0
-    assert (out / "tables.md").is_file()
+    assert (out / "tables.md").read_text() == md and (out / "roc.png").is_file()  # from results.json alone
 
 
 def test_transfer_setting_tests_every_fold_on_the_other_dataset(datasets, tmp_path):
