@@ -10,7 +10,10 @@ once, exactly one wins.
 The Store is blocking and thread-safe (one connection per thread); the aiohttp app calls it from
 a thread pool, never on its event loop. Schema migrations are numbered (`schema_migrations`) and
 applied in one transaction on open; on PostgreSQL under `pg_advisory_xact_lock`, so replicas
-starting together migrate once.
+starting together migrate once. `Store(url, migrate=False)` is the open of a reader that must not
+change the database (`insight label import --desk`): it creates nothing (no SQLite file, folder or
+table), migrates nothing, takes no write lock, and refuses a database that does not hold this
+desk's schema at the current version (InsightError, field `db`).
 
 Errors: InsightError (bad input, from insight_desk.validate), NotFound (404), Conflict (409),
 DatabaseError (the database did not answer: 503).
@@ -100,16 +103,24 @@ class _Sqlite:
     real, blob = "REAL", "BLOB"
     errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, create: bool = True):
         if path in ("", ":memory:"):
             raise InsightError("db", "sqlite:///PATH of a file (every thread opens it)", f"sqlite:///{path}")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.create = create
+        if create:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        elif not self.path.is_file():
+            raise InsightError("db", schema_expected(), f"sqlite:///{path}: no such file")
         self.inode: tuple[int, int] | None = None
 
     def connect(self) -> Any:
-        conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode=WAL")
+        if self.create:
+            conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")  # persistent: a desk database is always WAL
+        else:  # mode=rw: never creates the file; no journal_mode change (a write)
+            conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=rw", uri=True, timeout=30.0,
+                                   isolation_level=None, check_same_thread=False)
         conn.execute("PRAGMA synchronous=FULL")  # a commit is on disk before the robot hears 201
         conn.execute("PRAGMA busy_timeout=30000")
         st = os.stat(self.path)
@@ -124,6 +135,10 @@ class _Sqlite:
 
     def begin_migration(self, conn: Any) -> None:
         conn.execute("BEGIN IMMEDIATE")  # one writer: a second desk waits, then sees the new version
+
+    def has_table(self, conn: Any, name: str) -> bool:
+        return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
+                            (name,)).fetchone() is not None
 
     def ping(self, conn: Any) -> None:
         # A file deleted or replaced under a running desk would take every later commit with it.
@@ -160,6 +175,9 @@ class _Postgres:
         conn.execute("BEGIN")
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (MIGRATION_LOCK_KEY,))
 
+    def has_table(self, conn: Any, name: str) -> bool:
+        return conn.execute("SELECT to_regclass(%s) IS NOT NULL", (name,)).fetchone()[0]
+
     def ping(self, conn: Any) -> None:
         conn.execute("SELECT 1").fetchone()
 
@@ -167,9 +185,15 @@ class _Postgres:
         return isinstance(exc, self.psycopg.OperationalError | self.psycopg.InterfaceError)
 
 
-def _dialect(url: str) -> _Sqlite | _Postgres:
+def schema_expected() -> str:
+    """What a Store opened with migrate=False expects to find."""
+    return (f"a desk database (schema version {MIGRATIONS[-1][0]}, as `insight desk serve --db` creates "
+            "and migrates it)")
+
+
+def _dialect(url: str, create: bool = True) -> _Sqlite | _Postgres:
     if url.startswith("sqlite:///"):
-        return _Sqlite(url[len("sqlite:///"):])
+        return _Sqlite(url[len("sqlite:///"):], create)
     if url.startswith(("postgresql://", "postgres://")):
         return _Postgres(url)
     raise InsightError("db", "sqlite:///PATH or postgresql://user@host:port/db", url)
@@ -185,19 +209,34 @@ def redact(url: str) -> str:
 
 
 class Store:
-    """Help requests in a database; every method commits before it returns."""
+    """Help requests in a database; every method commits before it returns.
+
+    `migrate` True (the desk): create the database and apply the migrations it lacks. False (a
+    reader such as label import): create and migrate nothing; refuse (InsightError, field `db`,
+    naming the URL, its password redacted) a database without this desk's schema at the current
+    version; a database that does not answer is a DatabaseError as always."""
 
     def __init__(self, url: str = DEFAULT_DB, *, max_frame_bytes: int = validate.DEFAULT_MAX_FRAME_BYTES,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, migrate: bool = True):
         self.url = url
         self.max_frame_bytes = max_frame_bytes
         self.clock = clock
-        self._db = _dialect(url)
+        try:
+            self._db = _dialect(url, create=migrate)
+        except InsightError as e:
+            raise InsightError(e.field, e.expected, redact(str(e.got))) from None
         self._local = threading.local()
         self._all: list[Any] = []
         self._lock = threading.Lock()
         self._closed = False
-        self.migrate()
+        if migrate:
+            self.migrate()
+        else:
+            try:
+                self.check_schema()
+            except BaseException:
+                self.close()
+                raise
 
     @property
     def dialect(self) -> str:
@@ -282,6 +321,39 @@ class Store:
                 raise
 
         return self._run(go)
+
+    def check_schema(self) -> int:
+        """The schema version, when this database holds the desk's schema at the current version;
+        else InsightError (field `db`) saying what was found. Reads only."""
+        want = MIGRATIONS[-1][0]
+
+        def go(conn: Any) -> tuple[bool, int | None, bool]:
+            if not self._db.has_table(conn, "schema_migrations"):
+                return False, None, False
+            have = self._q(conn, "SELECT max(version) FROM schema_migrations").fetchone()[0]
+            return True, have, self._db.has_table(conn, "requests")
+
+        where = redact(self.url)
+        try:
+            table, have, requests = self._run(go)
+        except DatabaseError as e:
+            if self._db.name != "sqlite":
+                raise  # a server that does not answer: try again later
+            # a file that is not an SQLite database, or not readable
+            raise InsightError("db", schema_expected(), f"{where}: {e.got}") from None
+        if not table:
+            got = "no schema_migrations table (not a desk database, or one never started)"
+        elif have is None:
+            got = "an empty schema_migrations table (no migration applied)"
+        elif have < want:
+            got = f"schema version {have} (start `insight desk serve --db` on it once to migrate it)"
+        elif have > want:
+            got = f"schema version {have}, newer than this insight's {want} (upgrade insight)"
+        elif not requests:
+            got = "no requests table"
+        else:
+            return int(have)
+        raise InsightError("db", schema_expected(), f"{where}: {got}")
 
     def schema_version(self) -> int:
         return self._run(lambda c: self._q(c, "SELECT max(version) FROM schema_migrations").fetchone()[0])

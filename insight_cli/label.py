@@ -11,7 +11,8 @@ folder (the recording is never rewritten); `insight dataset from-recordings` ove
 folders finds them there.
 
 With `--desk DB` (the desk's database URL, `sqlite:///PATH` or `postgresql://...`, read through
-`insight_desk.store`), every answered request becomes a one-step label: *resume* help false,
+`insight_desk.store` opened read-only: a database without the desk's schema is refused, never
+created or migrated), every answered request becomes a one-step label: *resume* help false,
 *take over* and *abort* help true, labeller `desk:<operator>`, time the answer's; an *abort* also
 carries the outcome `failure` (`LabelRecord.outcome`: the episode failed). Requests whose episode
 or step is not in the recordings are counted and named, not fatal (the desk also serves robots
@@ -133,13 +134,19 @@ def answered_rows(store, page: int = DESK_PAGE) -> list[dict]:
 
 
 def _open_desk(url: str):
+    """The desk's store, opened read-only (`Store(url, migrate=False)`: nothing created or migrated,
+    no write lock taken on a running desk's database); a database without the desk's schema is an
+    error naming --desk."""
     from insight_desk.store import Store
 
     if not url.startswith(("sqlite:///", "postgresql://", "postgres://")):
         raise InsightError("--desk", "the desk's database URL: sqlite:///PATH or postgresql://...", url)
-    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).is_file():
-        raise InsightError("--desk", "an existing desk database (sqlite:///PATH of insight desk --db)", url)
-    return Store(url)
+    try:
+        return Store(url, migrate=False)
+    except InsightError as e:
+        if e.field != "db":
+            raise  # the database did not answer (DatabaseError)
+        raise InsightError("--desk", e.expected, e.got) from None
 
 
 def _import_desk(args: argparse.Namespace) -> int:
@@ -147,9 +154,9 @@ def _import_desk(args: argparse.Namespace) -> int:
 
     from insight_core.recordings import LABELS, import_labels_name, label_misfit, read_recordings
 
-    rec = read_recordings(args.recording)
-    store = _open_desk(args.desk)
+    store = _open_desk(args.desk)  # first: a wrong --desk fails before the recordings are read
     try:
+        rec = read_recordings(args.recording)
         rows = answered_rows(store)
     finally:
         store.close()
