@@ -8,6 +8,13 @@ through the form, sees the requests appear without reloading, and resumes one wi
 the keyboard. The robot's wait returns that answer; a task string holding HTML renders as literal
 text; a second operator's earlier answer shows as a 409 naming them; logout ends the session.
 
+The second test is the issue's loop end to end with a real robot: a real sidecar (`insight serve
+--record DIR`), a robot scoring its episode's steps with `HelpClient` until the sidecar decides
+help, raising it through `DeskClient`; the operator resumes it on the page, the robot's
+`wait_for_answer` returns resume and it finishes its episode; `insight label import --desk`
+turns the answer into a label, read back from the recording: the resumed step, help false, by
+`desk:ada`.
+
 The camera frames are JPEGs drawn by the same browser (a canvas), so the test needs no image
 library. `INSIGHT_DESK_SCREENSHOT=docs/img/desk-page.png` writes the page's screenshot there
 (the docs' figure); otherwise it goes to the test's temporary folder.
@@ -58,6 +65,7 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in t
 @dataclass
 class Desk:
     url: str
+    db: str                        # its --db URL
     robot_token: str
     operators: dict[str, str]      # name -> token
     process: subprocess.Popen
@@ -91,15 +99,14 @@ def desk(tmp_path: Path) -> Iterator[Desk]:
     operators = {"ada": secrets.token_hex(16), "bob": secrets.token_hex(16)}
     (tmp_path / "robot.token").write_text(robot_token + "\n")
     (tmp_path / "operators.tokens").write_text("".join(f"{n}:{t}\n" for n, t in operators.items()))
-    port, log = free_port(), tmp_path / "desk.log"
+    port, log, db = free_port(), tmp_path / "desk.log", f"sqlite:///{tmp_path / 'desk.sqlite3'}"
     command = [sys.executable, "-m", "insight_cli.main", "desk", "serve",
-               "--host", "127.0.0.1", "--port", str(port),
-               "--db", f"sqlite:///{tmp_path / 'desk.sqlite3'}",
+               "--host", "127.0.0.1", "--port", str(port), "--db", db,
                "--robot-token-file", str(tmp_path / "robot.token"),
                "--operator-token-file", str(tmp_path / "operators.tokens")]
     with log.open("wb") as out:
         process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
-    d = Desk(f"http://127.0.0.1:{port}", robot_token, operators, process, log)
+    d = Desk(f"http://127.0.0.1:{port}", db, robot_token, operators, process, log)
     try:
         wait_ready(d)
         yield d
@@ -354,3 +361,134 @@ def save_screenshot(page, tmp_path: Path) -> None:
     if target != shot:
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(shot, target)
+
+
+# ---- the loop with a real robot: sidecar -> desk -> page -> robot -> label ---------------------
+
+ROBOT_ID, EPISODE_ID, ROBOT_TASK = "arm-21", "arm-21-ep-0001", "put the sponge in the sink"
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory):
+    """A random-init strong model whose threshold makes about half of the steps ask for help, and
+    the episode's feature steps (the client tests' checkpoint)."""
+    from tests.server.conftest import make_steps, write_checkpoint
+
+    steps = make_steps(12, seed=3)
+    return write_checkpoint(tmp_path_factory.mktemp("browser-ckpt") / "strong", 0, steps=steps), steps
+
+
+class SidecarRobot(threading.Thread):
+    """A simulated robot on a real sidecar: it scores its episode step by step with HelpClient until
+    the sidecar decides help, raises that decision through the desk SDK with the episode's decisions
+    so far, and stays stopped in `wait_for_answer`; resumed, it finishes the episode (success)."""
+
+    def __init__(self, address: str, desk: DeskClient, steps: list):
+        super().__init__(daemon=True)
+        self.address, self.desk, self.steps = address, desk, steps
+        self.decisions: list[list] = []
+        self.decision: HelpDecision | None = None
+        self.request: DeskRequest | None = None
+        self.answer: DeskAnswer | None = None
+        self.raised = threading.Event()
+        self.errors: list[BaseException] = []
+
+    def run(self) -> None:
+        from insight_client.grpc_client import HelpClient
+        from insight_client.payload import features_request
+
+        try:
+            with HelpClient(self.address, deadline_s=30.0) as client:
+                for i, x in enumerate(self.steps):
+                    d = client.decide(features_request(x, ROBOT_ID, EPISODE_ID, i, task=ROBOT_TASK))
+                    self.decisions.append([i, d.probability, int(d.help)])
+                    if d.help:
+                        self.decision = d
+                        self.request = self.desk.raise_help(d, task=ROBOT_TASK, decisions=self.decisions)
+                        self.raised.set()
+                        self.answer = self.desk.wait_for_answer(self.request, 120)
+                        break
+                resumed = self.answer is not None and self.answer.answer == "resume"
+                client.end_episode(ROBOT_ID, EPISODE_ID, "success" if resumed else "unknown")
+        except BaseException as e:  # noqa: BLE001 (reported by the test)
+            self.errors.append(e)
+        finally:
+            self.raised.set()
+
+
+def login(page, desk: Desk, name: str) -> None:
+    page.goto(f"{desk.url}/login")
+    page.get_by_label("Operator token").fill(desk.operators[name])
+    page.get_by_role("button", name="Log in").click()
+    page.wait_for_url(f"{desk.url}/")
+    assert page.locator("#operator").text_content() == name
+
+
+def recorded(rec: Path, step: int) -> bool:
+    from insight_core.recordings import read_recording
+
+    if not rec.is_dir():
+        return False
+    steps = read_recording(rec).episode_steps().get((ROBOT_ID, EPISODE_ID))
+    return steps is not None and step in steps.tolist()
+
+
+def test_the_resumed_step_of_a_real_robot_lands_as_a_label(desk: Desk, model, tmp_path: Path,
+                                                           capsys) -> None:
+    from insight_cli.main import main
+    from insight_client.grpc_client import HelpClient
+    from insight_core.recordings import read_labels
+    from insight_fleet.process import spawn_sidecar
+
+    checkpoint, steps = model
+    rec = tmp_path / "rec"
+    with spawn_sidecar(checkpoint, "--workers", "1", "--runtime", "eager", "--keep-warm-s", "0",
+                       "--record", str(rec)) as sidecar, \
+            DeskClient(desk.url, token=desk.robot_token) as sdk, sync_api.sync_playwright() as pw:
+        HelpClient(sidecar.grpc_address, deadline_s=5.0).wait_ready(60)
+        robot = SidecarRobot(sidecar.grpc_address, sdk, steps)
+        robot.start()
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page()
+            login(page, desk, "ada")
+            assert robot.raised.wait(120) and not robot.errors, robot.errors
+            decision, request = robot.decision, robot.request
+            assert decision is not None and decision.scored and decision.source == "sidecar", decision
+            step = decision.step_index
+            assert robot.decisions[-1] == [step, decision.probability, 1]
+
+            # The sidecar's decision is on the page as the robot raised it.
+            sync_api.expect(card(page, request)).to_have_count(1, timeout=LIVE_S * 1000)
+            assert card(page, request).locator(".robot").text_content() == ROBOT_ID
+            assert card(page, request).locator(".task").text_content() == ROBOT_TASK
+            assert card(page, request).locator(".step").text_content() == str(step)
+            assert card(page, request).locator(".probability").text_content() == f"{decision.probability:.2f}"
+            assert card(page, request).locator(".model").text_content() == decision.model_version
+            assert robot.is_alive() and robot.answer is None  # stopped until a person answers
+
+            # The operator resumes it; the robot's wait returns resume and it finishes its episode.
+            card(page, request).get_by_role("button", name="Resume (false alarm)").click()
+            robot.join(60)
+            assert not robot.is_alive() and not robot.errors, robot.errors
+            assert robot.answer is not None
+            assert (robot.answer.answer, robot.answer.answered_by) == ("resume", "ada")
+            sync_api.expect(card(page, request)).to_have_count(0, timeout=LIVE_S * 1000)
+        finally:
+            browser.close()
+
+        # The answer becomes a label: the step is in the recording (the sidecar flushes each
+        # second), then `insight label import --desk` reads the running desk's database.
+        deadline = time.monotonic() + 60
+        while not recorded(rec, step):
+            assert time.monotonic() < deadline, f"step {step} of {EPISODE_ID} never reached {rec}"
+            time.sleep(0.1)
+        capsys.readouterr()
+        assert main(["label", "import", "--desk", desk.db, "--recording", str(rec)]) == 0
+        out = capsys.readouterr().out
+        assert "1 answered desk requests: 1 new labels (1 resume, 0 take_over" in out, out
+    labels, unreadable = read_labels(rec)
+    assert unreadable == 0
+    assert [(lab.robot_id, lab.episode_id, lab.first_step, lab.last_step, lab.help, lab.labeller, lab.outcome)
+            for lab in labels] == [(ROBOT_ID, EPISODE_ID, step, step, False, "desk:ada", "")]
+    assert sdk.stats.rejected == 0 and sdk.stats.answered == 1, sdk.stats
