@@ -15,6 +15,7 @@ insight_desk_errors_total{cause}. The body is always `{"error": {"field", "expec
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import html
 import json
@@ -35,7 +36,7 @@ from insight_core.errors import InsightError
 from insight_desk import auth, validate
 from insight_desk.auth import Forbidden, Signer, Unauthorized
 from insight_desk.metrics import DeskMetrics
-from insight_desk.store import Conflict, DatabaseError, NotFound, Store
+from insight_desk.store import DEFAULT_LIST, MAX_LIST, Conflict, DatabaseError, NotFound, Store
 from insight_desk.validate import TooLarge
 
 log = logging.getLogger("insight_desk")
@@ -295,12 +296,22 @@ class Desk:
     # --- operators ------------------------------------------------------------------------------
 
     async def list_requests(self, request: web.Request) -> web.Response:
+        """The list, with a weak ETag over its rows' (request_id, state) in order; a request whose
+        If-None-Match holds it gets 304 with no body (the page polls every 500 ms, and the open
+        requests' decisions are up to 4096 entries each), read from the keys alone."""
         self.operator(request)
         state = validate.state(request.query.get("state", "open"))
-        limit = int(_number("limit", request.query.get("limit", "200"), 1, 1000, integer=True))
+        limit = int(_number("limit", request.query.get("limit", str(DEFAULT_LIST)), 1, MAX_LIST,
+                            integer=True))
+        given = request.headers.get("If-None-Match")
+        if given is not None:
+            tag = list_etag(state, limit, await self.db(self.store.list_keys, state, limit))
+            if etag_matches(given, tag):
+                return web.Response(status=304, headers={"ETag": tag})
         rows = await self.db(self.store.list, state, limit)
         now = self.store.clock()
-        return web.json_response({"requests": [self.public(r, now) for r in rows]})
+        tag = list_etag(state, limit, [(r["request_id"], r["state"]) for r in rows])  # of what is sent
+        return web.json_response({"requests": [self.public(r, now) for r in rows]}, headers={"ETag": tag})
 
     async def get_request(self, request: web.Request) -> web.Response:
         self.operator(request)
@@ -478,6 +489,24 @@ def _number(name: str, text: str, lo: float, hi: float, *, integer: bool = False
     if not math.isfinite(value) or not lo <= value <= hi:
         raise InsightError(name, f"{'an integer' if integer else 'a number'} in [{lo:g}, {hi:g}]", text[:40])
     return value
+
+
+def list_etag(state: str, limit: int, keys: list[tuple[str, str]]) -> str:
+    """The weak ETag of a request list: its query and its rows' (request_id, state) in order. Weak:
+    two bodies with one tag differ only in `age_s`, which the page counts on by itself."""
+    h = hashlib.sha256(f"{state}\n{limit}\n".encode())
+    for rid, row_state in keys:
+        h.update(f"{rid} {row_state}\n".encode())
+    return f'W/"{h.hexdigest()[:32]}"'
+
+
+def etag_matches(header: str, tag: str) -> bool:
+    """If-None-Match's weak comparison (RFC 9110 13.1.2): `*`, or any listed tag equal to `tag`
+    with any W/ prefix ignored."""
+    if header.strip() == "*":
+        return True
+    bare = tag.removeprefix("W/")
+    return any(t.strip().removeprefix("W/") == bare for t in header.split(","))
 
 
 def _answer_of(row: dict[str, Any]) -> dict[str, Any]:

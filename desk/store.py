@@ -36,6 +36,7 @@ from insight_desk import validate
 from insight_desk.validate import NewRequest
 
 DEFAULT_DB = "sqlite:///insight-desk.sqlite3"
+DEFAULT_LIST, MAX_LIST = 200, 1000  # rows of one GET /api/v1/requests (past MAX_LIST: 400, field limit)
 # Any constant of our own: replicas migrating at once serialise on it.
 MIGRATION_LOCK_KEY = 0x1D35C0DE
 
@@ -424,16 +425,31 @@ class Store:
 
     # --- operators ------------------------------------------------------------------------------
 
-    def list(self, state: str = "open", limit: int = 200) -> list[dict[str, Any]]:
-        """Open requests oldest first, answered ones newest answered first, `all`: newest raised first."""
+    @staticmethod
+    def _listing(state: str, limit: int) -> tuple[str, int]:
+        """(WHERE ... ORDER BY ... LIMIT ?, limit) of a list, both checked."""
         state = validate.state(state)
-        limit = validate.integer("limit", limit, 1, 1000)
+        limit = validate.integer("limit", limit, 1, MAX_LIST)
         where, order = {"open": ("WHERE state = 'open'", "raised_at, request_id"),
                         "answered": ("WHERE state = 'answered'", "answered_at DESC, request_id"),
                         "all": ("", "raised_at DESC, request_id")}[state]
-        rows = self._run(lambda c: self._q(c, f"SELECT {_SELECT} FROM requests {where} ORDER BY {order} "
-                                              "LIMIT ?", (limit,)).fetchall())
+        return f"FROM requests {where} ORDER BY {order} LIMIT ?", limit
+
+    def list(self, state: str = "open", limit: int = DEFAULT_LIST) -> list[dict[str, Any]]:
+        """Open requests oldest first, answered ones newest answered first, `all`: newest raised first;
+        at most `limit` (1..MAX_LIST)."""
+        tail, limit = self._listing(state, limit)
+        rows = self._run(lambda c: self._q(c, f"SELECT {_SELECT} {tail}", (limit,)).fetchall())
         return [_row(r) for r in rows]
+
+    def list_keys(self, state: str = "open", limit: int = DEFAULT_LIST) -> list[tuple[str, str]]:
+        """(request_id, state) of the rows `list(state, limit)` returns, in its order, without their
+        content: what the list's ETag is made of. A row never changes but for its one move from open
+        to answered (raising is insert-only; answering sets state and the answer's columns at once),
+        so these pairs decide the list's content (all but the clock's `age_s`)."""
+        tail, limit = self._listing(state, limit)
+        return [(r[0], r[1]) for r in self._run(lambda c: self._q(
+            c, f"SELECT request_id, state {tail}", (limit,)).fetchall())]
 
     def answer(self, rid: str, answer: str, note: str, operator: str) -> dict[str, Any]:
         """Answer an open request, once: the answered row; Conflict (with the stored row) when it was

@@ -23,6 +23,8 @@
   let selectedId = null;
   let lastAnsweredFetch = 0;
   let abortArmed = null;             // {id, until}
+  let openTag = null;                // the ETag of the open list on the page: sent as If-None-Match
+  let openFetchedAt = 0;             // when that list was fetched (its ages count on from there)
 
   // ---- talking to the desk ------------------------------------------------------------------
 
@@ -36,8 +38,10 @@
         throw new Error("not logged in");
       }
       let body = null;
-      try { body = await resp.json(); } catch (_) { body = null; }
-      return { status: resp.status, body };
+      if (resp.status !== 304) {
+        try { body = await resp.json(); } catch (_) { body = null; }
+      }
+      return { status: resp.status, body, etag: resp.headers.get("ETag") };
     } finally {
       clearTimeout(timer);
     }
@@ -367,9 +371,18 @@
 
   async function poll() {
     try {
-      const { status, body } = await api("/api/v1/requests?state=open");
-      if (status !== 200 || !body || !Array.isArray(body.requests)) throw new Error(errorText(body));
-      renderOpen(body.requests, Date.now());
+      // 304: the open list is what the page shows (same requests, same states): keep the cards,
+      // count their ages on; the desk sent no body.
+      const conditional = openTag ? { headers: { "If-None-Match": openTag } } : {};
+      const { status, body, etag } = await api("/api/v1/requests?state=open", conditional);
+      if (status === 304) {
+        for (const card of cards.values()) updateAge(card, openFetchedAt);
+      } else {
+        if (status !== 200 || !body || !Array.isArray(body.requests)) throw new Error(errorText(body));
+        openFetchedAt = Date.now();
+        renderOpen(body.requests, openFetchedAt);
+        openTag = etag;
+      }
       if (Date.now() - lastAnsweredFetch >= ANSWERED_EVERY_MS) {
         lastAnsweredFetch = Date.now();
         const answered = await api(`/api/v1/requests?state=answered&limit=${ANSWERED_LIMIT}`);

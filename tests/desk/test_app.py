@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from insight_core.errors import InsightError
 from insight_desk.store import Store
 from tests.desk.deskutil import ADA, BOB, JPEG, ROBOT, DeskThread, Http, body, new_id, until
 
@@ -65,6 +66,67 @@ def test_operator_views(desk: DeskThread) -> None:
     for bad in ("state=closed", "limit=0", "limit=x"):
         r = h.call("GET", f"/api/v1/requests?{bad}", token=ADA)
         assert r.status == 400 and r.error_field == bad.split("=")[0]
+
+
+def test_the_list_answers_304_while_unchanged(desk: DeskThread) -> None:
+    """The list's weak ETag covers its rows' (request_id, state) in order: If-None-Match with it is a
+    304 with no body until a request is raised or answered; `*` and lists of tags match as RFC
+    9110 says; another query (state, limit) has another tag."""
+    h = desk.http
+
+    def listed(query: str = "state=open", tag: str | None = None):
+        return h.call("GET", f"/api/v1/requests?{query}", token=ADA,
+                      headers=None if tag is None else {"If-None-Match": tag})
+
+    empty = listed()
+    assert empty.status == 200 and empty.json == {"requests": []}
+    assert re.fullmatch(r'W/"[0-9a-f]{32}"', empty.headers["ETag"])
+    a = new_id()
+    h.put(a, body())
+    first = listed(tag=empty.headers["ETag"])  # a new request: the old tag no longer matches
+    assert first.status == 200 and [r["request_id"] for r in first.json["requests"]] == [a]
+    tag = first.headers["ETag"]
+    assert tag != empty.headers["ETag"]
+    for given in (tag, tag.removeprefix("W/"), f'"other", {tag}', "*"):
+        r = listed(tag=given)
+        assert (r.status, r.raw, r.headers["ETag"]) == (304, b"", tag), given
+    assert listed(tag='W/"0123"').status == 200
+    assert h.put(a, body()).status == 200  # a retry changes nothing
+    assert listed(tag=tag).status == 304
+    assert listed("state=open&limit=1", tag=tag).status == 200  # another query, another tag
+    b = new_id()
+    h.put(b, body(robot_id="robot-2"))
+    two = listed(tag=tag)
+    assert two.status == 200 and [r["request_id"] for r in two.json["requests"]] == [a, b]
+    every = listed("state=all")
+    h.answer(a, "resume")  # the same ids in `all`, one state changed: a new tag
+    assert listed("state=all", tag=every.headers["ETag"]).status == 200
+    after = listed(tag=two.headers["ETag"])
+    assert after.status == 200 and [r["request_id"] for r in after.json["requests"]] == [b]
+    assert listed(tag=after.headers["ETag"]).status == 304
+    assert h.call("GET", "/api/v1/requests?state=open", headers={"If-None-Match": "*"}).status == 401
+
+
+def test_the_list_is_bounded(desk: DeskThread) -> None:
+    """At most `limit` rows (default 200, at most 1000); past the maximum a 400 naming limit."""
+    from insight_desk.store import DEFAULT_LIST, MAX_LIST
+
+    h = desk.http
+    ids = [new_id() for _ in range(3)]
+    for n, rid in enumerate(ids):
+        h.put(rid, body(step=n))
+    r = h.call("GET", "/api/v1/requests?state=open&limit=2", token=ADA)
+    assert [x["request_id"] for x in r.json["requests"]] == ids[:2]  # the oldest two
+    assert len(h.call("GET", f"/api/v1/requests?limit={MAX_LIST}", token=ADA).json["requests"]) == 3
+    for bad in (MAX_LIST + 1, 10**12, -1):
+        r = h.call("GET", f"/api/v1/requests?state=open&limit={bad}", token=ADA)
+        assert r.status == 400 and r.error_field == "limit"
+        assert r.json["error"]["expected"] == f"an integer in [1, {MAX_LIST}]"
+    with pytest.raises(InsightError, match="^limit"):
+        desk.store.list("open", MAX_LIST + 1)
+    with pytest.raises(InsightError, match="^limit"):
+        desk.store.list_keys("open", MAX_LIST + 1)
+    assert DEFAULT_LIST <= MAX_LIST
 
 
 def test_long_poll_returns_when_answered(desk: DeskThread) -> None:

@@ -257,6 +257,16 @@ def run_operator_session(browser, desk: Desk, robot: DeskClient, tmp_path: Path)
     assert page.locator('img[src="x"]').count() == 0
     assert card(page, xss).locator(".task *").count() == 0
 
+    # While nothing changes the page's polls send the list's ETag and get 304s with no body; the
+    # cards stay, and their ages count on.
+    age = card(page, mug).locator(".age").text_content()
+    with page.expect_response(lambda r: OPEN_POLL.search(r.url) is not None and r.status == 304,
+                              timeout=LIVE_S * 1000) as unchanged:
+        pass
+    assert unchanged.value.request.headers.get("if-none-match", "").startswith('W/"')
+    assert page.locator("#open li.request").count() == 2
+    sync_api.expect(card(page, mug).locator(".age")).not_to_have_text(age, timeout=LIVE_S * 1000)
+
     # A request raised while the page is open appears without a reload.
     shelf = raise_help(robot, "arm-11", "open the drawer and take out the screwdriver", 88, frames[2], 11)
     sync_api.expect(card(page, shelf)).to_have_count(1, timeout=LIVE_S * 1000)
