@@ -6,7 +6,7 @@ stars mark the paired Wilcoxon tests between an INSIGHT model and a baseline (* 
 ** p < 0.01). `timeline`: one episode step by step: its four features (token means), its help
 labels (shaded), every method's score and flags. `roc_figure` (runs with `threshold_free`): every
 method's ROC curve over the pooled test steps of all folds on one figure, its per-fold mean
-ROC-AUC in the legend.
+ROC-AUC in the legend. Box-plot brackets mark INSIGHT against CP and asking always (`BRACKETED`).
 
 Both are written as 256-colour palette PNGs (`_save`): about a third of matplotlib's RGBA file, so
 the committed runs' figures stay small (issue 33); the plots' flat colours are kept exactly and
@@ -27,6 +27,9 @@ from PIL import Image  # noqa: E402  (matplotlib's own dependency)
 
 from insight_core.research.report import NAMES  # noqa: E402
 
+# Box-plot brackets: INSIGHT against CP and asking always only (the other baselines' tests are in
+# the tables; a bracket for each would stack a dozen per panel).
+BRACKETED = ("ask-always",)
 METRICS = (("accuracy", "Accuracy"), ("precision", "Precision"), ("recall", "Recall"), ("f1", "F1"))
 
 
@@ -53,7 +56,8 @@ def box_plots(results: dict, out_dir: Path) -> list[Path]:
             means = [d.mean() if d.size else np.nan for d in data]
             stds = [d.std() if d.size else np.nan for d in data]
             ax.errorbar(pos + 0.35, means, yerr=stds, fmt="none", ecolor="gray", capsize=3)
-            _stars(ax, results["wilcoxon"], labels, metric, methods)
+            _stars(ax, [t for t in results["wilcoxon"] if t["baseline"] in BRACKETED or
+                        t["baseline"].startswith("cp-")], labels, metric, methods)
             ax.set_xticks(pos, [NAMES.get(m, m) for m in methods], rotation=45, ha="right", fontsize=8)
             ax.set_title(title)
             ax.set_ylim(-0.05, None)
