@@ -13,7 +13,7 @@ ARG BUILD_IMAGE=${PYTHON_IMAGE}
 # ---- requirements: the project's, from pyproject.toml alone ----------------------------------
 FROM ${BUILD_IMAGE} AS requirements
 COPY pyproject.toml deploy/requirements.py /tmp/
-RUN python3 /tmp/requirements.py /tmp/pyproject.toml server desk > /requirements.txt
+RUN python3 /tmp/requirements.py /tmp/pyproject.toml > /requirements.txt
 
 # ---- deps: a virtual environment with torch and every requirement, not the project ------------
 FROM ${BUILD_IMAGE} AS deps

@@ -1,7 +1,8 @@
 """Print the requirements of the project with some extras, one a line, from pyproject.toml alone.
 
-`python deploy/requirements.py pyproject.toml server` -> the base dependencies and the server
-extra's, the project's own extras (`insight-sidecar[train]`) expanded. deploy/Dockerfile installs
+`python deploy/requirements.py pyproject.toml [EXTRA ...]` -> the base dependencies and the
+extras' (default: `IMAGE_EXTRAS`, what the image runs: the sidecar and the help desk), the
+project's own extras (`insight-sidecar[train]`) expanded. deploy/Dockerfile installs
 them before it copies the source, so that a change to the code leaves that layer cached; the image
 test (tests/deploy/test_image.py) builds its wheels from the same list. Standard library only.
 """
@@ -11,6 +12,8 @@ from __future__ import annotations
 import re
 import sys
 import tomllib
+
+IMAGE_EXTRAS = ["server", "desk"]  # `insight serve` and `insight desk serve`, from one image
 
 
 def requirements(pyproject: str, extras: list[str]) -> list[str]:
@@ -35,4 +38,4 @@ def requirements(pyproject: str, extras: list[str]) -> list[str]:
 if __name__ == "__main__":
     if len(sys.argv) < 2:
         sys.exit("usage: requirements.py PYPROJECT [EXTRA ...]")
-    print("\n".join(requirements(sys.argv[1], sys.argv[2:])))
+    print("\n".join(requirements(sys.argv[1], sys.argv[2:] or IMAGE_EXTRAS)))

@@ -657,14 +657,14 @@ def run(config: DeskConfig, ready: Callable[[str], None] | None = None) -> int:
         runner, url = await start(store, config)
         from insight_desk.store import redact
 
-        log.warning("insight desk: listening on %s (database %s, schema version %d)", url,
+        log.info("insight desk: listening on %s (database %s, schema version %d)", url,
                     redact(config.db), store.schema_version())
         if ready is not None:
             ready(url)
         try:
             await stop.wait()
         finally:
-            log.warning("insight desk: stopping")
+            log.info("insight desk: stopping")
             await runner.cleanup()
 
     try:

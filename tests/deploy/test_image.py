@@ -122,7 +122,7 @@ def _requirements() -> list[str]:
     spec = importlib.util.spec_from_file_location("image_requirements", ROOT / "deploy" / "requirements.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.requirements(str(ROOT / "pyproject.toml"), ["server"])
+    return module.requirements(str(ROOT / "pyproject.toml"), module.IMAGE_EXTRAS)
 
 
 def _wheelhouse() -> Path:
