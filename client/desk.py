@@ -38,21 +38,21 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 from insight_client.decision import HelpDecision
+from insight_client.desk_contract import (  # the desk's bounds, checked here at raise time
+    ANSWERS,
+    DEFAULT_MAX_FRAME_BYTES,
+    JPEG_MAGIC,
+    MAX_DECISIONS,
+    MAX_ID_CHARS,
+    MAX_MODEL_VERSION_CHARS,
+    MAX_REASON_CHARS,
+    MAX_TASK_CHARS,
+    MAX_WAIT_S,
+)
 from insight_core.errors import InsightError
 
 log = logging.getLogger(__name__)
 
-# The desk's bounds (docs/desk.md): checked here so that a request the desk would refuse fails at
-# raise time, in the caller's hands, instead of waiting forever unacknowledged.
-DEFAULT_MAX_FRAME_BYTES = 262_144
-MAX_ID_CHARS = 128
-MAX_REASON_CHARS = 64
-MAX_TASK_CHARS = 256
-MAX_MODEL_VERSION_CHARS = 128
-MAX_DECISIONS = 4096
-MAX_WAIT_S = 30.0  # one long poll at most
-ANSWERS = ("take_over", "resume", "abort")
-JPEG_MAGIC = b"\xff\xd8\xff"
 # Statuses that mean "try again later", not "refused".
 _RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})
 

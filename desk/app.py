@@ -31,6 +31,7 @@ from typing import Any
 
 from aiohttp import web
 
+from insight_client.desk_contract import MAX_WAIT_S
 from insight_client.net import bearer
 from insight_core.errors import InsightError
 from insight_desk import auth, validate
@@ -45,7 +46,6 @@ PAGE_DIR = Path(__file__).resolve().parent / "page"
 DEFAULT_PORT = 8470
 DEFAULT_MAX_BODY_BYTES = 1 << 20
 DEFAULT_MAX_WAITERS = 1024
-MAX_WAIT_S = 30.0
 CSP = ("default-src 'self'; img-src 'self' data:; object-src 'none'; frame-ancestors 'none'; "
        "base-uri 'none'; form-action 'self'")
 STATIC_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}")

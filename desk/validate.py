@@ -15,18 +15,20 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from insight_client.desk_contract import (  # the bounds the robot's SDK checks too
+    ANSWERS,
+    DEFAULT_MAX_FRAME_BYTES,
+    JPEG_MAGIC,
+    MAX_DECISIONS,
+    MAX_ID_CHARS,
+    MAX_MODEL_VERSION_CHARS,
+    MAX_NOTE_CHARS,
+    MAX_REASON_CHARS,
+    MAX_TASK_CHARS,
+)
 from insight_core.errors import InsightError
 
-MAX_ID_CHARS = 128  # robot_id, episode_id
-MAX_REASON_CHARS = 64
-MAX_TASK_CHARS = 256
-MAX_MODEL_VERSION_CHARS = 128
-MAX_DECISIONS = 4096
-MAX_NOTE_CHARS = 2000
 MAX_STEP = 2**31 - 1  # an INTEGER column on both databases
-DEFAULT_MAX_FRAME_BYTES = 262144
-JPEG_MAGIC = b"\xff\xd8\xff"
-ANSWERS = ("take_over", "resume", "abort")
 STATES = ("open", "answered")
 REQUEST_ID = re.compile(r"[0-9a-f]{32}")
 REQUEST_FIELDS = ("robot_id", "episode_id", "step", "probability", "reason", "task", "model_version",

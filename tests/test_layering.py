@@ -6,7 +6,7 @@
     insight_core.research  ->  insight_core (the runtime)        insight_sim  ->  insight_core.research
     insight_server  ->  insight_core, insight_client (the generated proto; the clients its probe drives)
     insight_client  ->  insight_core.contract, .errors, .logit_stats   insight_sim.demo  ->  insight_client
-    insight_desk  ->  insight_core.errors, insight_client.net (a service of its own: no sidecar, no torch)
+    insight_desk  ->  insight_core.errors, insight_client.net, .desk_contract (no sidecar, no torch)
 
 Nothing of the product imports insight_fleet (the load generator, the child-process helpers) but
 insight_cli (`insight fleet`, `insight demo`): each package's rule below leaves it out. Benchmarks
@@ -36,7 +36,8 @@ RESEARCH = ("records", "datasets", "dataset_writer", "npz_io", "splits", "batche
 CLIENT_MAY_USE = ("insight_core.contract", "insight_core.errors", "insight_core.logit_stats")
 # The help desk (insight_desk) may use these light modules and nothing else of the project's; never
 # torch or the sidecar (it runs beside them, with its own database).
-DESK_MAY_USE = ("insight_desk", "insight_core.errors", "insight_core.contract", "insight_client.net")
+DESK_MAY_USE = ("insight_desk", "insight_core.errors", "insight_core.contract", "insight_client.net",
+                "insight_client.desk_contract")
 # What of the project's the load generator and the child-process helpers may use.
 FLEET_MAY_USE = ("insight_fleet", "insight_server", "insight_client", "insight_core")
 
