@@ -32,6 +32,7 @@ from tests.client.desk_server import (  # noqa: E402
     call,
     open_requests,
 )
+from tests.desk.deskutil import until  # noqa: E402
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\x00" * 60
 
@@ -40,14 +41,6 @@ def decision(step: int = 3, probability: float | None = 0.91, reason: str = "mod
     return HelpDecision(help=help_, scored=probability is not None, reason=reason, source="sidecar",
                         robot_id="arm-1", episode_id="ep-1", step_index=step, probability=probability,
                         model_version="v-test")
-
-
-def until(predicate, timeout_s: float = 60.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from insight_client.openpi.policy import HELP_FIELDS, HelpGatedPolicy  # noqa: E
 from insight_client.openpi.server import PolicyServer  # noqa: E402
 from tests.client.desk_server import OPERATOR, ROBOT_TOKEN, DeskThread, answer, call, open_requests  # noqa: E402
 from tests.client.scripted_policy import make  # noqa: E402
+from tests.desk.deskutil import until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(200))
@@ -37,14 +37,6 @@ FAILED = np.array([-1.0, 0.2, 0.3, 0.4], np.float32)  # the scripted policy repo
 def obs(state: np.ndarray, episode: str = "ep-desk", **extra) -> dict:
     return {"state": state, "prompt": "reach", "insight_robot_id": "arm-7", "insight_episode_id": episode,
             "insight_task": "reach the cup", **extra}
-
-
-def until(predicate, timeout_s: float = 60.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 @pytest.fixture

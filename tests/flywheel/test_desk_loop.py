@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import shutil
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -36,16 +35,9 @@ from insight_core.scoring import Scorer  # noqa: E402
 from insight_desk.store import Store  # noqa: E402
 from insight_fleet.process import spawn_sidecar  # noqa: E402
 from tests.client.desk_server import OPERATOR, ROBOT_TOKEN, DeskThread, answer, open_requests  # noqa: E402
+from tests.desk.deskutil import until  # noqa: E402
 
 from .conftest import recording_core  # noqa: E402
-
-
-def until(predicate, timeout_s: float = 60.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def help_at(robot: str, episode: str, step: int) -> HelpDecision:
