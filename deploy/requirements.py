@@ -13,7 +13,7 @@ import re
 import sys
 import tomllib
 
-IMAGE_EXTRAS = ["server", "desk"]  # `insight serve` and `insight desk serve`, from one image
+IMAGE_EXTRAS = ["server"]  # `insight serve` and (its extra includes `desk`) `insight desk serve`
 
 
 def requirements(pyproject: str, extras: list[str]) -> list[str]:
