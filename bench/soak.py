@@ -14,7 +14,8 @@ process, for `--duration-s`:
   mutated valid requests, hostile values and shapes, forged episode states, decode-failed steps,
   oversized tasks) on every public method and StreamSteps, plus one request over the
   sidecar's message limit in every `OVERSIZE_EVERY`;
-- a model reload (AdminService.ReloadModel, every worker reloads) every `--reload-every-s`.
+- a model reload (AdminService.ReloadModel, every worker reloads) every `--reload-every-s`,
+  each with the workers' RSS just before and after it (`reload_rss`, `reload_step_mib`).
 Every `--sample-every-s` it records the time, each process's VmRSS / RssAnon / RssFile (parent
 and workers, /proc), and the cumulative counts: the sidecar's own (its /metrics: steps scored,
 requests rejected, reloads) and the load generators' (good steps sent / answered, hostile sent
@@ -95,6 +96,7 @@ class Counts:
         self.good: Counter = Counter()
         self.hostile = Tally()
         self.reloads: Counter = Counter()
+        self.reload_rss: list[dict] = []
         self.errors: list[str] = []
 
     def snapshot(self) -> dict:
@@ -169,10 +171,14 @@ def hostile_traffic(address: str, rate: float, end: float, seed: int, limit: int
             time.sleep(min(pause, max(0.0, end - time.monotonic())))
 
 
-def reloads(address: str, every_s: float, end: float, counts: Counts, stop: threading.Event) -> None:
-    """AdminService.ReloadModel every `every_s` (the first one `every_s` in)."""
+def reloads(address: str, every_s: float, end: float, counts: Counts, stop: threading.Event,
+            pids: dict[str, int], t0: float) -> None:
+    """AdminService.ReloadModel every `every_s` (the first one `every_s` in), each with the
+    workers' VmRSS just before and just after it (`counts.reload_rss`)."""
+    rss = lambda: {n: (proc_memory(p) or {}).get("VmRSS") for n, p in pids.items()}  # noqa: E731
     with HelpClient(address, deadline_s=30.0) as client:
         while not stop.wait(every_s) and time.monotonic() < end:
+            before = rss()
             try:
                 r = client.reload_model()
                 key = "ok" if r.reloaded else f"refused: {r.error}"
@@ -180,6 +186,8 @@ def reloads(address: str, every_s: float, end: float, counts: Counts, stop: thre
                 key = f"error: {type(e).__name__}"
             with counts.lock:
                 counts.reloads[key] += 1
+                counts.reload_rss.append({"t_s": round(time.monotonic() - t0, 1), "result": key,
+                                          "before_mib": before, "after_mib": rss()})
 
 
 def slope_mib_per_h(t_s: list[float], mib: list[float]) -> float | None:
@@ -187,6 +195,18 @@ def slope_mib_per_h(t_s: list[float], mib: list[float]) -> float | None:
     if len(t_s) < 3:
         return None
     return float(np.polyfit(np.asarray(t_s) / 3600.0, np.asarray(mib), 1)[0])
+
+
+def reload_steps(reload_rss: list[dict], names: list[str]) -> dict:
+    """Per process: the mean and median VmRSS change across one reload (after minus before)."""
+    out = {}
+    for name in names:
+        d = [r["after_mib"][name] - r["before_mib"][name] for r in reload_rss
+             if r["after_mib"].get(name) is not None and r["before_mib"].get(name) is not None]
+        if d:
+            out[name] = {"reloads": len(d), "mean": round(float(np.mean(d)), 1),
+                         "median": round(float(np.median(d)), 1), "sum": round(float(np.sum(d)), 1)}
+    return out
 
 
 def verdict(series: list[dict], names: list[str], warmup_s: float, duration_s: float) -> dict:
@@ -237,7 +257,7 @@ def run(args) -> dict:
                    threading.Thread(target=hostile_traffic, args=(sc.grpc_address, args.hostile_rate, end,
                                                                   args.seed, limit, counts), daemon=True),
                    threading.Thread(target=reloads, args=(sc.grpc_address, args.reload_every_s, end, counts,
-                                                          stop), daemon=True)]
+                                                          stop, names, t0), daemon=True)]
         for th in threads:
             th.start()
         series = []
@@ -264,7 +284,9 @@ def run(args) -> dict:
         log_errors = [e for e in sc.log if e.get("level") in ("ERROR", "CRITICAL")][:20]
     return {"model": str(model), "data": "synthetic_replay_dataset(24, seed=0, 20-40 steps, 64 action "
             "tokens, top-K payloads): bench/fleet.py's fixture", "pids": names, "rss_at_start": rss0,
-            "series": series, "after_drain": final, "hostile_fail_open": counts.hostile.fail_open,
+            "series": series, "after_drain": final, "reload_rss": counts.reload_rss,
+            "reload_step_mib": reload_steps(counts.reload_rss, list(names)),
+            "hostile_fail_open": counts.hostile.fail_open,
             "hostile_hangs": counts.hostile.hangs, "harness_errors": counts.errors[:50],
             "harness_error_count": len(counts.errors), "healthy_after": healthy,
             "sidecar_error_log_lines": log_errors,
