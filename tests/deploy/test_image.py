@@ -323,6 +323,8 @@ def test_the_image_runs_the_desk_and_its_database_survives_a_new_container(image
                     return name
             except OSError:
                 pass
+            state = run(*PODMAN, "inspect", "--format", "{{.State.Status}}", name).stdout.strip()
+            assert state == "running", f"desk container {state}:\n{_logs(name)}"
             assert time.monotonic() < deadline, f"desk not ready after 60 s:\n{_logs(name)}"
             time.sleep(0.25)
 
