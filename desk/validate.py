@@ -59,6 +59,11 @@ def text(field: str, value: Any, max_chars: int, *, empty_ok: bool) -> str:
         raise InsightError(field, f"at most {max_chars} characters", f"{len(value)} characters")
     if "\x00" in value:
         raise InsightError(field, "a string without NUL characters", _short(value))
+    try:
+        value.encode("utf-8")  # a lone surrogate (JSON's "\\udcff") is no text a database can store
+    except UnicodeEncodeError as e:
+        raise InsightError(field, "valid Unicode text (no lone surrogates)",
+                           f"{value[e.start]!r} at character {e.start}") from None
     return value
 
 
@@ -95,7 +100,7 @@ def decisions(value: Any) -> list[list[Any]]:
             raise InsightError(field, "[step, probability or null, help 0/1]", _short(entry))
         step = integer(f"{field}[0]", entry[0], 0, MAX_STEP)
         p = probability(f"{field}[1]", entry[1])
-        if entry[2] not in (0, 1) or isinstance(entry[2], float):
+        if isinstance(entry[2], bool | float) or entry[2] not in (0, 1):
             raise InsightError(f"{field}[2]", "0 or 1 (help)", _short(entry[2]))
         out.append([step, p, int(entry[2])])
     return out
