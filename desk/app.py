@@ -18,11 +18,13 @@ import asyncio
 import hashlib
 import hmac
 import html
+import ipaddress
 import json
 import logging
 import math
 import re
 import ssl
+import urllib.parse
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -37,7 +39,18 @@ from insight_core.errors import InsightError
 from insight_desk import auth, validate
 from insight_desk.auth import Forbidden, Signer, Unauthorized
 from insight_desk.metrics import DeskMetrics
-from insight_desk.store import DEFAULT_LIST, MAX_LIST, Conflict, DatabaseError, NotFound, Store
+from insight_desk.store import (
+    DEFAULT_LIST,
+    DEFAULT_MAX_OPEN_PER_ROBOT,
+    DEFAULT_STATEMENT_TIMEOUT_S,
+    MAX_ANSWERED_PAGE,
+    MAX_LIST,
+    Conflict,
+    DatabaseError,
+    NotFound,
+    Store,
+    TooMany,
+)
 from insight_desk.validate import TooLarge
 
 log = logging.getLogger("insight_desk")
@@ -46,6 +59,9 @@ PAGE_DIR = Path(__file__).resolve().parent / "page"
 DEFAULT_PORT = 8470
 DEFAULT_MAX_BODY_BYTES = 1 << 20
 DEFAULT_MAX_WAITERS = 1024
+MAX_WAITERS = 100_000  # the ceiling of --max-waiters
+# Health and metrics carry no secret and change nothing: the Host check leaves them to scrapers.
+UNGUARDED = frozenset({"/livez", "/readyz", "/metrics"})
 CSP = ("default-src 'self'; img-src 'self' data:; object-src 'none'; frame-ancestors 'none'; "
        "base-uri 'none'; form-action 'self'")
 STATIC_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}")
@@ -77,6 +93,10 @@ class DeskConfig:
     page_dir: Path = field(default=PAGE_DIR)
     poll_s: float = 0.2
     db_threads: int = 8
+    max_open_per_robot: int = DEFAULT_MAX_OPEN_PER_ROBOT
+    statement_timeout_s: float = DEFAULT_STATEMENT_TIMEOUT_S
+    cookie_secure: bool = False  # Secure cookies over http (a desk behind a TLS-terminating proxy)
+    allowed_hosts: tuple[str, ...] = ()  # Host names accepted besides loopback ones (no tokens)
 
     @property
     def tls(self) -> bool:
@@ -91,7 +111,10 @@ class DeskConfig:
         # A body must hold the largest frame (base64: 4/3) and a full decisions list.
         least = 4 * ((self.max_frame_bytes + 2) // 3) + 256 * 1024
         validate.integer("max_body_bytes", self.max_body_bytes, least, 256 << 20)
-        validate.integer("max_waiters", self.max_waiters, 1, 1_000_000)
+        validate.integer("max_waiters", self.max_waiters, 1, MAX_WAITERS)
+        validate.integer("max_open_per_robot", self.max_open_per_robot, 1, 1_000_000)
+        if not 0.01 <= self.statement_timeout_s <= 3600:
+            raise InsightError("statement_timeout_s", "seconds in [0.01, 3600]", self.statement_timeout_s)
         validate.integer("port", self.port, 0, 65535)
         shared = set(self.robot_tokens or ()) & set(self.operators or {})
         if shared:
@@ -200,7 +223,8 @@ class Desk:
     # --- auth -----------------------------------------------------------------------------------
 
     def _cookie_args(self) -> dict[str, Any]:
-        return {"httponly": True, "samesite": "Strict", "secure": self.config.tls, "path": "/"}
+        secure = self.config.tls or self.config.cookie_secure
+        return {"httponly": True, "samesite": "Strict", "secure": secure, "path": "/"}
 
     def robot(self, request: web.Request) -> None:
         token = bearer(request.headers.get("Authorization"))
@@ -225,14 +249,15 @@ class Desk:
         X-CSRF-Token header)."""
         token = bearer(request.headers.get("Authorization"))
         if token is not None:
+            # A robot token is never an operator's, with or without operator tokens configured.
+            if self.config.robot_tokens and auth.robot_ok(self.config.robot_tokens, token):
+                raise Forbidden("authorization", "an operator token (this is the operator API)",
+                                "a robot token")
             if self.config.operators is None:
                 return auth.LOCAL_OPERATOR
             name = auth.operator_of_token(self.config.operators, token)
             if name is not None:
                 return name
-            if self.config.robot_tokens and auth.robot_ok(self.config.robot_tokens, token):
-                raise Forbidden("authorization", "an operator token (this is the operator API)",
-                                "a robot token")
             raise Unauthorized("authorization", "'Bearer <operator token>' or a login session",
                                "a wrong token")
         s = self.session(request)
@@ -278,10 +303,15 @@ class Desk:
         self.robot(request)
         body = await self.json_body(request)
         req = validate.new_request(request.match_info["rid"], body, self.config.max_frame_bytes)
+        # Shielded: a robot hanging up (handler cancellation) must not skip what follows a commit.
+        row, created = await asyncio.shield(self._raise(req))
+        return web.json_response(self.public(row, self.store.clock()), status=201 if created else 200)
+
+    async def _raise(self, req: validate.NewRequest) -> tuple[dict[str, Any], bool]:
         row, created = await self.db(self.store.raise_request, req)
         if created:
             self.metrics.raised.inc()
-        return web.json_response(self.public(row, self.store.clock()), status=201 if created else 200)
+        return row, created
 
     async def get_answer(self, request: web.Request) -> web.Response:
         self.robot(request)
@@ -305,13 +335,21 @@ class Desk:
                             integer=True))
         given = request.headers.get("If-None-Match")
         if given is not None:
-            tag = list_etag(state, limit, await self.db(self.store.list_keys, state, limit))
+            keys, total = await self.db(self._keys_and_total, state, limit)
+            tag = list_etag(state, limit, keys, total)
             if etag_matches(given, tag):
                 return web.Response(status=304, headers={"ETag": tag})
-        rows = await self.db(self.store.list, state, limit)
+        rows, total = await self.db(self._rows_and_total, state, limit)
         now = self.store.clock()
-        tag = list_etag(state, limit, [(r["request_id"], r["state"]) for r in rows])  # of what is sent
-        return web.json_response({"requests": [self.public(r, now) for r in rows]}, headers={"ETag": tag})
+        tag = list_etag(state, limit, [(r["request_id"], r["state"]) for r in rows], total)  # of what is sent
+        return web.json_response({"requests": [self.public(r, now) for r in rows], "open_total": total},
+                                 headers={"ETag": tag})
+
+    def _keys_and_total(self, state: str, limit: int) -> tuple[list[tuple[str, str]], int]:
+        return self.store.list_keys(state, limit), self.store.open_stats()[0]
+
+    def _rows_and_total(self, state: str, limit: int) -> tuple[list[dict[str, Any]], int]:
+        return self.store.list(state, limit), self.store.open_stats()[0]
 
     async def get_request(self, request: web.Request) -> web.Response:
         self.operator(request)
@@ -336,13 +374,19 @@ class Desk:
             operator = self.operator(request, changes=True)
             body = await self.json_body(request)
         kind, note = validate.answer(body)
-        row = await self.db(self.store.answer, request.match_info["rid"], kind, note, operator)
-        self.metrics.answered(row)
-        self.watch.notify(row)
-        log.info("answered", extra={"request_id": row["request_id"], "answer": kind, "operator": operator})
+        # Shielded: an operator's browser hanging up must not skip the metrics and the waiters' wake-up
+        # of an answer that committed.
+        row = await asyncio.shield(self._answer(request.match_info["rid"], kind, note, operator))
         if form:
             raise web.HTTPSeeOther("/")
         return web.json_response(self.public(row, self.store.clock()))
+
+    async def _answer(self, rid: str, kind: str, note: str, operator: str) -> dict[str, Any]:
+        row = await self.db(self.store.answer, rid, kind, note, operator)
+        self.metrics.answered(row)
+        self.watch.notify(row)
+        log.info("answered", extra={"request_id": row["request_id"], "answer": kind, "operator": operator})
+        return row
 
     async def answered(self, request: web.Request) -> web.Response:
         """GET /api/v1/answered?since=T&after_id=ID&limit=N: answered requests in answer order (label
@@ -353,7 +397,7 @@ class Desk:
         after_id = request.query.get("after_id", "")
         if after_id:
             validate.request_id(after_id)
-        limit = int(_number("limit", request.query.get("limit", "1000"), 1, 10000, integer=True))
+        limit = int(_number("limit", request.query.get("limit", "1000"), 1, MAX_ANSWERED_PAGE, integer=True))
         rows = await self.db(self.store.answered, since_f, after_id, limit)
         last = rows[-1] if rows else None
         cursor = None if last is None else {"since": last["answered_at"], "after_id": last["request_id"]}
@@ -491,10 +535,10 @@ def _number(name: str, text: str, lo: float, hi: float, *, integer: bool = False
     return value
 
 
-def list_etag(state: str, limit: int, keys: list[tuple[str, str]]) -> str:
-    """The weak ETag of a request list: its query and its rows' (request_id, state) in order. Weak:
-    two bodies with one tag differ only in `age_s`, which the page counts on by itself."""
-    h = hashlib.sha256(f"{state}\n{limit}\n".encode())
+def list_etag(state: str, limit: int, keys: list[tuple[str, str]], total: int) -> str:
+    """The weak ETag of a request list: its query, the open total and its rows' (request_id, state)
+    in order. Weak: two bodies with one tag differ only in `age_s`, which the page counts on by itself."""
+    h = hashlib.sha256(f"{state}\n{limit}\n{total}\n".encode())
     for rid, row_state in keys:
         h.update(f"{rid} {row_state}\n".encode())
     return f'W/"{h.hexdigest()[:32]}"'
@@ -518,7 +562,7 @@ def _answer_of(row: dict[str, Any]) -> dict[str, Any]:
 
 _STATUS = ((TooLarge, 413, "too_large"), (Unauthorized, 401, "unauthorized"), (Forbidden, 403, "forbidden"),
            (NotFound, 404, "not_found"), (Conflict, 409, "conflict"), (DatabaseError, 503, "database"),
-           (Overloaded, 503, "overloaded"), (InsightError, 400, "bad_request"))
+           (Overloaded, 503, "overloaded"), (TooMany, 429, "too_many"), (InsightError, 400, "bad_request"))
 
 
 def _errors(desk: Desk) -> Callable:
@@ -539,7 +583,7 @@ def _errors(desk: Desk) -> Callable:
             headers = {}
             if status == 401:
                 headers["WWW-Authenticate"] = 'Bearer realm="insight-desk"'
-            if status == 503:
+            if status in (429, 503):
                 headers["Retry-After"] = "1"
             if status >= 500:
                 log.warning("%s %s: %s", request.method, request.path, e)
@@ -565,6 +609,74 @@ async def _security_headers(request: web.Request, response: web.StreamResponse) 
         h.setdefault("Strict-Transport-Security", "max-age=31536000")
 
 
+ROBOT_ROUTE = re.compile(r"/api/v1/requests/[^/]+(/answer)?")
+DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def _split_host(value: str, default_port: int | None) -> tuple[str, int | None]:
+    """(hostname lowercased without brackets, port or `default_port`) of a Host header value."""
+    host, port = value.strip().lower(), default_port
+    m = re.fullmatch(r"(\[[^\]]*\]|[^:]*)(?::(\d{1,5}))?", host)
+    if m is None:
+        return host, port
+    if m.group(2):
+        port = int(m.group(2))
+    return m.group(1).strip("[]").rstrip("."), port
+
+
+def host_allowed(config: DeskConfig, hostname: str) -> bool:
+    """A Host a browser can only send for this desk: a loopback name, an address (DNS rebinding
+    needs a name of the attacker's), the host the desk is bound to, or one of --allowed-host."""
+    if hostname in ("localhost", config.host.lower().strip("[]")) or hostname.endswith(".localhost"):
+        return True
+    if hostname in (h.lower() for h in config.allowed_hosts):
+        return True
+    try:
+        ipaddress.ip_address(hostname)
+    except ValueError:
+        return False
+    return True
+
+
+def request_problem(config: DeskConfig, request: web.Request) -> InsightError | None:
+    """Forbidden for a request DNS rebinding or another site could have sent: a Host that is not
+    this desk's where the caller's identity is implicit (no operator tokens: the page and operator
+    API; no robot tokens: the robot API), or a state-changing request whose Origin (when present)
+    is not the Host it was sent to."""
+    host_header = request.headers.get("Host")
+    if request.method not in ("GET", "HEAD", "OPTIONS") and "Origin" in request.headers:
+        origin = request.headers["Origin"]
+        parts = urllib.parse.urlsplit(origin)
+        scheme = parts.scheme.lower()
+        want = _split_host(host_header or "", DEFAULT_PORTS.get(scheme))
+        try:
+            got = (parts.hostname or "", parts.port or DEFAULT_PORTS.get(scheme))
+        except ValueError:
+            got = ("", None)
+        if origin == "null" or scheme not in DEFAULT_PORTS or got != want:
+            return Forbidden("origin", f"this desk's own origin (Host {host_header!s:.80})", origin[:80])
+    if request.path in UNGUARDED or host_header is None:
+        return None
+    robot = ROBOT_ROUTE.fullmatch(request.path) is not None and (
+        request.method == "PUT" or request.path.endswith("/answer") and request.method == "GET")
+    implicit = config.robot_tokens is None if robot else config.operators is None
+    if implicit and not host_allowed(config, _split_host(host_header, None)[0]):
+        return Forbidden("host", "a loopback name or address, the desk's --host or an --allowed-host "
+                         "(no tokens configured: DNS rebinding guard)", host_header[:80])
+    return None
+
+
+def _origin_guard(desk: Desk) -> Callable:
+    @web.middleware
+    async def middleware(request: web.Request, handler: Callable) -> web.StreamResponse:
+        problem = request_problem(desk.config, request)
+        if problem is not None:
+            raise problem
+        return await handler(request)
+
+    return middleware
+
+
 DESK: web.AppKey[Desk] = web.AppKey("desk", Desk)
 
 
@@ -572,7 +684,8 @@ def make_app(store: Store, config: DeskConfig) -> web.Application:
     """The desk's aiohttp application over `store` (which the caller closes)."""
     desk = Desk(store, config)
     # aiohttp's own bound backs up Desk.body_bytes (a body without Content-Length).
-    app = web.Application(middlewares=[_errors(desk)], client_max_size=config.max_body_bytes)
+    app = web.Application(middlewares=[_errors(desk), _origin_guard(desk)],
+                          client_max_size=config.max_body_bytes)
     app[DESK] = desk
     rid = "{rid}"
     app.add_routes([
@@ -616,7 +729,9 @@ async def start(store: Store, config: DeskConfig) -> tuple[web.AppRunner, str]:
     """Serve `make_app(store, config)` on config.host:config.port (0: a free port): (runner, base URL).
     Stop with `await runner.cleanup()`."""
     app = make_app(store, config)
-    runner = web.AppRunner(app, access_log=None, shutdown_timeout=5.0)
+    # handler_cancellation: a long poll whose robot hung up is cancelled at once and frees its slot
+    # (aiohttp 3.9+ no longer cancels by default); writes shield what follows their commit.
+    runner = web.AppRunner(app, access_log=None, shutdown_timeout=5.0, handler_cancellation=True)
     await runner.setup()
     site = web.TCPSite(runner, config.host, config.port, ssl_context=ssl_context(config))
     await site.start()
@@ -629,7 +744,7 @@ async def start(store: Store, config: DeskConfig) -> tuple[web.AppRunner, str]:
 LOGIN_PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>INSIGHT desk: log in</title>
 <meta name="viewport" content="width=device-width, initial-scale=1">
-<link rel="stylesheet" href="/static/style.css"></head>
+<link rel="stylesheet" href="/static/desk.css"></head>
 <body class="login"><main><h1>INSIGHT help desk</h1>
 <form method="post" action="/login">
 <input type="hidden" name="csrf" value="{{csrf}}">
@@ -647,7 +762,9 @@ def run(config: DeskConfig, ready: Callable[[str], None] | None = None) -> int:
     import signal
 
     config.check()
-    store = Store(config.db, max_frame_bytes=config.max_frame_bytes)
+    store = Store(config.db, max_frame_bytes=config.max_frame_bytes,
+                  max_open_per_robot=config.max_open_per_robot,
+                  statement_timeout_s=config.statement_timeout_s)
 
     async def main() -> None:
         stop = asyncio.Event()

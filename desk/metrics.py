@@ -13,7 +13,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 from prometheus_client.core import GaugeMetricFamily
 
 MAX_MODEL_VERSIONS = 32  # distinct model_version label values; the rest are "other"
-ERROR_CAUSES = ("bad_request", "unauthorized", "forbidden", "not_found", "conflict", "too_large",
+ERROR_CAUSES = ("bad_request", "unauthorized", "forbidden", "not_found", "conflict", "too_large", "too_many",
                 "overloaded", "database", "internal")
 TIME_TO_ANSWER_BUCKETS = (1, 2, 5, 10, 20, 30, 60, 120, 300, 600, 1800, 3600)
 

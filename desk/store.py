@@ -37,6 +37,12 @@ from insight_desk.validate import NewRequest
 
 DEFAULT_DB = "sqlite:///insight-desk.sqlite3"
 DEFAULT_LIST, MAX_LIST = 200, 1000  # rows of one GET /api/v1/requests (past MAX_LIST: 400, field limit)
+# Rows of one page of answered requests (GET /api/v1/answered, Store.answered, label import --desk).
+MAX_ANSWERED_PAGE = 10_000
+DEFAULT_MAX_OPEN_PER_ROBOT = 8  # open requests one robot_id may hold (one more: 429)
+DEFAULT_STATEMENT_TIMEOUT_S = 30.0  # PostgreSQL: a statement running longer fails (DatabaseError)
+ANSWERS_CHUNK = 500  # ids per IN list of answers_of (SQLite's oldest builds allow 999 variables)
+MIN_SQLITE = (3, 35, 0)  # UPDATE ... RETURNING
 # Any constant of our own: replicas migrating at once serialise on it.
 MIGRATION_LOCK_KEY = 0x1D35C0DE
 
@@ -92,6 +98,10 @@ class DatabaseError(InsightError):
     """The database did not answer (HTTP 503); nothing was acknowledged."""
 
 
+class TooMany(InsightError):
+    """A robot already holds its bound of open requests (HTTP 429)."""
+
+
 def _row(values: Iterable[Any]) -> dict[str, Any]:
     row = dict(zip((*COLUMNS, "has_frame"), values))
     row["decisions"] = json.loads(row["decisions"])
@@ -105,6 +115,9 @@ class _Sqlite:
     errors: tuple[type[BaseException], ...] = (sqlite3.Error,)
 
     def __init__(self, path: str, create: bool = True):
+        if sqlite3.sqlite_version_info < MIN_SQLITE:
+            raise InsightError("db", f"SQLite >= {'.'.join(map(str, MIN_SQLITE))} (UPDATE ... RETURNING)",
+                               f"SQLite {sqlite3.sqlite_version}")
         if path in ("", ":memory:"):
             raise InsightError("db", "sqlite:///PATH of a file (every thread opens it)", f"sqlite:///{path}")
         self.path = Path(path)
@@ -124,12 +137,24 @@ class _Sqlite:
                                    isolation_level=None, check_same_thread=False)
         conn.execute("PRAGMA synchronous=FULL")  # a commit is on disk before the robot hears 201
         conn.execute("PRAGMA busy_timeout=30000")
-        st = os.stat(self.path)
-        if self.inode is not None and (st.st_dev, st.st_ino) != self.inode:
+        try:
+            self.guard()
+        except sqlite3.Error:
             conn.close()  # a new thread would otherwise write into a fresh, empty file
+            raise
+        return conn
+
+    def guard(self) -> None:
+        """Before every call: the file must still be the one the desk opened first (a stat). A thread
+        connected before the file was replaced or deleted would commit into the unlinked inode and
+        answer 201 for a request nobody will ever see."""
+        try:
+            st = os.stat(self.path)
+        except OSError as e:
+            raise sqlite3.OperationalError(f"{self.path}: {e.strerror}") from None
+        if self.inode is not None and (st.st_dev, st.st_ino) != self.inode:
             raise sqlite3.OperationalError(f"{self.path} was replaced under the desk")
         self.inode = self.inode or (st.st_dev, st.st_ino)
-        return conn
 
     def sql(self, text: str) -> str:
         return text
@@ -142,14 +167,7 @@ class _Sqlite:
                             (name,)).fetchone() is not None
 
     def ping(self, conn: Any) -> None:
-        # A file deleted or replaced under a running desk would take every later commit with it.
-        try:
-            st = os.stat(self.path)
-        except OSError as e:
-            raise sqlite3.OperationalError(f"{self.path}: {e.strerror}") from None
-        if self.inode is not None and (st.st_dev, st.st_ino) != self.inode:
-            raise sqlite3.OperationalError(f"{self.path} was replaced under the desk")
-        conn.execute("SELECT 1").fetchone()
+        conn.execute("SELECT 1").fetchone()  # _run has checked the file (guard)
 
     def broken(self, exc: BaseException) -> bool:
         return False
@@ -159,15 +177,28 @@ class _Postgres:
     name = "postgresql"
     real, blob = "DOUBLE PRECISION", "BYTEA"
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, statement_timeout_s: float = DEFAULT_STATEMENT_TIMEOUT_S):
         import psycopg
 
         self.psycopg = psycopg
         self.url = url
+        self.statement_timeout_s = statement_timeout_s
         self.errors = (psycopg.Error,)
 
     def connect(self) -> Any:
-        return self.psycopg.connect(self.url, autocommit=True, connect_timeout=5)
+        """A connection that cannot hang a desk thread for ever: a connect timeout, TCP keepalives (a
+        partitioned server is noticed in about a minute), a statement timeout (server side). Options
+        the URL sets itself are kept, ours appended."""
+        from psycopg.conninfo import conninfo_to_dict
+
+        given = conninfo_to_dict(self.url)
+        options = f"{given.get('options', '')} -c statement_timeout={round(self.statement_timeout_s * 1000)}"
+        return self.psycopg.connect(self.url, autocommit=True, connect_timeout=5, options=options.strip(),
+                                    keepalives=1, keepalives_idle=30, keepalives_interval=10,
+                                    keepalives_count=3)
+
+    def guard(self) -> None:
+        pass
 
     def sql(self, text: str) -> str:
         return text.replace("?", "%s")
@@ -192,11 +223,12 @@ def schema_expected() -> str:
             "and migrates it)")
 
 
-def _dialect(url: str, create: bool = True) -> _Sqlite | _Postgres:
+def _dialect(url: str, create: bool = True,
+             statement_timeout_s: float = DEFAULT_STATEMENT_TIMEOUT_S) -> _Sqlite | _Postgres:
     if url.startswith("sqlite:///"):
         return _Sqlite(url[len("sqlite:///"):], create)
     if url.startswith(("postgresql://", "postgres://")):
-        return _Postgres(url)
+        return _Postgres(url, statement_timeout_s)
     raise InsightError("db", "sqlite:///PATH or postgresql://user@host:port/db", url)
 
 
@@ -215,15 +247,23 @@ class Store:
     `migrate` True (the desk): create the database and apply the migrations it lacks. False (a
     reader such as label import): create and migrate nothing; refuse (InsightError, field `db`,
     naming the URL, its password redacted) a database without this desk's schema at the current
-    version; a database that does not answer is a DatabaseError as always."""
+    version; a database that does not answer is a DatabaseError as always.
+
+    `max_open_per_robot`: open requests one robot_id may hold; one more is TooMany (429).
+    `statement_timeout_s` (PostgreSQL): a statement running longer fails as DatabaseError."""
 
     def __init__(self, url: str = DEFAULT_DB, *, max_frame_bytes: int = validate.DEFAULT_MAX_FRAME_BYTES,
-                 clock: Callable[[], float] = time.time, migrate: bool = True):
+                 clock: Callable[[], float] = time.time, migrate: bool = True,
+                 max_open_per_robot: int = DEFAULT_MAX_OPEN_PER_ROBOT,
+                 statement_timeout_s: float = DEFAULT_STATEMENT_TIMEOUT_S):
         self.url = url
         self.max_frame_bytes = max_frame_bytes
+        self.max_open_per_robot = validate.integer("max_open_per_robot", max_open_per_robot, 1, 1_000_000)
+        if not 0.01 <= statement_timeout_s <= 3600:
+            raise InsightError("statement_timeout_s", "seconds in [0.01, 3600]", statement_timeout_s)
         self.clock = clock
         try:
-            self._db = _dialect(url, create=migrate)
+            self._db = _dialect(url, create=migrate, statement_timeout_s=statement_timeout_s)
         except InsightError as e:
             raise InsightError(e.field, e.expected, redact(str(e.got))) from None
         self._local = threading.local()
@@ -270,9 +310,14 @@ class Store:
         """fn(connection), with a database failure as DatabaseError (and a broken connection dropped,
         so the next call reconnects)."""
         try:
-            return fn(self._conn())
+            conn = self._conn()
+            self._db.guard()
+            return fn(conn)
         except InsightError:
             raise
+        except UnicodeError as e:  # text the database cannot encode: the caller's input, not a fault
+            raise InsightError("body", "valid Unicode text (no lone surrogates)",
+                               f"{type(e).__name__}: {e}") from None
         except self._db.errors as e:
             if self._db.broken(e):
                 self._drop()
@@ -363,13 +408,23 @@ class Store:
 
     def raise_request(self, req: NewRequest) -> tuple[dict[str, Any], bool]:
         """Commit a new request: (the row, True); the same id with the same content again (a retry):
-        (the stored row, False); the same id with different content: Conflict."""
+        (the stored row, False); the same id with different content: Conflict; a new request of a
+        robot_id that holds `max_open_per_robot` open ones already: TooMany (a retry of one of them
+        still answers). The count and the insert are two statements: replicas raising for one robot
+        at the same instant may pass the bound by one each (a robot raises one request at a time)."""
         if req.frame is not None:
             validate.jpeg(req.frame, self.max_frame_bytes)
         values = (req.request_id, req.robot_id, req.episode_id, req.step, req.probability, req.reason,
                   req.task, req.model_version, req.decisions_json, req.frame, self.clock())
 
         def go(conn: Any) -> tuple[dict[str, Any], bool, bytes | None]:
+            if self._get(conn, req.request_id) is None:
+                held = self._q(conn, "SELECT count(*) FROM requests WHERE state = 'open' AND robot_id = ?",
+                               (req.robot_id,)).fetchone()[0]
+                if held >= self.max_open_per_robot:
+                    raise TooMany("robot_id", f"at most {self.max_open_per_robot} open requests per robot "
+                                  "(answer or wait for the open ones)",
+                                  f"{req.robot_id[:80]!r} holds {held} open")
             cur = self._q(conn, "INSERT INTO requests (request_id, robot_id, episode_id, step, probability, "
                                 "reason, task, model_version, decisions, frame, raised_at, state, note) "
                                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'open', '') "
@@ -404,15 +459,18 @@ class Store:
         return row
 
     def answers_of(self, rids: Iterable[str]) -> dict[str, dict[str, Any]]:
-        """The answered requests among `rids` (one query: what the long-poll watcher rereads)."""
+        """The answered requests among `rids` (what the long-poll watcher rereads): one query per
+        ANSWERS_CHUNK ids, under every database's bound on bound variables."""
         rids = list(rids)
-        if not rids:
-            return {}
-        marks = ", ".join("?" * len(rids))
-        rows = self._run(lambda c: self._q(
-            c, f"SELECT {_SELECT} FROM requests WHERE state = 'answered' AND request_id IN ({marks})",
-            tuple(rids)).fetchall())
-        return {r["request_id"]: r for r in map(_row, rows)}
+        out: dict[str, dict[str, Any]] = {}
+        for i in range(0, len(rids), ANSWERS_CHUNK):
+            chunk = tuple(rids[i:i + ANSWERS_CHUNK])
+            marks = ", ".join("?" * len(chunk))
+            rows = self._run(lambda c, chunk=chunk, marks=marks: self._q(
+                c, f"SELECT {_SELECT} FROM requests WHERE state = 'answered' AND request_id IN ({marks})",
+                chunk).fetchall())
+            out.update((r["request_id"], r) for r in map(_row, rows))
+        return out
 
     def frame(self, rid: str) -> bytes | None:
         """The request's JPEG frame, None when it has none; NotFound when unknown."""
@@ -459,10 +517,15 @@ class Store:
         operator = validate.operator_name(operator)
 
         def go(conn: Any) -> tuple[bool, dict[str, Any] | None]:
-            cur = self._q(conn, "UPDATE requests SET state = 'answered', answer = ?, note = ?, "
-                                "answered_by = ?, answered_at = ? WHERE request_id = ? AND state = 'open'",
-                          (answer, note, operator, self.clock(), rid))
-            return cur.rowcount == 1, self._get(conn, rid)
+            # RETURNING: the row comes back from the statement that commits it, so a committed answer
+            # is never reported as refused because a later read failed.
+            won = self._q(conn, "UPDATE requests SET state = 'answered', answer = ?, note = ?, "
+                                "answered_by = ?, answered_at = ? WHERE request_id = ? AND state = 'open' "
+                                f"RETURNING {_SELECT}",
+                          (answer, note, operator, self.clock(), rid)).fetchone()
+            if won is not None:
+                return True, _row(won)
+            return False, self._get(conn, rid)
 
         won, row = self._run(go)
         if row is None:
@@ -485,7 +548,7 @@ class Store:
         tail = ""
         if limit is not None:
             tail = " LIMIT ?"
-            params.append(validate.integer("limit", limit, 1, 1_000_000))
+            params.append(validate.integer("limit", limit, 1, MAX_ANSWERED_PAGE))
         rows = self._run(lambda c: self._q(
             c, f"SELECT {_SELECT} FROM requests WHERE {' AND '.join(clauses)} "
                f"ORDER BY answered_at, request_id{tail}", tuple(params)).fetchall())
@@ -502,3 +565,19 @@ class Store:
     def ping(self) -> None:
         """DatabaseError unless the database answers a query now."""
         self._run(self._db.ping)
+
+    # --- retention ------------------------------------------------------------------------------
+
+    def prune(self, answered_before: float) -> dict[str, int]:
+        """Delete the requests answered before `answered_before` (epoch seconds), their frames with
+        them (one row each); never an open one. The counts: deleted, of them with_frame, and what
+        is left (open, answered)."""
+
+        def go(conn: Any) -> dict[str, int]:
+            rows = self._q(conn, "DELETE FROM requests WHERE state = 'answered' AND answered_at < ? "
+                                 "RETURNING frame IS NOT NULL", (float(answered_before),)).fetchall()
+            left = dict(self._q(conn, "SELECT state, count(*) FROM requests GROUP BY state").fetchall())
+            return {"deleted": len(rows), "with_frame": sum(bool(r[0]) for r in rows),
+                    "open": int(left.get("open", 0)), "answered": int(left.get("answered", 0))}
+
+        return self._run(go)
