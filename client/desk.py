@@ -16,9 +16,17 @@ marks it `rejected`, is counted in `stats.rejected`, logged once per cause and n
 neither is an answer: `wait_for_answer` and `poll_answer` return None for a request that was not
 answered, whatever the reason, so the robot stays in its safe state.
 
-Over `max_pending` unacknowledged requests, a new one is dropped (`stats.dropped`, state
-`dropped`) rather than growing without bound. Only the standard library is used (http.client,
-ssl, threading, json), so any robot's Python can carry it.
+Bounded everywhere: over `max_pending` unacknowledged requests, or over `max_pending_bytes` of
+their frames and decisions, a new one is dropped (`stats.dropped`, state `dropped`) rather than
+queued; one request that keeps failing (a desk answering 5xx to it) never holds up the others (the
+sender rotates the queue: each attempt goes to the next pending request). At most `max_watched`
+requests are polled for `poll_answer` (over it the longest-watched is no longer polled, counted in
+`stats.unwatched`; asking about it again watches it again); `forget(request)` stops watching
+(and sending) a request the robot no longer cares about. A desk that refuses a long poll as
+overloaded (503 naming `wait_s`: too many waiters) is asked with plain polls (`wait_s=0`, every
+`retry_s`) for a while. A reply whose `request_id` is not the request's is not taken (counted as
+unreachable). Only the standard library is used (http.client, ssl, threading, json), so any
+robot's Python can carry it.
 """
 
 from __future__ import annotations
@@ -55,6 +63,9 @@ log = logging.getLogger(__name__)
 
 # Statuses that mean "try again later", not "refused".
 _RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})
+PLAIN_POLL_S = 30.0  # after a long poll refused as overloaded: plain polls only, this long
+REQUEST_OVERHEAD_BYTES = 1024  # a request's ids, task and JSON, over its frame and decisions
+DECISION_BYTES = 48  # one [step, probability, help] entry as JSON, at most
 
 
 @dataclass(frozen=True)
@@ -76,8 +87,10 @@ class DeskStats:
     retries: int = 0  # PUT attempts after a request's first
     unreachable: int = 0  # attempts (PUT or answer poll) that got no usable reply: refused, timeout, 5xx
     rejected: int = 0  # requests the desk refused (bad token, bad request, conflict, too large)
-    dropped: int = 0  # requests not queued: over max_pending
+    dropped: int = 0  # requests not queued: over max_pending or max_pending_bytes
     answered: int = 0  # answers received
+    unwatched: int = 0  # requests no longer polled for poll_answer: over max_watched
+    plain_polls: int = 0  # long polls refused as overloaded (503 wait_s): plain polls for a while
 
 
 class DeskRequest:
@@ -93,6 +106,10 @@ class DeskRequest:
         self.answer: DeskAnswer | None = None
         self.attempts = 0
         self._body = body
+        frame = body.get("frame_jpeg")
+        # what it holds in memory while pending (frame as base64, decisions as JSON), at most
+        self.size = (REQUEST_OVERHEAD_BYTES + (len(frame) * 4 // 3 if frame else 0)
+                     + DECISION_BYTES * len(body.get("decisions") or ()))
         self._encoded: bytes | None = None  # built once, on the sender thread: every retry sends these bytes
         self._settled = threading.Event()  # acknowledged, rejected, dropped or closed
         self._answered = threading.Event()
@@ -121,6 +138,11 @@ def _text(name: str, value: object, limit: int, *, empty: bool) -> str:
         what = "a string" if empty else "a non-empty string"
         got = f"{len(value)} characters" if isinstance(value, str) and value else repr(value)[:80]
         raise InsightError(name, f"{what} of at most {limit} characters", got)
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as e:  # a lone surrogate: the desk cannot store it (nor JSON carry it)
+        raise InsightError(name, "text that encodes as UTF-8 (no lone surrogates)",
+                           f"{value[e.start]!r} at character {e.start}") from None
     return value
 
 
@@ -192,6 +214,16 @@ class _Reply:
         except ValueError:
             self.json = None
         self.raw = raw
+        self.retry = False  # a "try again later" status (_RETRY_STATUSES)
+
+    def field(self) -> str:
+        """The error's field ("" when none)."""
+        got = self.json.get("error") if isinstance(self.json, dict) else None
+        return str(got.get("field", "")) if isinstance(got, dict) else ""
+
+    def names(self, request_id: str) -> bool:
+        """The reply's body names `request_id` (a reply about another request is not taken)."""
+        return isinstance(self.json, dict) and self.json.get("request_id") == request_id
 
     def error(self) -> str:
         got = self.json.get("error") if isinstance(self.json, dict) else None
@@ -204,19 +236,23 @@ class DeskClient:
 
     def __init__(self, url: str, token: str | None = None, ca_file: str | None = None,
                  timeout_s: float = 2.0, retry_s: float = 0.5, max_pending: int = 1024,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES):
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, max_pending_bytes: int = 64 * 2**20,
+                 max_watched: int = 256):
         parts = urllib.parse.urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise InsightError("url", "http://HOST:PORT or https://HOST:PORT (the desk)", url)
         for name, v in (("timeout_s", timeout_s), ("retry_s", retry_s)):
             if not (isinstance(v, int | float) and 0 < v < math.inf):
                 raise InsightError(name, "a positive finite number of seconds", repr(v))
-        if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
-            raise InsightError("max_pending", "an integer >= 1", repr(max_pending))
+        for name, v in (("max_pending", max_pending), ("max_pending_bytes", max_pending_bytes),
+                        ("max_watched", max_watched)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InsightError(name, "an integer >= 1", repr(v))
         if token is not None and (not isinstance(token, str) or not token or any(c.isspace() for c in token)):
             raise InsightError("token", "a non-empty token without spaces, or None", "something else")
         self.url, self.timeout_s, self.retry_s = url, float(timeout_s), float(retry_s)
         self.max_pending, self.max_frame_bytes = max_pending, max_frame_bytes
+        self.max_pending_bytes, self.max_watched = max_pending_bytes, max_watched
         self._https = parts.scheme == "https"
         self._host, self._port = parts.hostname, parts.port or (443 if self._https else 80)
         self._prefix = parts.path.rstrip("/")
@@ -230,8 +266,10 @@ class DeskClient:
         self._causes: set[str] = set()  # logged once each
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._pending: deque[DeskRequest] = deque()  # unacknowledged, oldest first
-        self._watched: dict[str, DeskRequest] = {}  # acknowledged, polled for poll_answer
+        self._pending: deque[DeskRequest] = deque()  # unacknowledged; the next attempt's first
+        self._pending_bytes = 0  # their sizes (DeskRequest.size)
+        self._watched: dict[str, DeskRequest] = {}  # polled for poll_answer, longest-watched first
+        self._plain_until = -math.inf  # monotonic time until which answer polls are plain (wait_s=0)
         self._closed = threading.Event()
         self._sender = threading.Thread(target=self._send_loop, name="desk-sender", daemon=True)
         self._watcher = threading.Thread(target=self._watch_loop, name="desk-watcher", daemon=True)
@@ -261,15 +299,18 @@ class DeskClient:
         with self._wake:
             if self._closed.is_set():
                 self._settle(request, "closed", "the client is closed")
-            elif len(self._pending) >= self.max_pending:
-                self._stats.dropped += 1
-                self._settle(request, "dropped", f"over max_pending ({self.max_pending}) unacknowledged")
-                self._note_cause("dropped", request.error)
-            else:
+            elif self._queue(request):
                 self._stats.raised += 1
-                self._pending.append(request)
-                self._wake.notify_all()
         return request
+
+    def forget(self, request: DeskRequest) -> None:
+        """Stop polling `request` for `poll_answer`, and stop sending it if the desk has not yet
+        acknowledged it (it is then `closed`): the robot no longer waits for its answer (the
+        episode ended). An answer that already arrived stays in `request.answer`."""
+        with self._wake:
+            self._watched.pop(request.request_id, None)
+            if request.state == "pending" and self._unqueue(request):
+                self._settle(request, "closed", "forgotten before the desk acknowledged it")
 
     def poll_answer(self, request: DeskRequest) -> DeskAnswer | None:
         """The answer if it has arrived, else None; never blocks (the client's watcher thread
@@ -277,6 +318,10 @@ class DeskClient:
         if request.answer is None and request.state in ("pending", "acknowledged"):
             with self._wake:
                 if request.request_id not in self._watched:
+                    while len(self._watched) >= self.max_watched:  # the longest-watched: likeliest abandoned
+                        self._watched.pop(next(iter(self._watched)))
+                        self._stats.unwatched += 1
+                        self._note_cause("no longer polled", f"over max_watched ({self.max_watched})")
                     self._watched[request.request_id] = request
                     self._wake.notify_all()
         return request.answer
@@ -294,7 +339,6 @@ class DeskClient:
                 break
             if not request.acknowledged:
                 if request.state != "pending":  # rejected, dropped, closed: no answer will come
-                    self._closed.wait(left)
                     break
                 request._settled.wait(left)
                 continue
@@ -315,7 +359,9 @@ class DeskClient:
                 t.join(timeout_s)
         with self._wake:
             while self._pending:
-                self._settle(self._pending.popleft(), "closed", "closed before the desk acknowledged it")
+                request = self._pending[0]
+                self._unqueue(request)
+                self._settle(request, "closed", "closed before the desk acknowledged it")
 
     def __enter__(self) -> DeskClient:
         return self
@@ -326,7 +372,8 @@ class DeskClient:
     # -- HTTP ----------------------------------------------------------------------------------
 
     def _call(self, method: str, path: str, body: bytes | None, timeout_s: float) -> _Reply | None:
-        """One request; None when the desk could not be reached (counted in `unreachable`)."""
+        """One request; None when the desk could not be reached (counted in `unreachable`), a
+        reply with `retry` set when it answered "try again later" (5xx, 429: also counted)."""
         cls = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
         kwargs = {"context": self._ssl} if self._https else {}
         conn = cls(self._host, self._port, timeout=timeout_s, **kwargs)
@@ -341,7 +388,7 @@ class DeskClient:
             conn.close()
         if reply.status in _RETRY_STATUSES:
             self._unreachable(reply.error())
-            return None
+            reply.retry = True
         return reply
 
     def _unreachable(self, why: str) -> None:
@@ -360,6 +407,31 @@ class DeskClient:
         request.state, request.error = state, error
         request._settled.set()
 
+    def _queue(self, request: DeskRequest) -> bool:
+        """Queue `request` for the sender, or drop it over the bounds (callers hold the lock)."""
+        if len(self._pending) >= self.max_pending:
+            why = f"over max_pending ({self.max_pending}) unacknowledged"
+        elif self._pending_bytes + request.size > self.max_pending_bytes:
+            why = f"over max_pending_bytes ({self.max_pending_bytes}) of unacknowledged requests"
+        else:
+            self._pending.append(request)
+            self._pending_bytes += request.size
+            self._wake.notify_all()
+            return True
+        self._stats.dropped += 1
+        self._settle(request, "dropped", why)
+        self._note_cause("dropped", why.split(" (")[0])
+        return False
+
+    def _unqueue(self, request: DeskRequest) -> bool:
+        """Take `request` off the queue; False when it was not on it (callers hold the lock)."""
+        try:
+            self._pending.remove(request)
+        except ValueError:
+            return False
+        self._pending_bytes -= request.size
+        return True
+
     # -- raising (the sender thread) ----------------------------------------------------------
 
     def _send_loop(self) -> None:
@@ -370,21 +442,28 @@ class DeskClient:
                 if self._closed.is_set():
                     return
                 request = self._pending[0]
-            if not self._put(request):  # the desk is unreachable: wait, then the same request again
+            if not self._put(request):  # not acknowledged nor refused: wait, then the NEXT request
+                with self._wake:  # (one the desk keeps failing on never holds up the others)
+                    if self._pending and self._pending[0] is request:
+                        self._pending.rotate(-1)
                 self._closed.wait(self.retry_s)
 
     def _put(self, request: DeskRequest) -> bool:
-        """One PUT of the oldest pending request; False when the desk could not be reached."""
+        """One PUT of a pending request; False when the desk could not be reached or answered
+        "try again later" (or with a reply about another request)."""
         with self._lock:
             if request.attempts:
                 self._stats.retries += 1
             request.attempts += 1
         reply = self._call("PUT", f"/api/v1/requests/{request.request_id}", request.encoded(), self.timeout_s)
-        if reply is None:
+        if reply is None or reply.retry:
+            return False
+        if reply.status in (200, 201) and not reply.names(request.request_id):
+            self._unreachable(f"a reply about another request: {reply.error()}")
             return False
         with self._wake:
-            if self._pending and self._pending[0] is request:
-                self._pending.popleft()
+            if not self._unqueue(request):  # forgotten (or closed) meanwhile
+                return True
             if reply.status in (200, 201):
                 self._stats.acknowledged += 1
                 self._settle(request, "acknowledged")
@@ -398,22 +477,35 @@ class DeskClient:
     # -- answers ------------------------------------------------------------------------------
 
     def _poll(self, request: DeskRequest, wait_s: float) -> bool:
-        """One (long) poll for the answer; False when the desk could not be reached."""
+        """One (long) poll for the answer; False when the desk could not be reached. A long poll
+        the desk refuses as overloaded (503 naming wait_s) makes the next PLAIN_POLL_S of polls
+        plain ones (wait_s=0)."""
+        if time.monotonic() < self._plain_until:
+            wait_s = 0.0
         reply = self._call("GET", f"/api/v1/requests/{request.request_id}/answer?wait_s={wait_s:.3f}", None,
                            wait_s + self.timeout_s)
         if reply is None:
             return False
+        if reply.retry:
+            if reply.status == 503 and reply.field() == "wait_s" and wait_s > 0:
+                with self._lock:
+                    self._plain_until = time.monotonic() + PLAIN_POLL_S
+                    self._stats.plain_polls += 1
+                    self._note_cause("long polls refused (too many waiters), polling plainly", "HTTP 503")
+            return False
         body = reply.json if isinstance(reply.json, dict) else {}
+        if reply.status == 200 and not reply.names(request.request_id):
+            self._unreachable(f"an answer about another request: {reply.error()}")
+            return False
         if reply.status == 200 and body.get("state") == "answered":
             self._answered(request, body)
         elif reply.status == 404:  # the desk lost it (a new database): raise it again, same id
             with self._wake:
                 if request.state == "acknowledged":
-                    request.state = "pending"
                     request._settled.clear()
-                    self._pending.append(request)
-                    self._note_cause("request unknown to the desk, raised again", "HTTP 404")
-                    self._wake.notify_all()
+                    request.state = "pending"
+                    if self._queue(request):  # within max_pending, or dropped like a new one
+                        self._note_cause("request unknown to the desk, raised again", "HTTP 404")
         elif reply.status != 200:
             with self._lock:
                 self._note_cause("answer poll refused", reply.error())
