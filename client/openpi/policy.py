@@ -17,8 +17,11 @@ episode: step indices restart at 0), `insight_task` and `insight_frame_jpeg` (th
 desk request carries); they are removed before the inner policy sees the observation.
 
 With `desk` (an `insight_client.desk.DeskClient`), a help decision raises a request with the help
-desk and the reply says where it stands and what the person answered (`DeskGate`, DESK_FIELDS);
-while the request is open the chunk stays withheld.
+desk and the reply says where it stands and what the person answered (`DeskGates`, DESK_FIELDS);
+while the request is open, refused, or answered *take_over* / *abort*, the chunk stays withheld;
+a *resume* answer releases the chunk of the step that delivers it. The desk state is per
+(robot_id, episode_id) and shared by every connection (`for_connection`), so a reconnect mid-wait
+keeps withholding.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from typing import Any, Protocol
 from insight_client.decision import HelpDecision
 from insight_client.desk import DeskClient, check_frame
 from insight_client.openpi.contract import OPENPI_KEYS, openpi_request
-from insight_client.openpi.desk_gate import DESK_FIELDS, DeskGate
+from insight_client.openpi.desk_gate import DESK_FIELDS, DeskGate, DeskGates
 from insight_client.payload import top_k_request
 from insight_client.proto.insight.v1 import help_pb2 as pb
 from insight_core.errors import InsightError
@@ -80,10 +83,14 @@ class HelpGatedPolicy:
 
     def __init__(self, policy: Any, client: Decides, robot_id: str = "robot",
                  tokens: Callable[[], Mapping[str, Any]] | None = None,
-                 metadata: Mapping[str, Any] | None = None, desk: DeskClient | None = None):
+                 metadata: Mapping[str, Any] | None = None, desk: DeskClient | None = None,
+                 desk_gates: DeskGates | None = None):
         self._policy, self._client, self._tokens = policy, client, tokens
-        self.desk = desk  # shared by every connection; each gets its own DeskGate
-        self._gate = DeskGate(desk) if desk is not None else None
+        self.desk = desk  # shared by every connection, and so is the episodes' desk state
+        if desk is not None and desk_gates is None:
+            desk_gates = DeskGates(desk)
+        self.desk_gates = desk_gates
+        self._gate = DeskGate(desk_gates) if desk_gates is not None else None
         self.robot_id = robot_id  # default when the observation names none
         self._metadata = dict(metadata if metadata is not None else getattr(policy, "metadata", {}) or {})
         self._episode = uuid.uuid4().hex[:12]
@@ -96,9 +103,10 @@ class HelpGatedPolicy:
 
     def for_connection(self) -> HelpGatedPolicy:
         """A wrapper with its own episode state over the same policy and client (the openpi server
-        gives each websocket connection one: a bad frame on one never affects another)."""
+        gives each websocket connection one: a bad frame on one never affects another); the desk
+        state of each (robot_id, episode_id) is shared with every other connection."""
         return HelpGatedPolicy(self._policy, self._client, self.robot_id, self._tokens, self._metadata,
-                               self.desk)
+                               self.desk, self.desk_gates)
 
     def infer(self, obs: dict) -> dict:
         obs = dict(obs)
@@ -133,7 +141,8 @@ class HelpGatedPolicy:
         return out
 
     def reset(self) -> None:
-        """A new episode (fresh id, step 0) and the inner policy's reset."""
+        """A new episode (fresh id, step 0) and the inner policy's reset; the episode left ends
+        (its desk state dropped, its request no longer watched)."""
         self._episode, self._step = uuid.uuid4().hex[:12], 0
         if self._gate is not None:
             self._gate.reset()
