@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 from insight_core.errors import InsightError
+from insight_desk.store import MAX_ANSWERED_PAGE  # standard library only (psycopg is imported lazily)
 
 COLUMNS = ("robot_id", "episode_id", "first_step", "last_step", "help")
 _BOOL = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
@@ -108,7 +109,7 @@ def _import(args: argparse.Namespace) -> int:
 
 
 NAMED_MAX = 100  # requests not in the recordings named in the output (all counted)
-DESK_PAGE = 10_000  # answered requests read per query
+DESK_PAGE = MAX_ANSWERED_PAGE  # answered requests read per query: the desk's own page bound
 
 
 def desk_labels(rows: list[dict]) -> list:
