@@ -1,7 +1,7 @@
 """A real help desk (`insight_desk.app` over a SQLite file) served from a background thread, for
 the SDK and flywheel tests: start it on a chosen port (a desk that comes up after the robot
-raised), stop it, start it again on the same database; and an operator that answers through the
-desk's HTTP API with its token."""
+raised), stop it, start it again on the same database, with any DeskConfig bound (max_waiters,
+max_open_per_robot, ...); and an operator that answers through the desk's HTTP API with its token."""
 
 from __future__ import annotations
 
@@ -22,8 +22,10 @@ class DeskThread:
     """`insight_desk.app.start` on 127.0.0.1:`port` in its own event loop thread."""
 
     def __init__(self, db: Path, port: int = 0, *, robot_tokens: tuple[str, ...] = (ROBOT_TOKEN,),
-                 operators: dict[str, str] | None = None, tls: tuple[Path, Path] | None = None):
+                 operators: dict[str, str] | None = None, tls: tuple[Path, Path] | None = None,
+                 **config: Any):
         self.db, self.port, self.tls = f"sqlite:///{db}", port, tls
+        self.config = config  # more DeskConfig fields (max_waiters=1, max_open_per_robot=1, ...)
         self.robot_tokens = robot_tokens
         self.operators = {OPERATOR_TOKEN: OPERATOR} if operators is None else operators
         self.url = ""
@@ -41,11 +43,12 @@ class DeskThread:
         def main() -> None:
             asyncio.set_event_loop(loop)
             try:
-                self._store = Store(self.db)
+                store_bounds = ("max_frame_bytes", "max_open_per_robot")  # the Store enforces these
+                self._store = Store(self.db, **{k: v for k, v in self.config.items() if k in store_bounds})
                 config = DeskConfig(db=self.db, port=self.port, robot_tokens=self.robot_tokens,
                                     operators=self.operators,
                                     tls_cert=str(self.tls[0]) if self.tls else None,
-                                    tls_key=str(self.tls[1]) if self.tls else None)
+                                    tls_key=str(self.tls[1]) if self.tls else None, **self.config)
                 self._runner, self.url = loop.run_until_complete(start(self._store, config))
                 self.port = int(self.url.rsplit(":", 1)[1])
             except BaseException as e:  # reported by start()

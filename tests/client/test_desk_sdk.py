@@ -43,6 +43,16 @@ def decision(step: int = 3, probability: float | None = 0.91, reason: str = "mod
                         model_version="v-test")
 
 
+def returns(fn, timeout_s: float = 60.0):
+    """fn()'s result, asserting it returned well within timeout_s (not after a long wait of its own)."""
+    got: list = []
+    t = threading.Thread(target=lambda: got.append(fn()), daemon=True)
+    t.start()
+    t.join(timeout_s)
+    assert not t.is_alive() and got, "it did not return"
+    return got[0]
+
+
 @pytest.fixture
 def desk(tmp_path):
     with DeskThread(tmp_path / "desk.sqlite3") as d:
@@ -121,7 +131,8 @@ def test_a_bad_token_is_counted_as_rejected_and_never_answers(desk):
         request = c.raise_help(decision())
         until(lambda: request.state == "rejected", what="the refusal")
         assert "HTTP 401" in request.error and "authorization" in request.error
-        assert c.wait_for_answer(request, 0.2) is None and c.poll_answer(request) is None
+        assert returns(lambda: c.wait_for_answer(request, 600)) is None  # at once: no answer will come
+        assert c.poll_answer(request) is None
         time.sleep(0.3)  # give a (wrong) retry the chance to happen
         stats = c.stats
         assert (stats.rejected, stats.acknowledged, stats.retries, request.attempts) == (1, 0, 0, 1)
@@ -210,6 +221,8 @@ def test_https_with_a_ca_file(tmp_path):
 def test_bad_settings_are_refused():
     for kwargs, field in [({"url": "ftp://desk"}, "url"), ({"url": "http://h:1", "retry_s": 0}, "retry_s"),
                           ({"url": "http://h:1", "max_pending": 0}, "max_pending"),
+                          ({"url": "http://h:1", "max_pending_bytes": 0}, "max_pending_bytes"),
+                          ({"url": "http://h:1", "max_watched": True}, "max_watched"),
                           ({"url": "http://h:1", "ca_file": "ca.pem"}, "ca_file"),
                           ({"url": "http://h:1", "token": "two words"}, "token")]:
         with pytest.raises(InsightError) as e:
@@ -251,3 +264,116 @@ def test_the_integration_doc_desk_loop_runs_as_pasted(sidecar, tmp_path):
     resumed = [int(n) for n, what in lines if what == f"resume by {OPERATOR}"]
     assert resumed == answered != []  # the sidecar asked for help at least once, and the desk answered
     assert all(what in ("proceed", f"resume by {OPERATOR}") for _, what in lines)
+
+
+def test_a_lone_surrogate_is_refused_at_raise_time_naming_the_field(client):
+    for kwargs, field in [({"task": "cam \udcff"}, "task"), ({"robot_id": "arm-\ud800"}, "robot_id"),
+                          ({"episode_id": "\udcff"}, "episode_id"),
+                          ({"model_version": "v\udcff"}, "model_version")]:
+        with pytest.raises(InsightError) as e:
+            client.raise_help(decision(), **kwargs)
+        assert e.value.field == field and "surrogate" in str(e.value), kwargs
+    assert client.stats.raised == 0
+
+
+def test_a_request_the_desk_keeps_putting_off_does_not_hold_up_the_next(tmp_path):
+    """arm-1 holds its one open request (max_open_per_robot=1): its next one gets 429 on every
+    attempt; arm-2's request, queued behind it, is acknowledged all the same."""
+    with DeskThread(tmp_path / "desk.sqlite3", max_open_per_robot=1) as desk, \
+            DeskClient(desk.url, token=ROBOT_TOKEN, retry_s=0.05) as c:
+        first = c.raise_help(decision(step=1))
+        until(lambda: first.acknowledged, what="the first request")
+        stuck = c.raise_help(decision(step=2))
+        until(lambda: stuck.attempts >= 2, what="the stuck request's retries")
+        other = c.raise_help(decision(step=3), robot_id="arm-2")
+        until(lambda: other.acknowledged, what="the next request, past the stuck one")
+        assert stuck.state == "pending" and c.stats.unreachable >= 2 and c.stats.rejected == 0
+        answer(desk.url, first.request_id, "resume")
+        until(lambda: stuck.acknowledged, what="the stuck request once its robot's slot is free")
+        assert {r["request_id"] for r in open_requests(desk.url)} == {stuck.request_id, other.request_id}
+
+
+def test_the_watched_set_is_capped_and_asking_again_watches_again(desk):
+    with DeskClient(desk.url, token=ROBOT_TOKEN, retry_s=0.05, max_watched=2) as c:
+        rs = [c.raise_help(decision(step=i)) for i in range(3)]
+        until(lambda: all(r.acknowledged for r in rs), what="three acknowledgments")
+        assert [c.poll_answer(r) for r in rs] == [None, None, None]
+        assert c.stats.unwatched == 1 and set(c._watched) == {rs[1].request_id, rs[2].request_id}
+        answer(desk.url, rs[0].request_id, "abort")
+        until(lambda: c.poll_answer(rs[0]) is not None, what="the answer of the request asked about again")
+        assert c.stats.unwatched == 2 and rs[1].request_id not in c._watched
+        c.forget(rs[2])  # the robot no longer waits for it: not polled any more, still at the desk
+        assert c._watched == {} and rs[2].state == "acknowledged"
+        assert len(open_requests(desk.url)) == 2
+
+
+def test_forget_a_pending_request_and_it_is_never_sent(tmp_path):
+    port = free_port()
+    with DeskClient(f"http://127.0.0.1:{port}", token=ROBOT_TOKEN, retry_s=0.05) as c:
+        gone = c.raise_help(decision(step=1))
+        c.forget(gone)
+        assert gone.state == "closed" and "forgotten" in gone.error
+        assert returns(lambda: c.wait_for_answer(gone, 600)) is None
+        kept = c.raise_help(decision(step=2))
+        with DeskThread(tmp_path / "desk.sqlite3", port) as desk:
+            until(lambda: kept.acknowledged, what="the kept request")
+            assert [r["request_id"] for r in open_requests(desk.url)] == [kept.request_id]
+
+
+def test_over_max_pending_bytes_a_request_is_dropped():
+    frame = JPEG[:4] + b"\x00" * 100_000  # ~134 KB as base64
+    with DeskClient(f"http://127.0.0.1:{free_port()}", retry_s=0.05, max_pending_bytes=200_000) as c:
+        kept = c.raise_help(decision(step=0), frame_jpeg=frame)
+        dropped = c.raise_help(decision(step=1), frame_jpeg=frame)
+        small = c.raise_help(decision(step=2))  # a frameless request still fits
+        assert (kept.state, dropped.state, small.state) == ("pending", "dropped", "pending")
+        assert "max_pending_bytes" in dropped.error and c.stats.dropped == 1
+        assert returns(lambda: c.wait_for_answer(dropped, 600)) is None
+
+
+def test_a_request_the_desk_lost_is_raised_again_only_within_max_pending(tmp_path):
+    """The desk restarts on a new database (it lost the request: 404): the client raises it again,
+    unless max_pending unacknowledged requests are queued already: then it is dropped."""
+    first = DeskThread(tmp_path / "one.sqlite3").start()
+    port = first.port
+    with DeskClient(first.url, token=ROBOT_TOKEN, retry_s=0.05, max_pending=1) as c:
+        lost = c.raise_help(decision(step=1))
+        until(lambda: lost.acknowledged, what="the acknowledgment")
+        first.stop()
+        with DeskThread(tmp_path / "two.sqlite3", port, max_open_per_robot=1) as desk:
+            held = c.raise_help(decision(step=2))
+            until(lambda: held.acknowledged, what="arm-1's one open request on the new desk")
+            stuck = c.raise_help(decision(step=3))  # 429 on every attempt: the queue is full
+            until(lambda: stuck.attempts >= 1, what="an attempt")
+            assert returns(lambda: c.wait_for_answer(lost, 600)) is None
+            assert lost.state == "dropped" and "max_pending" in lost.error
+            assert stuck.state == "pending"
+            assert [r["request_id"] for r in open_requests(desk.url)] == [held.request_id]
+
+
+def test_a_long_poll_refused_for_too_many_waiters_falls_back_to_plain_polls(tmp_path):
+    """max_waiters=1 and another robot's long poll holds the slot: the client's long poll gets 503
+    (wait_s), it polls plainly and gets the answer while that long poll still holds the slot."""
+    with DeskThread(tmp_path / "desk.sqlite3", max_waiters=1) as desk, \
+            DeskClient(desk.url, token=ROBOT_TOKEN, retry_s=0.05) as c:
+        held, mine = c.raise_help(decision(step=1)), c.raise_help(decision(step=2))
+        until(lambda: held.acknowledged and mine.acknowledged, what="two acknowledgments")
+        def hold() -> None:  # until this long poll holds the slot (a probe may hold it a moment)
+            while call(f"{desk.url}/api/v1/requests/{held.request_id}/answer?wait_s=30",
+                       token=ROBOT_TOKEN)[0] == 503:
+                pass
+
+        slot = threading.Thread(target=hold, daemon=True)
+        slot.start()
+        probe = f"{desk.url}/api/v1/requests/{mine.request_id}/answer?wait_s=0.1"
+        until(lambda: call(probe, token=ROBOT_TOKEN)[0] == 503, what="the only long-poll slot taken")
+        got: list = []
+        waiter = threading.Thread(target=lambda: got.append(c.wait_for_answer(mine, 60)), daemon=True)
+        waiter.start()
+        until(lambda: c.stats.plain_polls >= 1, what="the refused long poll")
+        answer(desk.url, mine.request_id, "resume", "plain")
+        waiter.join(60)
+        assert got and got[0] is not None and (got[0].answer, got[0].note) == ("resume", "plain")
+        assert slot.is_alive()  # the answer came by a plain poll, not after the slot freed
+        answer(desk.url, held.request_id, "abort")
+        slot.join(60)
