@@ -602,7 +602,9 @@ async def _security_headers(request: web.Request, response: web.StreamResponse) 
     h.setdefault("Content-Security-Policy", CSP)
     h.setdefault("X-Content-Type-Options", "nosniff")
     h.setdefault("X-Frame-Options", "DENY")
-    h.setdefault("Referrer-Policy", "no-referrer")
+    # same-origin, not no-referrer: under no-referrer a browser's own form POSTs carry Origin: null,
+    # which the Origin check must refuse (another site can send null too); nothing leaves for others.
+    h.setdefault("Referrer-Policy", "same-origin")
     if not request.path.startswith("/static/"):
         h.setdefault("Cache-Control", "no-store")
     if request.secure:

@@ -181,7 +181,7 @@
     card.li.classList.toggle("stale", age > 60);
   }
 
-  function renderOpen(requests, fetchedAt) {
+  function renderOpen(requests, fetchedAt, total) {
     const seen = new Set();
     requests.forEach((request, i) => {
       seen.add(request.request_id);
@@ -203,9 +203,12 @@
       removeCard(id);
     }
     const count = cards.size;
-    el("open-count").textContent = String(count);
+    // The desk sends at most one page of open requests; `open_total` counts them all ("200 of 950").
+    const all = Number.isInteger(total) && total > count ? total : count;
+    el("open-count").textContent = all > count ? `${count} of ${all}` : String(count);
+    el("open-count").title = all > count ? `showing the oldest ${count} of ${all} open requests` : "";
     el("empty").hidden = count > 0;
-    document.title = count ? `(${count}) INSIGHT help desk` : "INSIGHT help desk";
+    document.title = all ? `(${all}) INSIGHT help desk` : "INSIGHT help desk";
     if ((selectedId === null || !cards.has(selectedId)) && count) {
       select(openList.firstElementChild.dataset.requestId, false);
     }
@@ -380,7 +383,7 @@
       } else {
         if (status !== 200 || !body || !Array.isArray(body.requests)) throw new Error(errorText(body));
         openFetchedAt = Date.now();
-        renderOpen(body.requests, openFetchedAt);
+        renderOpen(body.requests, openFetchedAt, body.open_total);
         openTag = etag;
       }
       if (Date.now() - lastAnsweredFetch >= ANSWERED_EVERY_MS) {

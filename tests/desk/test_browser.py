@@ -502,3 +502,29 @@ def test_the_resumed_step_of_a_real_robot_lands_as_a_label(desk: Desk, model, tm
     assert [(lab.robot_id, lab.episode_id, lab.first_step, lab.last_step, lab.help, lab.labeller, lab.outcome)
             for lab in labels] == [(ROBOT_ID, EPISODE_ID, step, step, False, "desk:ada", "")]
     assert sdk.stats.rejected == 0 and sdk.stats.answered == 1, sdk.stats
+
+
+def test_the_page_says_how_many_are_open_past_its_page(desk: Desk) -> None:
+    """The desk lists at most 200 open requests; with more open the count reads "200 of N" (the
+    list reply's open_total), and the title counts them all."""
+    total = 203
+    for n in range(total):
+        body = {"robot_id": f"arm-{n:03d}", "episode_id": "ep-1", "step": 3, "reason": "model",
+                "decisions": [[3, 0.9, 1]]}
+        status, reply = call(desk, "PUT", f"/api/v1/requests/{secrets.token_hex(16)}", desk.robot_token,
+                             body)
+        assert status == 201, reply
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page()
+            page.goto(f"{desk.url}/login")
+            page.get_by_label("Operator token").fill(desk.operators["ada"])
+            page.get_by_role("button", name="Log in").click()
+            page.wait_for_url(f"{desk.url}/")
+            sync_api.expect(page.locator("#open-count")).to_have_text(f"200 of {total}",
+                                                                      timeout=LIVE_S * 1000)
+            assert page.locator("#open li.request").count() == 200
+            assert page.title().startswith(f"({total})")
+        finally:
+            browser.close()

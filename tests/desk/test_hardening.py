@@ -85,7 +85,8 @@ def test_a_cross_origin_write_is_refused(open_desk: DeskThread) -> None:
     h = Http(base)
     rid = new_id()
     assert h.put(rid, body(), token=None).status == 201
-    h.call("GET", "/")
+    # same-origin: the page's own form POSTs carry its Origin (under no-referrer they would send null)
+    assert h.call("GET", "/").headers["Referrer-Policy"] == "same-origin"
     csrf = h.call("GET", "/api/v1/session").json["csrf"]
     port = urllib.parse.urlsplit(base).port
     # (the scheme is not compared: behind a TLS-terminating proxy the desk itself sees http)
