@@ -150,8 +150,10 @@ class DeskGates:
                 return {**fields(request), "insight_help": True}  # still open: withheld
         if decision.help:
             return self._raise(ep, decision, robot_id, episode_id, task, frame_jpeg)
-        if ep.error or (request is not None and not ep.delivered):  # refused, dropped, not raised
-            return {**fields(request, ep.error), "insight_help": True}
+        if ep.error:  # the last help step's request could not be raised
+            return {**not_raised(ep.error), "insight_help": True}
+        if request is not None and not ep.delivered:  # refused, dropped, closed
+            return {**fields(request), "insight_help": True}
         return fields(request)  # nothing unresolved: the step's own decision stands
 
     def _raise(self, ep: Episode, decision: HelpDecision, robot_id: str, episode_id: str, task: str,
@@ -166,7 +168,7 @@ class DeskGates:
             if ep.request is not None:
                 self.desk.forget(ep.request)
             ep.request, ep.delivered, ep.error = None, False, f"not raised: {e}"
-            return {**fields(None, ep.error), "insight_desk_state": "rejected", "insight_help": True}
+            return {**not_raised(ep.error), "insight_help": True}
         if ep.request is not None:
             self.desk.forget(ep.request)
         ep.request, ep.delivered, ep.error = request, False, ""
@@ -194,6 +196,11 @@ class DeskGate:
             self.gates.end(self.key)
         self.key = key
         return self.gates.step(decision, robot_id, episode_id, task, frame_jpeg)
+
+
+def not_raised(error: str) -> dict[str, Any]:
+    """The fields of a help step whose request could not be raised (withheld, never proceed)."""
+    return {**fields(None, error), "insight_desk_state": "rejected"}
 
 
 def fields(request: DeskRequest | None, error: str = "") -> dict[str, Any]:

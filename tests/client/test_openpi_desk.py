@@ -326,3 +326,18 @@ def test_the_gates_are_bounded_and_never_evict_an_unresolved_episode():
         assert request_c.state == "closed" and ("r3", "c") not in gates._episodes
         with pytest.raises(InsightError):
             DeskGates(dc, max_episodes=0)
+
+
+def test_a_request_the_client_refuses_is_withheld_with_the_reason():
+    """An episode id the desk cannot take (a lone surrogate: no database stores it) raises
+    nothing: every step of the episode is withheld, `insight_desk_error` naming the field."""
+    with DeskClient(f"http://127.0.0.1:{free_port()}", token=ROBOT_TOKEN, retry_s=0.05) as dc:
+        gate = DeskGate(DeskGates(dc))
+        episode = "ep-\udcff"
+        for help_ in (True, False, True):
+            r = gate.step(gate_decision(help_, "arm", episode), "arm", episode, "task", None)
+            got = (r["insight_help"], r["insight_desk_state"], r["insight_desk_request"])
+            assert got == (True, "rejected", ""), r
+            error = r["insight_desk_error"]
+            assert error.startswith("not raised: episode_id") and "surrogate" in error
+        assert dc.stats.raised == 0
