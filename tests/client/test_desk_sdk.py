@@ -377,3 +377,48 @@ def test_a_long_poll_refused_for_too_many_waiters_falls_back_to_plain_polls(tmp_
         assert slot.is_alive()  # the answer came by a plain poll, not after the slot freed
         answer(desk.url, held.request_id, "abort")
         slot.join(60)
+
+
+def test_a_reply_about_another_request_is_never_taken():
+    """A server on loopback (a misrouting proxy, say) that acknowledges and answers naming another
+    request id: the acknowledgment is not taken while it names another id, and neither is the
+    answer: the robot stays stopped."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    seen: dict[str, str] = {}
+
+    class Misrouting(BaseHTTPRequestHandler):
+        def reply(self, body: dict) -> None:
+            data = json.dumps(body).encode()
+            self.send_response(201 if self.command == "PUT" else 200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        def do_PUT(self) -> None:
+            self.rfile.read(int(self.headers["Content-Length"]))
+            rid = self.path.rsplit("/", 1)[1]
+            puts = seen.setdefault(rid, "")
+            seen[rid] = puts + "p"
+            self.reply({"request_id": rid if len(seen[rid]) > 2 else "f" * 32, "state": "open"})
+
+        def do_GET(self) -> None:
+            self.reply({"state": "answered", "request_id": "f" * 32, "answer": "resume", "note": "",
+                        "answered_by": "someone", "answered_at": 1.0})
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Misrouting)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with DeskClient(f"http://127.0.0.1:{server.server_port}", retry_s=0.05) as c:
+            request = c.raise_help(decision())
+            until(lambda: request.acknowledged, what="the acknowledgment naming the request")
+            assert request.attempts == 3 and c.stats.unreachable >= 2
+            assert c.wait_for_answer(request, 0.5) is None and c.poll_answer(request) is None
+            assert request.state == "acknowledged" and c.stats.answered == 0
+    finally:
+        server.shutdown()
+        server.server_close()
