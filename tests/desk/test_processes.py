@@ -37,7 +37,7 @@ def test_a_desk_killed_between_raise_and_answer_loses_nothing(db_url: str, tmp_p
     desk = DeskProcess(db_url, tmp_path).start()
     rids = [new_id() for _ in range(20)]
     for i, rid in enumerate(rids):
-        assert desk.http.put(rid, body(step=i)).status == 201  # acknowledged ...
+        assert desk.http.put(rid, body(step=i, robot_id=f"robot-{i}")).status == 201  # acknowledged ...
     desk.stop(signal.SIGKILL)  # ... then the desk dies without a chance to flush anything
     desk = DeskProcess(db_url, tmp_path).start()
     try:
