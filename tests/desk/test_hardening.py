@@ -415,3 +415,22 @@ def test_frames_survive_until_pruned(sqlite_url: str) -> None:
         d.http.put(rid, body(frame_jpeg_b64=base64.b64encode(JPEG).decode()))
         assert d.http.call("GET", f"/api/v1/requests/{rid}/frame.jpg", token=ADA).raw == JPEG
     store.close()
+
+
+def test_the_serve_flags_reach_the_desk(sqlite_url: str, tmp_path: Path) -> None:
+    """`insight desk serve --max-open-per-robot 1 --cookie-secure --allowed-host ...`, a real process."""
+    from tests.desk.deskutil import DeskProcess
+
+    desk = DeskProcess(sqlite_url, tmp_path, args=["--max-open-per-robot", "1", "--cookie-secure",
+                                                   "--statement-timeout-s", "5"]).start()
+    try:
+        assert desk.http.put(new_id(), body()).status == 201
+        r = desk.http.put(new_id(), body())
+        assert r.status == 429 and r.error_field == "robot_id"
+        assert "Secure" in desk.http.call("GET", "/login").headers["Set-Cookie"]
+    finally:
+        desk.stop()
+    bad = subprocess.run([sys.executable, "-m", "insight_cli.main", "desk", "serve", "--db", sqlite_url,
+                          "--port", "0", "--max-waiters", "100001"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and "max_waiters" in bad.stderr
