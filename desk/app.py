@@ -7,9 +7,17 @@ all waited-for requests in one query every `poll_s` (0.2 s), so an answer given 
 reaches the robot within a poll; an answer given here wakes its waiters at once. The number of
 concurrent long polls is bounded (`max_waiters`): one more gets 503 with Retry-After.
 
+A client that hangs up has its handler cancelled (aiohttp's handler_cancellation), so a dropped
+long poll frees its slot at once; the writes shield what follows their commit.
+
+Other sites (`request_problem`): where the caller's identity is implicit (no operator tokens, or
+no robot tokens) the Host must be a loopback name, an address, the bound host or an allowed one
+(DNS rebinding); every state-changing request's Origin, when present, must match its Host.
+
 Error mapping, in one place (`_errors`): InsightError 400, TooLarge 413, Unauthorized 401,
-Forbidden 403, NotFound 404, Conflict 409, DatabaseError and Overloaded 503; each counted in
-insight_desk_errors_total{cause}. The body is always `{"error": {"field", "expected", "got"}}`.
+Forbidden 403, NotFound 404, Conflict 409, TooMany 429, DatabaseError and Overloaded 503; each
+counted in insight_desk_errors_total{cause}. The body is always `{"error": {"field", "expected",
+"got"}}`.
 """
 
 from __future__ import annotations

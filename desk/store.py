@@ -15,8 +15,10 @@ change the database (`insight label import --desk`): it creates nothing (no SQLi
 table), migrates nothing, takes no write lock, and refuses a database that does not hold this
 desk's schema at the current version (InsightError, field `db`).
 
-Errors: InsightError (bad input, from insight_desk.validate), NotFound (404), Conflict (409),
-DatabaseError (the database did not answer: 503).
+Errors: InsightError (bad input, from insight_desk.validate; text the database cannot encode
+too), NotFound (404), Conflict (409), TooMany (a robot's open-request bound: 429), DatabaseError
+(the database did not answer, a statement over the PostgreSQL statement_timeout, or a SQLite file
+replaced under the desk: 503).
 """
 
 from __future__ import annotations
