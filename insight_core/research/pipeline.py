@@ -49,6 +49,26 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     folds = run_folds(data, config, test, out, progress, jobs=jobs)
+    return write_results(folds, data, config, out, test=test, timeline_episode=timeline_episode,
+                         sources=sources, jobs=jobs, start=start)
+
+
+def write_results(
+    folds: list,
+    data: RolloutDataset,
+    config: EvalConfig,
+    out: Path,
+    *,
+    test: RolloutDataset | None = None,
+    timeline_episode: str | None = None,
+    sources: dict[str, list[str]] | None = None,
+    jobs: int = 1,
+    start: float | None = None,
+) -> dict:
+    """results.json, the tables and the figures of a run's fold predictions (every fold of
+    `fold_plan`, in order): the trivial baselines are fitted on each fold's training episodes and
+    added beside the methods first."""
+    start = time.perf_counter() if start is None else start
     rule = config.decode_failed_asks
     train_sets = [[data.episodes[i] for i in p["train"]] for p in fold_plan(data, config, test)]
     folds, added, skipped = baseline_runs.add_baselines(folds, train_sets, config.baselines)
