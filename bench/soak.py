@@ -16,7 +16,7 @@ process, for `--duration-s`:
   sidecar's message limit in every `OVERSIZE_EVERY`;
 - a model reload (AdminService.ReloadModel, every worker reloads) every `--reload-every-s`,
   each with the workers' RSS just before and after it (`reload_rss`, `reload_step_mib`).
-Every `--sample-every-s` it records the time, each process's VmRSS / RssAnon / RssFile (parent
+Every `--sample-every-s` it records the time, each process's VmRSS / RssAnon / RssFile / RssShmem (parent
 and workers, /proc), and the cumulative counts: the sidecar's own (its /metrics: steps scored,
 requests rejected, reloads) and the load generators' (good steps sent / answered, hostile sent
 by status, reloads done).
@@ -28,6 +28,9 @@ last half of the run. Growth "stopped" when that slope is at most `STOPPED_MIB_P
 the issue's target is end RSS within 20 % of after warm-up. The machine's load changes how
 many requests an hour carries, not what each costs in memory: read the counts beside the RSS.
 `--malloc-arena-max N` starts the sidecar with MALLOC_ARENA_MAX=N (glibc's per-thread arenas).
+`--gc-probe` (a diagnostic, needs gdb and ptrace): after the last sample, in each worker, a full
+`gc.collect()` (live Scorer objects counted before and after), then glibc's `malloc_trim(0)`,
+each worker's RSS after each: what of the growth was cyclic garbage, what the allocator kept.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ import argparse
 import asyncio
 import json
 import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import threading
@@ -64,7 +69,7 @@ SERVER_COUNTERS = ("insight_steps_scored_total", "insight_requests_rejected_tota
 
 
 def proc_memory(pid: int) -> dict | None:
-    """VmRSS, RssAnon and RssFile of `pid` in MiB (None once the process is gone)."""
+    """VmRSS, RssAnon, RssFile and RssShmem of `pid` in MiB (None once the process is gone)."""
     try:
         lines = Path(f"/proc/{pid}/status").read_text().splitlines()
     except FileNotFoundError:
@@ -72,7 +77,7 @@ def proc_memory(pid: int) -> dict | None:
     out = {}
     for line in lines:
         key, _, value = line.partition(":")
-        if key in ("VmRSS", "RssAnon", "RssFile"):
+        if key in ("VmRSS", "RssAnon", "RssFile", "RssShmem"):
             out[key] = round(int(value.split()[0]) / 1024, 1)
     return out
 
@@ -197,6 +202,46 @@ def slope_mib_per_h(t_s: list[float], mib: list[float]) -> float | None:
     return float(np.polyfit(np.asarray(t_s) / 3600.0, np.asarray(mib), 1)[0])
 
 
+GC_PROBE = """\
+import gc, json
+from insight_core.scoring import Scorer
+count = lambda: sum(isinstance(o, Scorer) for o in gc.get_objects())
+before = count()
+freed = gc.collect()
+json.dump({"scorers_before": before, "collected_objects": freed, "scorers_after": count()}, open(OUT, "w"))
+"""
+
+
+def _gdb(pid: int, *commands: str) -> list[str]:
+    """Run gdb `commands` in process `pid` (attached for the call only); the `$N = ...` lines."""
+    cmd = ["gdb", "-batch", "-p", str(pid)]
+    for c in commands:
+        cmd += ["-ex", c]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    return [line for line in r.stdout.splitlines() if line.startswith("$")]
+
+
+def gc_probe_worker(pid: int, tmp: Path) -> dict:
+    """DIAGNOSTIC, run after the soak's last sample: what of a worker's RSS is garbage. In the
+    worker, through gdb: a full `gc.collect()` (live Scorer objects counted before and after),
+    then glibc's `malloc_trim(0)`; VmRSS / RssAnon before and after each."""
+    if shutil.which("gdb") is None:
+        return {"error": "gdb not installed"}
+    out_file, code_file = tmp / f"gc-{pid}.json", tmp / f"gc-{pid}.py"
+    code_file.write_text(GC_PROBE.replace("OUT", repr(str(out_file))))
+    before = proc_memory(pid)
+    _gdb(pid, "call (int) PyGILState_Ensure()",
+         f"call (int) PyRun_SimpleString(\"exec(open('{code_file}').read())\")",
+         "call (void) PyGILState_Release($1)")
+    time.sleep(1.0)
+    collected = proc_memory(pid)
+    trim = _gdb(pid, "call (int) malloc_trim(0)")
+    time.sleep(1.0)
+    result = json.loads(out_file.read_text()) if out_file.exists() else {"error": "the gc call did not run"}
+    return {"before": before, "after_gc_collect": collected, "after_malloc_trim": proc_memory(pid),
+            "malloc_trim_returned": trim, **result}
+
+
 def reload_steps(reload_rss: list[dict], names: list[str]) -> dict:
     """Per process: the mean and median VmRSS change across one reload (after minus before)."""
     out = {}
@@ -282,6 +327,8 @@ def run(args) -> dict:
         with HelpClient(sc.grpc_address, deadline_s=10.0) as client:
             healthy = bool(client.model_info().version)
         log_errors = [e for e in sc.log if e.get("level") in ("ERROR", "CRITICAL")][:20]
+        workers = {n: p for n, p in names.items() if n != "parent"}
+        gc_probe = {n: gc_probe_worker(p, tmp) for n, p in workers.items()} if args.gc_probe else None
     return {"model": str(model), "data": "synthetic_replay_dataset(24, seed=0, 20-40 steps, 64 action "
             "tokens, top-K payloads): bench/fleet.py's fixture", "pids": names, "rss_at_start": rss0,
             "series": series, "after_drain": final, "reload_rss": counts.reload_rss,
@@ -289,7 +336,7 @@ def run(args) -> dict:
             "hostile_fail_open": counts.hostile.fail_open,
             "hostile_hangs": counts.hostile.hangs, "harness_errors": counts.errors[:50],
             "harness_error_count": len(counts.errors), "healthy_after": healthy,
-            "sidecar_error_log_lines": log_errors,
+            "sidecar_error_log_lines": log_errors, "gc_probe": gc_probe,
             "verdict": verdict(series, list(names), args.warmup_s, args.duration_s)}
 
 
@@ -306,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=0, help="sidecar workers (0: one per core)")
     p.add_argument("--malloc-arena-max", type=int, default=0, help="MALLOC_ARENA_MAX for the sidecar "
                    "(0: glibc's default)")
+    p.add_argument("--gc-probe", action="store_true", help="after the last sample, in each worker (gdb): "
+                   "a full gc.collect() with live Scorers counted, then malloc_trim(0), RSS after each")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "soak.json"))
     a = p.parse_args(argv)
