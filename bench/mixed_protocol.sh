@@ -10,17 +10,20 @@
 # a kill goes on where it stopped; a finished step costs seconds. Shift and transfer score the fold
 # models of in_distribution and combined (`--models-from`) instead of training again.
 # Environment: BENCH (the build, default runs/bench-mixed), OUT (default docs/results/mixed),
-# JOBS (folds in parallel, default 2).
+# JOBS (folds in parallel, default 2), EXTRA (more `insight evaluate` options, e.g. "--epochs 2" for
+# a smoke test on a small build; empty for the protocol).
 set -euo pipefail
 BENCH=${BENCH:-runs/bench-mixed}
 OUT=${OUT:-docs/results/mixed}
 JOBS=${JOBS:-2}
+EXTRA=${EXTRA:-}
 D=$BENCH/datasets
 if [ ! -f "$BENCH/build.json" ]; then
   echo "no finished build at $BENCH (insight sim build --profile mixed --out $BENCH)" >&2
   exit 2
 fi
-run() { echo "== $(date -u +%FT%TZ) insight evaluate $*"; insight evaluate --splits release --jobs "$JOBS" "$@"; }
+# shellcheck disable=SC2086  # EXTRA is a list of options
+run() { echo "== $(date -u +%FT%TZ) insight evaluate $*"; insight evaluate --splits release --jobs "$JOBS" $EXTRA "$@"; }
 for seed in 1337 1338 1339; do
   suffix=$([ "$seed" = 1337 ] && echo "" || echo "_seed$seed")
   run --data "$D/in_distribution" --out "$OUT/in_distribution$suffix" --seed "$seed" --save-models
