@@ -20,7 +20,13 @@ FORBIDDEN = [
     re.compile("weights_" + r"only\s*=\s*False"),
 ]
 TORCH_LOAD = re.compile(r"torch\.load\(")
-MAX_TRACKED_BYTES = 15 * 10**6  # issue 33: a clone, a grep or a review is not drowned in results
+# Issue 33 set 15 MB (13.7 MB tracked then). Issue 30's runs with every trivial baseline and the
+# threshold-free metrics carry about 0.58 MB of results.json each (three such runs: 16.9 MB), and a
+# reader reads them (`insight report` redraws their tables and figures), so the budget is 20 MB; the
+# per-file bound below is what keeps per-fold predictions and stray binaries out.
+MAX_TRACKED_BYTES = 20 * 10**6
+MAX_FILE_BYTES = 10**6  # any one tracked file but the shipped checkpoint (insight_core/default_checkpoint)
+SHIPPED_CHECKPOINT = "insight_core/default_checkpoint/"
 
 
 def _sources() -> list[Path]:
@@ -42,11 +48,15 @@ def test_no_pickle_anywhere() -> None:
 
 
 def test_the_tracked_tree_stays_small() -> None:
-    """Everything `git ls-files` lists sums to at most 15 MB: docs/results keeps what a reader reads
-    (results.json, tables, figures), not per-fold predictions (docs/results/README.md)."""
+    """Everything `git ls-files` lists sums to at most 20 MB, and no file but the shipped checkpoint is
+    over 1 MB: docs/results keeps what a reader reads (results.json, tables, figures), not per-fold
+    predictions (docs/results/README.md)."""
     tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
     sizes = {name: (ROOT / name).stat().st_size for name in tracked.stdout.decode().split("\0")
              if name and (ROOT / name).is_file()}  # a file deleted but not yet committed counts nothing
+    too_big = [f"{n} ({b / 1e6:.2f} MB)" for n, b in sizes.items()
+               if b > MAX_FILE_BYTES and not n.startswith(SHIPPED_CHECKPOINT)]
+    assert not too_big, f"tracked files over {MAX_FILE_BYTES / 1e6:.0f} MB: {too_big}"
     total = sum(sizes.values())
     largest = sorted(sizes, key=sizes.get, reverse=True)[:10]
     assert total <= MAX_TRACKED_BYTES, (
