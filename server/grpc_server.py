@@ -81,6 +81,15 @@ class HelpServicer:
 
     async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException) -> None:
         f = self.core.failure(exc)  # every failure becomes a status with a message, never a traceback
+        # Counted and logged: its traceback (and its chain's) goes now. It holds this call's frames,
+        # the model that served the step among their locals, and the abort below closes a cycle
+        # (AbortError -> this exception -> its traceback -> the call's context -> AbortError) that
+        # only a full collection frees: across reloads, old models piled up (bench/soak.py).
+        seen: set[int] = set()
+        while exc is not None and id(exc) not in seen:
+            seen.add(id(exc))
+            exc.__traceback__ = None
+            exc = exc.__cause__ or exc.__context__
         await context.abort(getattr(grpc.StatusCode, f.code), f.message)
 
     async def _answered(self, context: grpc.aio.ServicerContext, work: Awaitable[Any]) -> Any:
