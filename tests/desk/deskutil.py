@@ -191,6 +191,13 @@ class DeskProcess:
         self.proc.wait(30)
 
 
+def metric(text: str, name: str) -> float:
+    """One unlabelled sample's value in a Prometheus text exposition."""
+    m = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
+    assert m, f"{name} not in the metrics"
+    return float(m.group(1))
+
+
 def until(predicate: Any, timeout_s: float = 30.0, what: str = "condition") -> Any:
     """Poll `predicate` until it returns something truthy (returned), or fail after `timeout_s`."""
     deadline = time.monotonic() + timeout_s

@@ -12,7 +12,7 @@ import pytest
 
 from insight_core.errors import InsightError
 from insight_desk.store import Store
-from tests.desk.deskutil import ADA, BOB, JPEG, ROBOT, DeskThread, Http, body, new_id, until
+from tests.desk.deskutil import ADA, BOB, JPEG, ROBOT, DeskThread, Http, body, metric, new_id, until
 
 
 @pytest.fixture
@@ -363,12 +363,6 @@ def test_no_operator_tokens_one_local_operator(sqlite_url: str) -> None:
                    headers={"X-CSRF-Token": csrf})
         assert r.status == 200 and r.json["answered_by"] == "local"
     store.close()
-
-
-def metric(text: str, name: str) -> float:
-    m = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
-    assert m, f"{name} not in the metrics"
-    return float(m.group(1))
 
 
 def test_metrics_after_raise_and_answer(desk: DeskThread) -> None:

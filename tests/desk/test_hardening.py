@@ -23,7 +23,7 @@ import pytest
 from insight_core.errors import InsightError
 from insight_desk.store import MAX_ANSWERED_PAGE, DatabaseError, NotFound, Store
 from insight_desk.validate import NewRequest
-from tests.desk.deskutil import ADA, JPEG, ROBOT, DeskThread, Http, body, new_id, until
+from tests.desk.deskutil import ADA, JPEG, ROBOT, DeskThread, Http, body, metric, new_id, until
 
 
 @pytest.fixture
@@ -41,12 +41,6 @@ def open_desk(sqlite_url: str):
     with DeskThread(store, operators=None, robot_tokens=None) as d:
         yield d
     store.close()
-
-
-def metric(text: str, name: str) -> float:
-    m = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
-    assert m, f"{name} not in the metrics"
-    return float(m.group(1))
 
 
 # --- finding 5: DNS rebinding ------------------------------------------------------------------
