@@ -20,11 +20,10 @@ FORBIDDEN = [
     re.compile("weights_" + r"only\s*=\s*False"),
 ]
 TORCH_LOAD = re.compile(r"torch\.load\(")
-# Issue 33 set 15 MB (13.7 MB tracked then). Issue 30's runs with every trivial baseline and the
-# threshold-free metrics carry about 0.58 MB of results.json each (three such runs: 16.9 MB), and a
-# reader reads them (`insight report` redraws their tables and figures), so the budget is 20 MB; the
-# per-file bound below is what keeps per-fold predictions and stray binaries out.
-MAX_TRACKED_BYTES = 20 * 10**6
+# Issue 33: a clone, a grep or a review is not drowned in results. Runs keep their summaries in git;
+# bulky per-fold files and regenerable results stay out (.gitignore), and no file but the shipped
+# checkpoint exceeds MAX_FILE_BYTES.
+MAX_TRACKED_BYTES = 15 * 10**6
 MAX_FILE_BYTES = 10**6  # any one tracked file but the shipped checkpoint (insight_core/default_checkpoint)
 SHIPPED_CHECKPOINT = "insight_core/default_checkpoint/"
 
@@ -48,7 +47,7 @@ def test_no_pickle_anywhere() -> None:
 
 
 def test_the_tracked_tree_stays_small() -> None:
-    """Everything `git ls-files` lists sums to at most 20 MB, and no file but the shipped checkpoint is
+    """Everything `git ls-files` lists sums to at most 15 MB, and no file but the shipped checkpoint is
     over 1 MB: docs/results keeps what a reader reads (results.json, tables, figures), not per-fold
     predictions (docs/results/README.md)."""
     tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)

@@ -147,3 +147,15 @@ def store(db_url: str) -> Iterator[object]:
     s = Store(db_url)
     yield s
     s.close()
+
+
+@pytest.fixture
+def desk(sqlite_url: str):
+    """An in-process desk on a temp SQLite file, with the test tokens (deskutil)."""
+    from insight_desk.store import Store
+    from tests.desk.deskutil import DeskThread
+
+    store = Store(sqlite_url)
+    with DeskThread(store) as d:
+        yield d
+    store.close()

@@ -15,14 +15,6 @@ from insight_desk.store import Store
 from tests.desk.deskutil import ADA, BOB, JPEG, ROBOT, DeskThread, Http, body, metric, new_id, until
 
 
-@pytest.fixture
-def desk(sqlite_url: str):
-    store = Store(sqlite_url)
-    with DeskThread(store) as d:
-        yield d
-    store.close()
-
-
 def test_raise_retry_conflict_and_answer(desk: DeskThread) -> None:
     h, rid = desk.http, new_id()
     r = h.put(rid, body())

@@ -27,14 +27,6 @@ from tests.desk.deskutil import ADA, JPEG, ROBOT, DeskThread, Http, body, metric
 
 
 @pytest.fixture
-def desk(sqlite_url: str):
-    store = Store(sqlite_url)
-    with DeskThread(store) as d:
-        yield d
-    store.close()
-
-
-@pytest.fixture
 def open_desk(sqlite_url: str):
     """A loopback desk without any token files: every caller is the local operator."""
     store = Store(sqlite_url)
