@@ -29,6 +29,7 @@ import math
 import os
 import shutil
 import tempfile
+import threading
 import time
 import zipfile
 from collections.abc import Callable
@@ -187,7 +188,7 @@ class _Container:
             names = [n for n in z.namelist() if n.endswith(".wrapper.so")]
             if len(names) != 1:
                 raise RuntimeError(f"{package.name}: expected one compiled model library, got {len(names)}")
-            self._lib = _load_library(z, names[0])
+            self._lib = _library(z, names[0])
         handle = ctypes.c_void_p()
         self._check(self._lib.AOTInductorModelContainerCreateWithDevice(
             ctypes.byref(handle), ctypes.c_size_t(RUNNERS), b"cpu", None), "create")
@@ -219,6 +220,26 @@ class _Container:
     def __del__(self) -> None:
         if getattr(self, "_handle", None):
             self._lib.AOTInductorModelContainerDelete(self._handle)
+
+
+# Loaded libraries by the SHA-256 of their bytes. A library is never unloaded (ctypes offers no
+# unload), so loading the same package
+# again (a reload of unchanged weights, a second runtime of one model) must reuse it: a fresh copy
+# on every reload cost its size (2.4 MiB for the shipped model) for the life of the process
+# (bench/soak.py). Every container made from one library has its own model instances.
+_LIBRARIES: dict[str, ctypes.CDLL] = {}
+_LIBRARIES_LOCK = threading.Lock()
+
+
+def _library(z: zipfile.ZipFile, name: str) -> ctypes.CDLL:
+    """The package's shared library, loaded once per process for each distinct library."""
+    with z.open(name) as src:
+        digest = hashlib.file_digest(src, "sha256").hexdigest()
+    with _LIBRARIES_LOCK:
+        lib = _LIBRARIES.get(digest)
+        if lib is None:
+            lib = _LIBRARIES[digest] = _load_library(z, name)
+        return lib
 
 
 def _load_library(z: zipfile.ZipFile, name: str) -> ctypes.CDLL:

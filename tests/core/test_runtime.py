@@ -6,6 +6,7 @@ The float32 package is compiled once for the module (tens of seconds) into a tem
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import subprocess
 import sys
@@ -152,6 +153,30 @@ def test_second_load_comes_from_the_cache(cache: Path, compiled: Scorer) -> None
     assert again.runtime.name == "compiled" and again.runtime.cached
     steps = _dataset_steps()[:16]
     np.testing.assert_array_equal(again.step_logits(steps), compiled.step_logits(steps))
+
+
+def _loaded_model_libraries() -> set[str]:
+    """The inodes of the compiled model libraries mapped into this process (Linux)."""
+    maps = Path("/proc/self/maps").read_text().splitlines()
+    return {line.split()[4] for line in maps if ".wrapper.so" in line}
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs Linux /proc")
+def test_loading_the_same_package_again_reuses_its_library(cache: Path, compiled: Scorer) -> None:
+    # A reload of unchanged weights used to copy and dlopen the library again, never unloaded:
+    # 2.4 MiB a reload for the life of a worker (bench/soak.py).
+    steps = _dataset_steps()[:16]
+    reference = compiled.step_logits(steps)
+    before = _loaded_model_libraries()
+    assert len(before) >= 1
+    for _ in range(4):
+        again = Scorer.from_checkpoint(DEFAULT_CHECKPOINT, runtime="compiled", cache_dir=cache)
+        assert again.runtime.name == "compiled"
+        np.testing.assert_array_equal(again.step_logits(steps), reference)  # its own container
+        del again
+        gc.collect()  # the container is deleted; the library it came from stays for the next
+    assert _loaded_model_libraries() == before
+    np.testing.assert_array_equal(compiled.step_logits(steps), reference)
 
 
 def test_worker_processes_starting_together_compile_once(tmp_path: Path) -> None:
