@@ -32,7 +32,6 @@ import platform
 import sys
 import tempfile
 import time
-import urllib.request
 import uuid
 from pathlib import Path
 
@@ -67,17 +66,6 @@ def templates(n: int = 16, seed: int = 0) -> list[pb.StepRequest]:
 def own_cpu_seconds() -> float:
     t = os.times()
     return t.user + t.system
-
-
-def scrape(port: int) -> dict[str, float]:
-    """The unlabelled samples of the sidecar's /metrics (the model and batch-size histograms' sums)."""
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
-    out = {}
-    for line in text.splitlines():
-        name, _, value = line.partition(" ")
-        if line and not line.startswith("#") and "{" not in name:
-            out[name] = float(value)
-    return out
 
 
 def machine() -> dict:
@@ -206,7 +194,7 @@ def main() -> int:
         pids = [sc.proc.pid, *sc.worker_pids]
 
         def measure() -> dict:
-            return {"cpu": cpu_seconds(pids), "metrics": scrape(sc.metrics_port)}
+            return {"cpu": cpu_seconds(pids), "metrics": sc.metric_samples()}
 
         for batch in [0, *batches]:
             r = asyncio.run(closed_loop(sc.grpc_address, args.robots, batch, args.warmup, args.seconds,

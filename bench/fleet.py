@@ -17,7 +17,15 @@ The floor of this run: the same closed loop against a HelpService that only pars
 and builds a reply (grpc.aio + protobuf, no scoring), with its CPU per step: what any engine on
 Python gRPC pays before it scores anything.
 
-v1 runs from a checkout of the previous engine: `git worktree add /tmp/v1 d1b54d3`. Sidecar and
+The per-step cost targets (issue 29), per engine, each beside its floor of this run (`targets`):
+- throughput: the sidecar's CPU per scored step in the closed loop over (the floor's CPU per
+  message + the model's CPU per step at the mean batch the engine served, timed in this process
+  on the same runtime, one thread), at most 1.5;
+- 200 robots at 10 Hz: offered at least 99 % of 2,000 steps/s, 0 errors, p99 at most 50 ms;
+- memory: each worker's resident memory after the 200-robot run over after warm-up, at most 1.10.
+
+base runs from a checkout of the engine before issue 29: `git worktree add /tmp/base29 0adb55b`;
+v1 from one of the engine before the serving-engine rewrite: `git worktree add /tmp/v1 d1b54d3`. Sidecar and
 fleet share the machine's cores (nothing pinned): numbers taken while other work runs are noisy.
 Without `--data` the fixture `synthetic_replay_dataset` (64 action tokens per step, recorded
 top-K payloads) is replayed.
@@ -45,6 +53,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.checkpoint import CheckpointMeta, save_checkpoint
+from insight_core.context import StepContext
 from insight_core.default_model import default_model_path
 from insight_core.models import ModelConfig, build_model
 from insight_core.research.datasets import write_dataset
@@ -61,11 +70,16 @@ def _step64() -> np.ndarray:
                      -rng.uniform(0, 3, 64)], axis=1).astype(np.float32)  # (64, 4)
 
 
+def _model_step(scorer: Scorer) -> np.ndarray:
+    """A 64-token step as `scorer`'s model reads it (its context features added, as at step 0)."""
+    return scorer.model_input(_step64(), StepContext())
+
+
 def in_process(model: Path, seconds: float) -> dict:
     """The eager model alone, batch 1, 64 tokens, one thread: at 10 Hz and back to back."""
     scorer = Scorer.from_checkpoint(model)
     torch.set_num_threads(1)
-    step = _step64()
+    step = _model_step(scorer)
     for _ in range(20):
         scorer.step_logits([step])
     at_rate = []
@@ -188,12 +202,62 @@ def grpc_floor(args, data: str, tmp: Path) -> dict:
     return out
 
 
+def _batch_counts(grown: dict[str, float]) -> dict[str, int]:
+    """Forward passes per batch-size bucket (upper bound) from the insight_batch_size histogram."""
+    counts, below = {}, 0.0
+    for key in sorted((k for k in grown if k.startswith("insight_batch_size_bucket:")),
+                      key=lambda k: float(k.split(":")[1])):
+        counts[key.split(":")[1]] = int(grown[key] - below)
+        below = grown[key]
+    return counts
+
+
+def model_cpu_ms_per_step(model: Path, runtime: str, batch: int, seconds: float = 3.0) -> float:
+    """The model's CPU per step (this thread's CPU time) at `batch` 64-token steps a pass, one
+    torch thread, as a sidecar worker runs it."""
+    scorer = Scorer.from_checkpoint(model, runtime=runtime)
+    torch.set_num_threads(1)
+    steps = [_model_step(scorer)] * batch
+    for _ in range(10):
+        scorer.step_logits(steps)
+    n, t0, wall = 0, time.thread_time(), time.perf_counter()
+    while time.perf_counter() - wall < seconds:
+        scorer.step_logits(steps)
+        n += 1
+    return 1e3 * (time.thread_time() - t0) / (n * batch)
+
+
+def targets(engine: dict, floor: dict, model_ms: float) -> dict:
+    """Issue 29's targets for one engine, each figure beside its floor and its bound."""
+    t = engine["throughput"]
+    out = {"throughput": {
+        "server_cpu_ms_per_step": t["server_cpu_ms_per_step"],
+        "floor_cpu_ms_per_message": floor["server_cpu_ms_per_step"],
+        "model_cpu_ms_per_step": model_ms, "at_batch": round(t["mean_forward_batch"]),
+        "ratio": t["server_cpu_ms_per_step"] / (floor["server_cpu_ms_per_step"] + model_ms),
+        "bound": 1.5}}
+    out["throughput"]["met"] = out["throughput"]["ratio"] <= 1.5
+    fleet200 = [r for r in engine["fleet"] if r["robots"] == 200]
+    if fleet200:
+        r = fleet200[-1]
+        out["robots_200"] = {"offered_steps_per_s": r["offered_rate_hz"], "errors": r["error_count"],
+                             "p99_ms": r["latency_ms"]["p99"], "duration_s": r["duration_s"],
+                             "bound": "offered >= 1980/s, 0 errors, p99 <= 50 ms",
+                             "met": r["offered_rate_hz"] >= 1980 and r["error_count"] == 0
+                             and r["latency_ms"]["p99"] <= 50.0}
+        before, after = engine["rss_after_warmup"]["per_worker_mib"], r["rss_after"]["per_worker_mib"]
+        ratios = [a / b for a, b in zip(after, before)]
+        out["memory_200"] = {"per_worker_mib_after_warmup": before, "per_worker_mib_after_200": after,
+                             "ratios": ratios, "bound": 1.10, "met": max(ratios) <= 1.10}
+    return out
+
+
 ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"]}  # v2 with the reduced-precision model (docs/runtime.md)
 
 
 def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
     flags = [] if engine == "v1" else ["--workers", str(args.workers), *ENGINE_FLAGS.get(engine, [])]
-    tree = args.v1_tree if engine == "v1" else None
+    tree = {"v1": args.v1_tree, "base": args.base_tree}.get(engine)
     served = Path(args.width_model) if engine == "v2-width" else model
     out: dict = {"engine": engine, "model": str(served)}
     with spawn_sidecar(served, *flags, v1_tree=tree) as sc:
@@ -207,13 +271,15 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
         out["fleet"] = []
         for robots in [int(r) for r in args.robots.split(",")]:
             r = run_fleet(sc.grpc_address, data, robots, 10.0, args.duration, "grpc", tmp)
+            r["rss_after"] = rss()
             out["fleet"].append(r)
             print(json.dumps({"engine": engine, "robots": robots, "achieved_rate_hz": r["achieved_rate_hz"],
                               "error_count": r["error_count"], "latency_ms": r["latency_ms"]}))
         pids = [sc.proc.pid, *sc.worker_pids]
-        cpu0 = cpu_seconds(pids)
+        cpu0, metrics0 = cpu_seconds(pids), sc.metric_samples()
         r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
-        cpu = cpu_seconds(pids) - cpu0
+        cpu, metrics = cpu_seconds(pids) - cpu0, sc.metric_samples()
+        grown = {k: v - metrics0.get(k, 0.0) for k, v in metrics.items()}
         steps = r["completed_steps"]  # (the CPU window also holds the episodes' starts and ends)
         out["throughput"] = {"robots": args.throughput_robots, "transport": "stream",
                              "steps_per_s": r["achieved_rate_hz"], "error_count": r["error_count"],
@@ -221,7 +287,13 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
                              # the sidecar's own CPU per step: what its cores could carry with the
                              # load generator on other cores (a projection, not a measured rate)
                              "server_cpu_ms_per_step": 1e3 * cpu / steps,
-                             "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu}
+                             "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu,
+                             # the forward passes it served (its /metrics): their sizes, their time
+                             "forward_batches": _batch_counts(grown),
+                             "mean_forward_batch": grown["insight_batch_size_sum"] /
+                             max(grown["insight_batch_size_count"], 1),
+                             "model_wall_ms_per_step": 1e3 * grown["insight_model_duration_seconds_sum"] /
+                             max(grown["insight_batch_size_sum"], 1)}
         print(json.dumps({"engine": engine, "throughput": out["throughput"]}))
         out["rss_after_runs"] = rss()
         if engine == "v1":  # v1 has 16 handler threads: 16 idle streams already block it
@@ -240,9 +312,12 @@ def main() -> int:
     ap.add_argument("--robots", default="1,10,100,200")
     ap.add_argument("--throughput-robots", type=int, default=64)
     ap.add_argument("--workers", type=int, default=0, help="v2 worker processes (0: one per core)")
-    ap.add_argument("--engines", default="v1,v2,v2-bf16", help="v1: the previous engine (--v1-tree); "
+    ap.add_argument("--engines", default="base,v2", help="base: the engine before issue 29 "
+                    "(--base-tree); v1: the engine before the serving-engine rewrite (--v1-tree); "
                     "v2: this one; v2-bf16: this one with --runtime bf16; v2-width: this one serving "
                     "--width-model")
+    ap.add_argument("--base-tree", default="/tmp/base29", help="checkout of the engine before issue 29 "
+                    "(0adb55b)")
     ap.add_argument("--width-model", help="the checkpoint v2-width serves: another feed-forward width, "
                     "such as a saved fold model of a --d-ff variant (the in-process loop stays --model's)")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
@@ -282,8 +357,23 @@ def main() -> int:
     for e in engines:
         t = e["throughput"]
         t["x_batch1_loop"] = t["steps_per_s"] / baseline["batch1_loop_steps_per_s"]
+        runtime = {"v2-bf16": "bf16", "v1": "eager"}.get(e["engine"], "compiled")  # what each serves
+        batch = round(t["mean_forward_batch"])
+        e["targets"] = targets(e, floor, model_cpu_ms_per_step(Path(e["model"]), runtime, batch))
+        print(json.dumps({"engine": e["engine"], "targets": e["targets"]}))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    for e in engines:
+        t = e["targets"]
+        line = (f"{e['engine']}: CPU/step {t['throughput']['server_cpu_ms_per_step']:.3f} ms = "
+                f"{t['throughput']['ratio']:.2f}x (floor {t['throughput']['floor_cpu_ms_per_message']:.3f}"
+                f" + model {t['throughput']['model_cpu_ms_per_step']:.3f} at batch "
+                f"{t['throughput']['at_batch']}; bound 1.5)")
+        if "robots_200" in t:
+            r, m = t["robots_200"], t["memory_200"]
+            line += (f"; 200 robots: offered {r['offered_steps_per_s']:.0f}/s, {r['errors']} errors, "
+                     f"p99 {r['p99_ms']:.1f} ms; RSS x{max(m['ratios']):.2f} (bound 1.10)")
+        print(line)
     print(f"wrote {args.out}")
     return 0
 

@@ -2,8 +2,9 @@
 
     python bench/latency.py [--quick] [--engines v1,v2] [--steps 300] [--rate-hz 10]
 
-For each engine (v1: the previous commit's sidecar from a checkout, `git worktree add /tmp/v1
-d1b54d3`; v2: this one, default workers) starts `insight serve` as its own process on free
+For each engine (base: the engine before issue 29 from a checkout, `git worktree add /tmp/base29
+0adb55b`; v1: the engine before the serving-engine rewrite, `git worktree add /tmp/v1 d1b54d3`;
+v2: this one, default workers) starts `insight serve` as its own process on free
 loopback ports with a random-init paper-sized strong model (seeded; no shipped model is
 needed), then for each transport sends one step every 1/rate seconds on a fixed schedule (open
 loop: a slow reply does not delay the next send) and records the client-side round trip: gRPC
@@ -13,6 +14,10 @@ same schedule it times the in-process costs: model forward alone (the eager base
 robot's request encoding (done before each round trip's clock starts), features + model, the
 whole scoring core without a transport, and the floor: the same client stream against a bare
 Python gRPC echo server.
+
+Issue 29's latency target, per engine (`target`): gRPC stream p50 at most the echo's p50 + the
+compiled model's in-process forward p50 at this cadence (`compiled_forward`, the runtime `insight
+serve` runs) + 0.3 ms; p99 and p99.9 beside it.
 """
 
 from __future__ import annotations
@@ -142,10 +147,10 @@ def transport_floor(steps: list, n: int, rate_hz: float) -> dict:
         proc.join()
 
 
-def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
+def in_process(scorer: Scorer, compiled: Scorer, steps: list, n: int, rate_hz: float) -> dict:
     """The same schedule in this process, no transport, each cost measured on its own: model
-    forward alone, features + model, and the whole scoring core (validation, features, batcher,
-    model, session, metrics)."""
+    forward alone (eager, and `compiled`: the runtime the sidecar serves), features + model, and
+    the whole scoring core (validation, features, batcher, model, session, metrics)."""
     core = ScoringCore(ModelHolder(scorer, None, Metrics(CollectorRegistry())),
                        Metrics(CollectorRegistry()))
     feats = [features_from_topk(lg, scorer.contract, lse, ent).values for lg, lse, ent in steps]
@@ -154,14 +159,18 @@ def in_process(scorer: Scorer, steps: list, n: int, rate_hz: float) -> dict:
         lg, lse, ent = steps[i % len(steps)]
         scorer.step_logits([features_from_topk(lg, scorer.contract, lse, ent).values])
 
+    state = {"bytes": b""}  # the previous reply's episode state: the core keeps none itself
+
     def whole_core(i: int) -> None:
         lg, lse, ent = steps[i % len(steps)]
         arrays = {"logits": lg, "log_normalizer": lse, "entropy": ent}
-        core.score_step(StepInput("bench", "local", i, "", False, "top_k", arrays), "local",
-                        time.perf_counter())
+        result = core.score_step(StepInput("bench", "local", i, "", False, "top_k", arrays,
+                                           episode_state=state["bytes"]), "local", time.perf_counter())
+        state["bytes"] = result.episode_state
 
     try:
         runs = {"model_forward": lambda i: scorer.step_logits([feats[i % len(feats)]]),
+                "compiled_forward": lambda i: compiled.step_logits([feats[i % len(feats)]]),
                 "client_encode": lambda i: request(steps, i, "encode"),
                 "features_and_model": full, "scoring_core": whole_core}
         return {k: summarize([dt for dt, _ in scheduled(fn, n, rate_hz)]) for k, fn in runs.items()}
@@ -197,9 +206,12 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
     ap.add_argument("--torch-threads", type=int, default=1, help="for the server and in-process alike")
-    ap.add_argument("--engines", default="v1,v2,v2-1,v2-1-cold",
-                    help="v1: the previous commit's sidecar (--v1-tree); v2: default workers; "
+    ap.add_argument("--engines", default="base,v2,v2-1",
+                    help="base: the engine before issue 29 (--base-tree); v1: the engine before the "
+                         "serving-engine rewrite (--v1-tree); v2: default workers; "
                          "v2-1: --workers 1; v2-1-cold: --workers 1 --keep-warm-s 0")
+    ap.add_argument("--base-tree", default="/tmp/base29", help="checkout of the engine before issue 29 "
+                    "(0adb55b)")
     ap.add_argument("--v1-tree", default="/tmp/v1", help="checkout of the previous engine (d1b54d3)")
     ap.add_argument("--quick", action="store_true", help="100 steps per transport")
     args = ap.parse_args()
@@ -220,22 +232,32 @@ def main() -> None:
             flags = ["--zenoh-endpoint", f"tcp/127.0.0.1:{zenoh_port}", "--drain-s", "0",
                      "--torch-threads", str(args.torch_threads)]
             flags += ENGINE_FLAGS.get(engine, [])
-            with spawn_sidecar(ckpt, *flags, v1_tree=args.v1_tree if engine == "v1" else None) as sc:
+            tree = {"v1": args.v1_tree, "base": args.base_tree}.get(engine)
+            with spawn_sidecar(ckpt, *flags, v1_tree=tree) as sc:
                 engines[engine] = {"startup_s": sc.started_s,
                                    **transports(sc, zenoh_port, steps, args.steps, args.rate_hz)}
-        local = in_process(scorer, steps, args.steps, args.rate_hz)
+        compiled = Scorer.from_checkpoint(ckpt, runtime="compiled")
+        local = in_process(scorer, compiled, steps, args.steps, args.rate_hz)
         local["grpc_echo_stream_round_trip"] = transport_floor(steps, args.steps, args.rate_hz)
     forward = local["model_forward"]["p50_ms"]
+    echo, fwd = local["grpc_echo_stream_round_trip"]["p50_ms"], local["compiled_forward"]["p50_ms"]
     for e in engines.values():
+        stream = e["round_trip"]["grpc_stream"]
+        e["target"] = {"stream_p50_ms": stream["p50_ms"], "stream_p99_ms": stream["p99_ms"],
+                       "stream_p99_9_ms": stream["p99_9_ms"], "echo_p50_ms": echo,
+                       "compiled_forward_p50_ms": fwd, "bound_ms": echo + fwd + 0.3,
+                       "over_bound_ms": stream["p50_ms"] - (echo + fwd + 0.3),
+                       "met": stream["p50_ms"] <= echo + fwd + 0.3}
         e["stream_p50_x_eager_forward"] = e["round_trip"]["grpc_stream"]["p50_ms"] / forward
         stream = e["round_trip"]["grpc_stream"]["p50_ms"]
         e["p50_x_stream"] = {k: v["p50_ms"] / stream for k, v in e["round_trip"].items()}
     doc = {
         "what": f"round trip at {args.rate_hz:g} Hz open loop, exact top-K payload, "
                 f"{ACTION_TOKENS} action tokens ({T_RAW} generated), K={K}, strong model "
-                "(285,697 parameters, random init), server in its own process on loopback; v1 = the "
-                "previous commit's engine, v2 = this one (default workers), v2-1 = this one with "
-                "--workers 1, measured in this run",
+                "(285,697 parameters, random init), server in its own process on loopback; base = the "
+                "engine before issue 29 (0adb55b), v1 = the engine before the serving-engine rewrite "
+                "(d1b54d3), v2 = this one (default workers), v2-1 = this one with --workers 1, "
+                "measured in this run",
         "command": " ".join(["python", "bench/latency.py", *sys.argv[1:]]),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
@@ -251,6 +273,11 @@ def main() -> None:
                   f"p99.9 {s['p99_9_ms']:.3f} ms")
     for name, s in local.items():
         print(f"{name:18s} in-process p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms")
+    for engine, e in engines.items():
+        t = e["target"]
+        print(f"{engine}: stream p50 {t['stream_p50_ms']:.3f} ms against the bound {t['bound_ms']:.3f} ms "
+              f"(echo {t['echo_p50_ms']:.3f} + compiled forward {t['compiled_forward_p50_ms']:.3f} + 0.3): "
+              f"{'met' if t['met'] else 'not met'}")
 
 
 if __name__ == "__main__":

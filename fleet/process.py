@@ -17,6 +17,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +61,23 @@ class SidecarProcess:
                 if line.startswith("Pss:"):
                     total += int(line.split()[1]) * 1024
         return total
+
+    def metric_samples(self) -> dict[str, float]:
+        """The unlabelled samples of the sidecar's /metrics (counters, histograms' _sum and _count)
+        plus the histograms' buckets as `name_bucket:le` (e.g. `insight_batch_size_bucket:16.0`)."""
+        url = f"http://127.0.0.1:{self.metrics_port}/metrics"
+        text = urllib.request.urlopen(url, timeout=10).read().decode()
+        out: dict[str, float] = {}
+        for line in text.splitlines():
+            if not line or line.startswith("#"):
+                continue
+            name, _, value = line.rpartition(" ")
+            if "{" not in name:
+                out[name] = float(value)
+            elif name.endswith('"}') and name.count("=") == 1 and '{le="' in name:
+                base, le = name[:-2].split('{le="')
+                out[f"{base}:{le}"] = float(value)
+        return out
 
 
 def cpu_seconds(pids: list[int]) -> float:
