@@ -38,6 +38,7 @@ import asyncio
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -104,8 +105,14 @@ def run_fleet(address: str, data: str, robots: int, rate: float, duration: float
     cmd = [sys.executable, "-m", "insight_cli.main", "fleet", "--address", address, "--data", data,
            "--robots", str(robots), "--rate", str(rate), "--duration", str(duration),
            "--transport", transport, "--out", str(out)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return json.loads(out.read_text())
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    r = json.loads(out.read_text())
+    # the load generator's own CPU (the `insight fleet` process, start-up included) per step sent
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    r["generator_cpu_ms_per_step"] = 1e3 * cpu / max(r["offered_steps"], 1)
+    return r
 
 
 def _quantiles(seconds: list[float]) -> dict | None:
@@ -197,6 +204,7 @@ def grpc_floor(args, data: str, tmp: Path) -> dict:
     steps = r["completed_steps"]
     out = {"robots": args.throughput_robots, "transport": "stream", "steps_per_s": r["achieved_rate_hz"],
            "error_count": r["error_count"], "server_cpu_ms_per_step": 1e3 * cpu / steps,
+           "generator_cpu_ms_per_step": r["generator_cpu_ms_per_step"],
            "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu}
     print(json.dumps({"grpc_floor": out}))
     return out
@@ -242,6 +250,7 @@ def targets(engine: dict, floor: dict, model_ms: float) -> dict:
         r = fleet200[-1]
         out["robots_200"] = {"offered_steps_per_s": r["offered_rate_hz"], "errors": r["error_count"],
                              "p99_ms": r["latency_ms"]["p99"], "duration_s": r["duration_s"],
+                             "generator_cpu_ms_per_step": r["generator_cpu_ms_per_step"],
                              "bound": "offered >= 1980/s, 0 errors, p99 <= 50 ms",
                              "met": r["offered_rate_hz"] >= 1980 and r["error_count"] == 0
                              and r["latency_ms"]["p99"] <= 50.0}
@@ -288,6 +297,7 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
                              # load generator on other cores (a projection, not a measured rate)
                              "server_cpu_ms_per_step": 1e3 * cpu / steps,
                              "projected_steps_per_s_on_2_free_cores": 2 * steps / cpu,
+                             "generator_cpu_ms_per_step": r["generator_cpu_ms_per_step"],
                              # the forward passes it served (its /metrics): their sizes, their time
                              "forward_batches": _batch_counts(grown),
                              "mean_forward_batch": grown["insight_batch_size_sum"] /
@@ -372,7 +382,8 @@ def main() -> int:
         if "robots_200" in t:
             r, m = t["robots_200"], t["memory_200"]
             line += (f"; 200 robots: offered {r['offered_steps_per_s']:.0f}/s, {r['errors']} errors, "
-                     f"p99 {r['p99_ms']:.1f} ms; RSS x{max(m['ratios']):.2f} (bound 1.10)")
+                     f"p99 {r['p99_ms']:.1f} ms, generator {r['generator_cpu_ms_per_step']:.3f} ms CPU/step"
+                     f"; RSS x{max(m['ratios']):.2f} (bound 1.10)")
         print(line)
     print(f"wrote {args.out}")
     return 0
