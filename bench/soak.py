@@ -242,6 +242,13 @@ def gc_probe_worker(pid: int, tmp: Path) -> dict:
             "malloc_trim_returned": trim, **result}
 
 
+def to_json(result: dict) -> str:
+    """The result as JSON, each sample of its series (the bulk of it) on one compact line."""
+    rows = ",\n  ".join(json.dumps(x, separators=(",", ":")) for x in result["series"])
+    return json.dumps({**result, "series": "@series@"}, indent=1).replace(
+        '"@series@"', f"[\n  {rows}\n ]") + "\n"
+
+
 def reload_steps(reload_rss: list[dict], names: list[str]) -> dict:
     """Per process: the mean and median VmRSS change across one reload (after minus before)."""
     out = {}
@@ -375,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
                        "within_target": f"growth_pct <= {TARGET_GROWTH_PCT} (the issue's target)"},
               **body}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
+    Path(a.out).write_text(to_json(result))
     print(json.dumps({"verdict": result["verdict"], "after_drain": {k: result["after_drain"][k] for k in (
         "server", "good", "hostile_sent", "reloads")}}, indent=1))
     return 0
