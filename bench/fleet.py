@@ -241,7 +241,7 @@ def targets(engine: dict, floor: dict, model_ms: float) -> dict:
     out = {"throughput": {
         "server_cpu_ms_per_step": t["server_cpu_ms_per_step"],
         "floor_cpu_ms_per_message": floor["server_cpu_ms_per_step"],
-        "model_cpu_ms_per_step": model_ms, "at_batch": round(t["mean_forward_batch"]),
+        "model_cpu_ms_per_step": model_ms, "at_batch": max(1, round(t["mean_forward_batch"])),
         "ratio": t["server_cpu_ms_per_step"] / (floor["server_cpu_ms_per_step"] + model_ms),
         "bound": 1.5}}
     out["throughput"]["met"] = out["throughput"]["ratio"] <= 1.5
@@ -289,6 +289,8 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
         r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
         cpu, metrics = cpu_seconds(pids) - cpu0, sc.metric_samples()
         grown = {k: v - metrics0.get(k, 0.0) for k, v in metrics.items()}
+        passes, batched = grown.get("insight_batch_size_count", 0.0), grown.get("insight_batch_size_sum", 0.0)
+        model_s = grown.get("insight_model_duration_seconds_sum", 0.0)  # an old engine may lack them
         steps = r["completed_steps"]  # (the CPU window also holds the episodes' starts and ends)
         out["throughput"] = {"robots": args.throughput_robots, "transport": "stream",
                              "steps_per_s": r["achieved_rate_hz"], "error_count": r["error_count"],
@@ -300,10 +302,8 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
                              "generator_cpu_ms_per_step": r["generator_cpu_ms_per_step"],
                              # the forward passes it served (its /metrics): their sizes, their time
                              "forward_batches": _batch_counts(grown),
-                             "mean_forward_batch": grown["insight_batch_size_sum"] /
-                             max(grown["insight_batch_size_count"], 1),
-                             "model_wall_ms_per_step": 1e3 * grown["insight_model_duration_seconds_sum"] /
-                             max(grown["insight_batch_size_sum"], 1)}
+                             "mean_forward_batch": batched / max(passes, 1),
+                             "model_wall_ms_per_step": 1e3 * model_s / max(batched, 1)}
         print(json.dumps({"engine": engine, "throughput": out["throughput"]}))
         out["rss_after_runs"] = rss()
         if engine == "v1":  # v1 has 16 handler threads: 16 idle streams already block it
@@ -368,7 +368,7 @@ def main() -> int:
         t = e["throughput"]
         t["x_batch1_loop"] = t["steps_per_s"] / baseline["batch1_loop_steps_per_s"]
         runtime = {"v2-bf16": "bf16", "v1": "eager"}.get(e["engine"], "compiled")  # what each serves
-        batch = round(t["mean_forward_batch"])
+        batch = max(1, round(t["mean_forward_batch"]))  # an engine without the batch metric: 1
         e["targets"] = targets(e, floor, model_cpu_ms_per_step(Path(e["model"]), runtime, batch))
         print(json.dumps({"engine": e["engine"], "targets": e["targets"]}))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
