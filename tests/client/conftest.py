@@ -6,6 +6,7 @@ import contextlib
 import os
 import signal
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -49,7 +50,30 @@ def stopped(proc: SidecarProcess) -> Iterator[None]:
     for pid in pids:
         os.kill(pid, signal.SIGSTOP)
     try:
+        _wait_stopped(pids)
         yield
     finally:
         for pid in pids:
             os.kill(pid, signal.SIGCONT)
+
+
+def _wait_stopped(pids: tuple[int, ...], timeout_s: float = 30.0) -> None:
+    """Return once every thread of `pids` is stopped (Linux /proc state T): SIGSTOP is delivered
+    asynchronously, and a thread still running (a loaded machine's) could answer one more step."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        running = [f"{pid}/{task.name}" for pid in pids for task in Path(f"/proc/{pid}/task").iterdir()
+                   if _state(task) not in ("T", "t", "X", "Z", None)]
+        if not running:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"threads not stopped {timeout_s:.0f} s after SIGSTOP: {running[:5]}")
+        time.sleep(0.01)
+
+
+def _state(task: Path) -> str | None:
+    """A thread's state letter from /proc/PID/task/TID/stat, None when it is gone."""
+    try:
+        return task.joinpath("stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return None
