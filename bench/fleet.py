@@ -235,16 +235,16 @@ def model_cpu_ms_per_step(model: Path, runtime: str, batch: int, seconds: float 
     return 1e3 * (time.thread_time() - t0) / (n * batch)
 
 
-def targets(engine: dict, floor: dict, model_ms: float) -> dict:
-    """Issue 29's targets for one engine, each figure beside its floor and its bound."""
+def targets(engine: dict, floor: dict, model_ms: float, batch: int) -> dict:
+    """Issue 29's targets for one engine, each figure beside its floor and its bound (`model_ms`:
+    the model's CPU per step at `batch`, the engine's mean forward batch)."""
     t = engine["throughput"]
+    ratio = t["server_cpu_ms_per_step"] / (floor["server_cpu_ms_per_step"] + model_ms)
     out = {"throughput": {
         "server_cpu_ms_per_step": t["server_cpu_ms_per_step"],
         "floor_cpu_ms_per_message": floor["server_cpu_ms_per_step"],
-        "model_cpu_ms_per_step": model_ms, "at_batch": max(1, round(t["mean_forward_batch"])),
-        "ratio": t["server_cpu_ms_per_step"] / (floor["server_cpu_ms_per_step"] + model_ms),
-        "bound": 1.5}}
-    out["throughput"]["met"] = out["throughput"]["ratio"] <= 1.5
+        "model_cpu_ms_per_step": model_ms, "at_batch": batch, "ratio": ratio, "bound": 1.5,
+        "met": ratio <= 1.5}}
     fleet200 = [r for r in engine["fleet"] if r["robots"] == 200]
     if fleet200:
         r = fleet200[-1]
@@ -369,7 +369,7 @@ def main() -> int:
         t["x_batch1_loop"] = t["steps_per_s"] / baseline["batch1_loop_steps_per_s"]
         runtime = {"v2-bf16": "bf16", "v1": "eager"}.get(e["engine"], "compiled")  # what each serves
         batch = max(1, round(t["mean_forward_batch"]))  # an engine without the batch metric: 1
-        e["targets"] = targets(e, floor, model_cpu_ms_per_step(Path(e["model"]), runtime, batch))
+        e["targets"] = targets(e, floor, model_cpu_ms_per_step(Path(e["model"]), runtime, batch), batch)
         print(json.dumps({"engine": e["engine"], "targets": e["targets"]}))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

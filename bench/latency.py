@@ -242,12 +242,11 @@ def main() -> None:
     forward = local["model_forward"]["p50_ms"]
     echo, fwd = local["grpc_echo_stream_round_trip"]["p50_ms"], local["compiled_forward"]["p50_ms"]
     for e in engines.values():
-        stream = e["round_trip"]["grpc_stream"]
+        stream, bound = e["round_trip"]["grpc_stream"], echo + fwd + 0.3
         e["target"] = {"stream_p50_ms": stream["p50_ms"], "stream_p99_ms": stream["p99_ms"],
                        "stream_p99_9_ms": stream["p99_9_ms"], "echo_p50_ms": echo,
-                       "compiled_forward_p50_ms": fwd, "bound_ms": echo + fwd + 0.3,
-                       "over_bound_ms": stream["p50_ms"] - (echo + fwd + 0.3),
-                       "met": stream["p50_ms"] <= echo + fwd + 0.3}
+                       "compiled_forward_p50_ms": fwd, "bound_ms": bound,
+                       "over_bound_ms": stream["p50_ms"] - bound, "met": stream["p50_ms"] <= bound}
         e["stream_p50_x_eager_forward"] = e["round_trip"]["grpc_stream"]["p50_ms"] / forward
         stream = e["round_trip"]["grpc_stream"]["p50_ms"]
         e["p50_x_stream"] = {k: v["p50_ms"] / stream for k, v in e["round_trip"].items()}

@@ -65,18 +65,17 @@ class SidecarProcess:
     def metric_samples(self) -> dict[str, float]:
         """The unlabelled samples of the sidecar's /metrics (counters, histograms' _sum and _count)
         plus the histograms' buckets as `name_bucket:le` (e.g. `insight_batch_size_bucket:16.0`)."""
+        from prometheus_client.parser import text_string_to_metric_families
+
         url = f"http://127.0.0.1:{self.metrics_port}/metrics"
         text = urllib.request.urlopen(url, timeout=10).read().decode()
         out: dict[str, float] = {}
-        for line in text.splitlines():
-            if not line or line.startswith("#"):
-                continue
-            name, _, value = line.rpartition(" ")
-            if "{" not in name:
-                out[name] = float(value)
-            elif name.endswith('"}') and name.count("=") == 1 and '{le="' in name:
-                base, le = name[:-2].split('{le="')
-                out[f"{base}:{le}"] = float(value)
+        for family in text_string_to_metric_families(text):
+            for s in family.samples:
+                if not s.labels:
+                    out[s.name] = s.value
+                elif set(s.labels) == {"le"}:
+                    out[f"{s.name}:{s.labels['le']}"] = s.value
         return out
 
 
