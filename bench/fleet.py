@@ -261,7 +261,8 @@ def targets(engine: dict, floor: dict, model_ms: float, batch: int) -> dict:
     return out
 
 
-ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"]}  # v2 with the reduced-precision model (docs/runtime.md)
+ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"],  # v2 with the reduced-precision model (docs/runtime.md)
+                "v2-glibc-arenas": ["--malloc-arenas", "0"]}  # v2 with glibc's default malloc arenas
 
 
 def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
@@ -324,7 +325,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=0, help="v2 worker processes (0: one per core)")
     ap.add_argument("--engines", default="base,v2", help="base: the engine before issue 29 "
                     "(--base-tree); v1: the engine before the serving-engine rewrite (--v1-tree); "
-                    "v2: this one; v2-bf16: this one with --runtime bf16; v2-width: this one serving "
+                    "v2: this one; v2-bf16: this one with --runtime bf16; v2-glibc-arenas: this one with "
+                    "--malloc-arenas 0; v2-width: this one serving "
                     "--width-model")
     ap.add_argument("--base-tree", default="/tmp/base29", help="checkout of the engine before issue 29 "
                     "(0adb55b)")

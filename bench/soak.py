@@ -27,7 +27,9 @@ The slope is the least-squares fit of RSS (MiB) against time (hours) over the sa
 last half of the run. Growth "stopped" when that slope is at most `STOPPED_MIB_PER_H` MiB/hour;
 the issue's target is end RSS within 20 % of after warm-up. The machine's load changes how
 many requests an hour carries, not what each costs in memory: read the counts beside the RSS.
-`--malloc-arena-max N` starts the sidecar with MALLOC_ARENA_MAX=N (glibc's per-thread arenas).
+`--malloc-arenas N` serves with `insight serve --malloc-arenas N` (glibc's malloc arenas per
+worker; 0: glibc's default; without it, the sidecar's default, 2). The hours committed before that
+default used `--malloc-arena-max N`, the same cap through the MALLOC_ARENA_MAX environment variable.
 `--gc-probe` (a diagnostic, needs gdb and ptrace): after the last sample, in each worker, a full
 `gc.collect()` (live Scorer objects counted before and after), then glibc's `malloc_trim(0)`,
 each worker's RSS after each: what of the growth was cyclic garbage, what the allocator kept.
@@ -289,12 +291,11 @@ def run(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="insight-soak-"))
     data = str(write_dataset(tmp / "data", synthetic_replay_dataset(
         24, seed=0, steps=(20, 40), action_tokens=(64, 65), vocab=2048)))
-    if args.malloc_arena_max:
-        os.environ["MALLOC_ARENA_MAX"] = str(args.malloc_arena_max)
     model = default_model_path()
     counts, stop = Counts(), threading.Event()
     limit = 4 * 1024 * 1024  # ServeConfig.max_message_bytes, the default the sidecar runs with
-    with spawn_sidecar(None, "--workers", str(args.workers)) as sc:
+    arenas = [] if args.malloc_arenas is None else ["--malloc-arenas", str(args.malloc_arenas)]
+    with spawn_sidecar(None, "--workers", str(args.workers), *arenas) as sc:
         names = {"parent": sc.proc.pid} | {f"worker{i}": p for i, p in enumerate(sc.worker_pids)}
         print(json.dumps({"started_s": round(sc.started_s, 1), "pids": names}), flush=True)
         t0 = time.monotonic()
@@ -358,8 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk-s", type=float, default=300.0, help="seconds per good fleet run")
     p.add_argument("--hostile-rate", type=float, default=30.0, help="hostile requests per second")
     p.add_argument("--workers", type=int, default=0, help="sidecar workers (0: one per core)")
-    p.add_argument("--malloc-arena-max", type=int, default=0, help="MALLOC_ARENA_MAX for the sidecar "
-                   "(0: glibc's default)")
+    p.add_argument("--malloc-arenas", type=int, help="the sidecar's --malloc-arenas (0: glibc's "
+                   "default; without it, the sidecar's default)")
     p.add_argument("--gc-probe", action="store_true", help="after the last sample, in each worker (gdb): "
                    "a full gc.collect() with live Scorers counted, then malloc_trim(0), RSS after each")
     p.add_argument("--seed", type=int, default=0)

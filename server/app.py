@@ -20,9 +20,11 @@ the interpreter's teardown (`end_process`: torch's alone takes 0.5-1.5 s per pro
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import logging
 import os
+import platform
 import signal
 import socket
 import sys
@@ -37,6 +39,7 @@ from insight_server.config import DISABLED, ServeConfig
 
 log = logging.getLogger(__name__)
 WATCHDOG_MARGIN_S = 3.0  # beyond drain + grace: the batcher, Zenoh and /metrics close
+M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
 
 
 def host_port(address: str) -> tuple[str, int]:
@@ -59,6 +62,24 @@ def check_port_free(address: str, field: str = "grpc_address") -> int:
         return s.getsockname()[1]
 
 
+def limit_malloc_arenas(arenas: int) -> bool:
+    """Cap this process's glibc malloc arenas at `arenas` (mallopt M_ARENA_MAX; 0: leave glibc's
+    default). True when the cap was set; False for 0 or a C library other than glibc.
+
+    glibc gives each thread that allocates while another holds an arena a new one, up to 8 per
+    core, and keeps what is freed in each. The serving path's threads (gRPC's, the model's) free
+    the old model's buffers and the reload's scratch in their own arenas, so a worker's memory
+    settles 35-50 % above its warm-up level within 25 minutes of reloads under load; with two
+    arenas, 10 % (bench/soak.py, docs/serving-engine.md). Takes effect for arenas made after the
+    call: call it before the serving threads start."""
+    if arenas == 0:
+        return False
+    if platform.libc_ver()[0] != "glibc":
+        log.info("malloc_arenas left as they are: not glibc", extra={"libc": platform.libc_ver()[0]})
+        return False
+    return ctypes.CDLL(None).mallopt(M_ARENA_MAX, arenas) == 1
+
+
 class Sidecar:
     """One process's serving stack; `stop()` shuts it down gracefully (idempotent)."""
 
@@ -76,6 +97,7 @@ class Sidecar:
         from insight_server.service import ScoringCore
 
         self.config = config
+        limit_malloc_arenas(config.malloc_arenas)
         torch.set_num_threads(config.torch_threads)
         self.registry = registry or CollectorRegistry()
         self.metrics = Metrics(self.registry, config.robot_label_cap)

@@ -29,6 +29,7 @@ ZENOH_ENDPOINT = re.compile(rf"({'|'.join(ZENOH_LINKS)})/(\[[0-9a-fA-F:]+\]|[^/:
 # insight_core.runtime.RUNTIMES, repeated here so that this module stays torch-free (a test checks).
 RUNTIMES = ("auto", "eager", "compiled", "bf16")
 MAX_WORKERS = 254  # worker processes of one sidecar (far beyond any machine's useful count)
+MAX_MALLOC_ARENAS = 256  # glibc malloc arenas of one process (its default: 8 per core)
 MAX_STEPS_PER_CALL = 256  # steps of one ScoreSteps call, by default (--max-steps-per-call)
 
 
@@ -145,6 +146,8 @@ class ServeConfig:
     fail_safe: bool = _f(False, "answer help (reason fail_safe) when the model fails, not INTERNAL")
     request_timeout_s: float = _f(1.0, "longest a step waits for the model, s (a shorter deadline wins)")
     torch_threads: int = _f(1, "torch intra-op threads of the model (1: steady latency on few cores)")
+    malloc_arenas: int = _f(2, "glibc malloc arenas per serving process (0: glibc's default, 8 per "
+                            "core or MALLOC_ARENA_MAX); more let freed memory pile up across reloads")
     runtime: str = _f("auto", "model runtime: auto (compiled), eager, compiled (AOTInductor float32) or "
                       "bf16 (reduced precision); a failed compile serves eager (docs/runtime.md)")
     runtime_cache: str | None = _f(None, "folder of compiled model packages "
@@ -181,6 +184,9 @@ class ServeConfig:
                                self.workers)
         if self.torch_threads < 1:
             raise InsightError("torch_threads", "an integer >= 1", self.torch_threads)
+        if not 0 <= self.malloc_arenas <= MAX_MALLOC_ARENAS:
+            raise InsightError("malloc_arenas", f"an integer from 0 to {MAX_MALLOC_ARENAS} (0: glibc's "
+                               "default)", self.malloc_arenas)
         if self.runtime not in RUNTIMES:
             raise InsightError("runtime", f"one of {list(RUNTIMES)}", self.runtime)
         if self.record_max_bytes < 1:

@@ -43,6 +43,8 @@ def test_precedence_file_env_flags(tmp_path):
     ({"flags": {"max_queue": 0}}, "config.max_queue"),  # out of range
     ({"flags": {"max_batchsize": 3}}, "config"),  # unknown key
     ({"flags": {"metrics_address": "9464"}}, "config.metrics_address"),  # no host:port
+    ({"flags": {"malloc_arenas": -1}}, "config.malloc_arenas"),  # out of range
+    ({"flags": {"malloc_arenas": 257}}, "config.malloc_arenas"),  # beyond MAX_MALLOC_ARENAS
 ])
 def test_bad_settings_name_the_field(source, field):
     with pytest.raises(InsightError) as err:
