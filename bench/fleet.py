@@ -265,11 +265,20 @@ ENGINE_FLAGS = {"v2-bf16": ["--runtime", "bf16"],  # v2 with the reduced-precisi
                 "v2-glibc-arenas": ["--malloc-arenas", "0"]}  # v2 with glibc's default malloc arenas
 
 
+def _commit(tree: str | None) -> str:
+    """The commit an engine runs from (this checkout's, "+dirty" with uncommitted changes)."""
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", "-C", tree or str(ROOT), *cmd], capture_output=True, text=True).stdout
+
+    dirty = "+dirty" if git("status", "--porcelain", "-uno").strip() else ""
+    return git("rev-parse", "--short", "HEAD").strip() + dirty
+
+
 def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict:
     flags = [] if engine == "v1" else ["--workers", str(args.workers), *ENGINE_FLAGS.get(engine, [])]
     tree = {"v1": args.v1_tree, "base": args.base_tree}.get(engine)
     served = Path(args.width_model) if engine == "v2-width" else model
-    out: dict = {"engine": engine, "model": str(served)}
+    out: dict = {"engine": engine, "commit": _commit(tree), "model": str(served)}
     with spawn_sidecar(served, *flags, v1_tree=tree) as sc:
         out["startup_s"] = sc.started_s
         time.sleep(1.0)

@@ -12,6 +12,7 @@ on a policy's device the robot reduces them with `insight_client.logits_torch` (
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -260,10 +261,19 @@ def _renormalised(top_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def features_from_stats(stats: TokenStats, contract: FeatureContract) -> Features:
     """Trim per the contract, then compute `[AU, EU, entropy, logp]` per remaining token."""
-    k = stats.top_k.shape[1]
+    _check_top_k(stats.top_k.shape[1], contract)
+    return _token_features(stats.trimmed(contract), contract)
+
+
+def _check_top_k(k: int, contract: FeatureContract) -> None:
     if k < contract.top_k:
         raise InsightError("top_k", f">= {contract.top_k} logits per token for this contract", k)
-    s = stats.trimmed(contract)
+
+
+def _token_features(s: TokenStats, contract: FeatureContract) -> Features:
+    """`[AU, EU, entropy, logp]` of each row of trimmed stats: every operation is per token (a
+    row's features do not depend on the other rows), which is what lets `features_from_topk_many`
+    compute many steps' rows in one pass."""
     topk = s.top_k[:, : contract.top_k]  # (T, K)
     au, eu = dirichlet_uncertainty(topk, contract.evidence_floor)
     approx = s.log_normalizer is None
@@ -292,6 +302,71 @@ def features_from_topk(
 ) -> Features:
     """Features of a top-K payload: exact with the normaliser and entropy, approximate without."""
     return features_from_stats(stats_from_topk(top_k, log_normalizer, entropy, chosen_logit), contract)
+
+
+TopK = tuple[object, object | None, object | None, object | None]  # a payload's arrays:
+# (top_k, log_normalizer, entropy, chosen_logit), as `features_from_topk` takes them
+
+
+def features_from_topk_many(payloads: Sequence[TopK],
+                            contract: FeatureContract) -> list[Features | InsightError]:
+    """`features_from_topk` of each payload, in order, bit for bit, with the rows of payloads of
+    one shape (K) and dtypes checked and computed in one numpy pass (the per-call overhead of a
+    64-token step is about half its cost). A payload `features_from_topk` would refuse gets its
+    InsightError in its place and the others their features: the one pass checks every row with
+    the same code (all its checks are per token), and when it refuses, each payload of that pass
+    is taken alone, so an error names the payload's own token as it would alone."""
+    if len(payloads) == 1:
+        return [_alone(payloads[0], contract)]
+    out: list[Features | InsightError | None] = [None] * len(payloads)
+    groups: dict[tuple, list[int]] = {}
+    for i, arrays in enumerate(payloads):
+        a = [None if x is None else np.asarray(x) for x in arrays]
+        z = a[0]
+        if z.ndim == 2 and z.shape[0] > 0 and all(x is None or x.shape == (z.shape[0],) for x in a[1:]):
+            key = (z.shape[1], *(None if x is None else x.dtype.str for x in a))
+            groups.setdefault(key, []).append(i)
+        else:  # a shape only the payload's own checks explain
+            out[i] = _alone(payloads[i], contract)
+    for members in groups.values():
+        if len(members) == 1:
+            out[members[0]] = _alone(payloads[members[0]], contract)
+            continue
+        try:
+            _check_top_k(np.shape(payloads[members[0]][0])[1], contract)
+            stats = stats_from_topk(*(None if payloads[members[0]][j] is None else
+                                      np.concatenate([payloads[i][j] for i in members]) for j in range(4)))
+        except InsightError:  # some payload is refused: each alone says which and why
+            for i in members:
+                out[i] = _alone(payloads[i], contract)
+            continue
+        rows, keeps, kept = [], [], []
+        start = 0
+        for i in members:
+            t = np.shape(payloads[i][0])[0]
+            keep = t - contract.head_trim - contract.tail_trim
+            if 1 <= keep <= contract.max_tokens:
+                rows.append(np.arange(start + contract.head_trim, start + contract.head_trim + keep))
+                keeps.append(keep)
+                kept.append(i)
+            else:  # too few or too many tokens: the trim's own error
+                out[i] = _alone(payloads[i], contract)
+            start += t
+        if not kept:
+            continue
+        sel = np.concatenate(rows)
+        lse, ent = (None if x is None else x[sel] for x in (stats.log_normalizer, stats.entropy))
+        f = _token_features(TokenStats(stats.top_k[sel], stats.chosen_logit[sel], lse, ent), contract)
+        for i, values in zip(kept, np.split(f.values, np.cumsum(keeps)[:-1]), strict=True):
+            out[i] = Features(values, f.approximate)
+    return out  # type: ignore[return-value] - every entry is set above
+
+
+def _alone(arrays: TopK, contract: FeatureContract) -> Features | InsightError:
+    try:
+        return features_from_topk(arrays[0], contract, *arrays[1:])
+    except InsightError as e:
+        return e
 
 
 def validate_features(values: object, contract: FeatureContract, field: str = "features") -> np.ndarray:

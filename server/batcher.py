@@ -18,6 +18,11 @@ One model thread runs every batched forward pass; one lock keeps the model to on
   about a millisecond) the loop answers nothing else; a model slow enough for that to matter
   wants `inline_gap_s` = 0.
 
+Features: a queued step carries its payload, not its features. The model thread computes the
+features of a whole batch in one numpy pass (`prepare`, the core's: `steps_features` and the
+model's input), fused with their validation: a step whose payload is refused gets its error
+(INVALID_ARGUMENT), the others of its batch are scored. A step scored inline is prepared alone.
+
 `score_many_async` (ScoreSteps) queues a call's steps together, under one lock and with one
 wake-up, never inline, and awaits one future for all of them; a step the queue or its lane has
 no room for is refused alone (its `Overloaded` in its place).
@@ -43,9 +48,10 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -60,16 +66,43 @@ _EXPIRED = "deadline: expected a reply within the request's deadline, got expire
 _LATE = "deadline: expected a reply within the request's deadline, got none in time"
 
 
+class Pending(Protocol):
+    """What a queued step carries until its batch is prepared: its token count (for buckets)."""
+
+    @property
+    def tokens(self) -> int: ...
+
+
+# (scorer, pending steps) -> each step's model input (T, model input width) float32, or the
+# exception that refuses it; called on the model thread with a whole batch, or inline with one.
+Prepare = Callable[[Scorer, Sequence[Any]], list["np.ndarray | Exception"]]
+
+
+@dataclass(frozen=True)
+class Ready:
+    """A step whose model input is computed already (what `prepare_ready`, the default, takes)."""
+
+    inputs: np.ndarray  # (T, model input width) float32
+
+    @property
+    def tokens(self) -> int:
+        return len(self.inputs)
+
+
+def prepare_ready(scorer: Scorer, works: Sequence[Ready]) -> list[np.ndarray | Exception]:
+    return [w.inputs for w in works]
+
+
 @dataclass
 class _Item:
-    scorer: Scorer  # the model the features were computed for (its contract)
-    features: np.ndarray  # (T, model input width) float32: `Scorer.model_input` of a validated step
+    scorer: Scorer  # the model the step is scored with (its contract)
+    work: Pending  # the step, prepared with its batch
     deadline: float  # time.monotonic() after which nobody waits for the answer
     robot: str  # the lane it waits in
     future: Future = field(default_factory=Future)  # -> float logit
 
 
-Work = tuple[Scorer, np.ndarray, str]  # (scorer, model input, robot) of one step for `submit_many`
+Work = tuple[Scorer, Pending, str]  # (scorer, step, robot) of one step for `submit_many`
 
 
 def _all_done(futures: list[Future]) -> asyncio.Future:
@@ -109,8 +142,9 @@ class MicroBatcher:
 
     def __init__(self, metrics: Metrics, max_batch: int = 16, max_queue: int = 64,
                  max_wait_s: float = 0.0, max_per_robot: int = 8, keep_warm_s: float = 0.0,
-                 inline_gap_s: float = 0.0):
+                 inline_gap_s: float = 0.0, prepare: Prepare = prepare_ready):
         self._metrics = metrics
+        self._prepare = prepare
         self._inline_gap_s = inline_gap_s
         self._keep_warm_s = keep_warm_s
         self._latest: tuple[Scorer, np.ndarray] | None = None  # the latest real step, for keep-warm
@@ -134,9 +168,9 @@ class MicroBatcher:
         """Steps queued for the model thread (not yet taken into a batch)."""
         return self._waiting
 
-    def submit(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> Future:
+    def submit(self, scorer: Scorer, work: Pending, deadline: float, robot: str = "") -> Future:
         with self._cv:
-            future = self._admit(_Item(scorer, features, deadline, robot))
+            future = self._admit(_Item(scorer, work, deadline, robot))
             self._metrics.queue_depth.set(self._waiting)
             self._cv.notify()
         return future
@@ -146,9 +180,9 @@ class MicroBatcher:
         `Overloaded` that refused it (a full queue or lane refuses the steps beyond its room)."""
         out: list[Future | Overloaded] = []
         with self._cv:
-            for scorer, features, robot in work:
+            for scorer, pending, robot in work:
                 try:
-                    out.append(self._admit(_Item(scorer, features, deadline, robot)))
+                    out.append(self._admit(_Item(scorer, pending, deadline, robot)))
                 except Overloaded as e:
                     out.append(e)
             self._metrics.queue_depth.set(self._waiting)
@@ -172,15 +206,16 @@ class MicroBatcher:
         self._waiting += 1
         return item.future
 
-    def score(self, scorer: Scorer, features: np.ndarray, deadline: float, robot: str = "") -> float:
-        """The step's logit, or DeadlineExceeded / ModelFailure / Overloaded (blocking caller)."""
+    def score(self, scorer: Scorer, work: Pending, deadline: float, robot: str = "") -> float:
+        """The step's logit, or the error that refused its payload / DeadlineExceeded /
+        ModelFailure / Overloaded (blocking caller)."""
         if self._waiting == 0 and self._model_lock.acquire(blocking=False):
             try:
                 if self._waiting == 0:  # still nothing waiting: score inline
-                    return float(self._forward(scorer, [features])[0])
+                    return self._inline(scorer, work)
             finally:
                 self._model_lock.release()
-        fut = self.submit(scorer, features, deadline, robot)
+        fut = self.submit(scorer, work, deadline, robot)
         try:
             return fut.result(timeout=max(0.0, deadline - time.monotonic()))
         except TimeoutError:
@@ -188,7 +223,7 @@ class MicroBatcher:
                 raise DeadlineExceeded(_LATE) from None
             return fut.result()  # already in the model: its answer is on the way
 
-    async def score_async(self, scorer: Scorer, features: np.ndarray, deadline: float,
+    async def score_async(self, scorer: Scorer, work: Pending, deadline: float,
                           robot: str = "") -> float:
         """The same for a coroutine: a lone step runs inline, others on the model thread.
         Cancelling the caller (a client that gave up) drops the step if it is still queued."""
@@ -198,14 +233,14 @@ class MicroBatcher:
         if lone and self._waiting == 0 and self._model_lock.acquire(blocking=False):
             try:
                 if self._waiting == 0:  # still nothing waiting: score inline, on the loop
-                    return float(self._forward(scorer, [features])[0])
+                    return self._inline(scorer, work)
             finally:
                 # The gap counts from here: steps that arrived during the pass could not be seen,
                 # so the next one is not lone (else, when a pass outlasts the gap, every step of a
                 # busy fleet would run inline, one by one, and none would be batched).
                 self._arrived_at = time.monotonic()
                 self._model_lock.release()
-        cf = self.submit(scorer, features, deadline, robot)
+        cf = self.submit(scorer, work, deadline, robot)
         fut = asyncio.wrap_future(cf)
         try:
             return await asyncio.wait_for(asyncio.shield(fut),
@@ -220,9 +255,9 @@ class MicroBatcher:
 
     async def score_many_async(self, work: Sequence[Work], deadline: float) -> list[float | Exception]:
         """Several steps' logits for a coroutine, in order; a step's exception in its place
-        (Overloaded, DeadlineExceeded, ModelFailure). The steps are queued together, so the model
-        thread batches them (with other robots' steps); the caller waits on one future for all.
-        Cancelling the caller drops the steps still queued."""
+        (its payload's error, Overloaded, DeadlineExceeded, ModelFailure). The steps are queued
+        together, so the model thread batches them (with other robots' steps); the caller waits
+        on one future for all. Cancelling the caller drops the steps still queued."""
         if not work:
             return []
         self._arrived_at = time.monotonic()  # the next unary step is not lone: the model is busy
@@ -259,7 +294,7 @@ class MicroBatcher:
             progress = False
             for robot in list(self._lanes):
                 lane = self._lanes[robot]
-                t = len(lane[0].features)
+                t = lane[0].work.tokens
                 if size is not None and abs(t - size) > BUCKET_TOKENS:
                     continue
                 size = t if size is None else size
@@ -341,10 +376,32 @@ class MicroBatcher:
         self._metrics.batch_size.observe(len(features))
         return logits
 
+    def _inline(self, scorer: Scorer, work: Pending) -> float:
+        """One step prepared and scored in the caller's thread; the caller holds the model lock."""
+        inputs = self._prepared(scorer, [work])[0]
+        if isinstance(inputs, Exception):
+            raise inputs
+        return float(self._forward(scorer, [inputs])[0])
+
+    def _prepared(self, scorer: Scorer, works: Sequence[Pending]) -> list[np.ndarray | Exception]:
+        """`prepare`, with a failure of its own (not a refused payload: a bug) as every step's
+        error (INTERNAL, as it was when the features were computed before queueing)."""
+        try:
+            return self._prepare(scorer, works)
+        except Exception as e:  # noqa: BLE001 - no step of the batch is scored without its input
+            return [e] * len(works)
+
     def _score(self, items: list[_Item], scorer: Scorer) -> None:
+        inputs = self._prepared(scorer, [i.work for i in items])
+        for i, x in zip(items, inputs, strict=True):
+            if isinstance(x, Exception):  # its payload is refused; the others are scored
+                i.future.set_exception(x)
+        items = [i for i, x in zip(items, inputs, strict=True) if not isinstance(x, Exception)]
+        if not items:
+            return
         try:
             with self._model_lock:
-                logits = self._forward(scorer, [i.features for i in items])
+                logits = self._forward(scorer, [x for x in inputs if not isinstance(x, Exception)])
         except ModelFailure as e:
             for i in items:
                 i.future.set_exception(e)

@@ -15,7 +15,13 @@ import numpy as np
 
 from insight_core.contract import FeatureContract
 from insight_core.errors import InsightError
-from insight_core.features import Features, features_from_topk, validate_features
+from insight_core.features import (
+    Features,
+    TopK,
+    features_from_topk,
+    features_from_topk_many,
+    validate_features,
+)
 
 # The payload forms of ARCHITECTURE.md, with the arrays each may carry (required, optional).
 FORMS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -75,6 +81,11 @@ class StepInput:
         if extra:
             raise InsightError(self.form, f"only the arrays {list(required + optional)}", extra)
 
+    @property
+    def tokens(self) -> int:
+        """Tokens sent (before the contract's trim): what the batcher buckets steps by."""
+        return len(self.arrays["values" if self.form == "features" else "logits"])
+
     def digest(self) -> bytes:
         """Identity of the payload (recordings tell an idempotent retry from a conflicting repeat by it)."""
         h = hashlib.blake2b(digest_size=16)
@@ -88,10 +99,31 @@ class StepInput:
 
 def step_features(step: StepInput, contract: FeatureContract) -> Features:
     """The step's trimmed features `(T, 4)` under `contract` (raises InsightError on bad input)."""
-    a = step.arrays
     if step.form == "features":
-        return Features(validate_features(a["values"], contract, "features.values"), approximate=False)
-    if step.form == "top_k":
-        return features_from_topk(a["logits"], contract, a["log_normalizer"], a["entropy"],
-                                  a.get("chosen_logit"))
-    return features_from_topk(a["logits"], contract, chosen_logit=a.get("chosen_logit"))
+        values = validate_features(step.arrays["values"], contract, "features.values")
+        return Features(values, approximate=False)
+    logits, *rest = _top_k(step)
+    return features_from_topk(logits, contract, *rest)
+
+
+def steps_features(steps: list[StepInput], contract: FeatureContract) -> list[Features | InsightError]:
+    """`step_features` of each step, in order, the top-K payloads' rows in one numpy pass
+    (`features_from_topk_many`, bit for bit the same); a refused step gets its InsightError in
+    its place, the others their features."""
+    out: list[Features | InsightError | None] = [None] * len(steps)
+    top_k = [i for i, s in enumerate(steps) if s.form != "features"]
+    for i, f in zip(top_k, features_from_topk_many([_top_k(steps[i]) for i in top_k], contract), strict=True):
+        out[i] = f
+    for i, s in enumerate(steps):
+        if s.form == "features":
+            try:
+                out[i] = step_features(s, contract)
+            except InsightError as e:
+                out[i] = e
+    return out  # type: ignore[return-value] - every entry is set above
+
+
+def _top_k(step: StepInput) -> TopK:
+    """A top_k or top_k_only step's arrays (top_k_only: no normaliser and entropy)."""
+    a = step.arrays
+    return a["logits"], a.get("log_normalizer"), a.get("entropy"), a.get("chosen_logit")

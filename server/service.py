@@ -18,10 +18,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from insight_core.checkpoint import OUT_OF_RANGE_REASONS
+from insight_core.context import StepContext
 from insight_core.errors import InsightError
+from insight_core.features import Features
 from insight_core.models import pool_episode
 from insight_core.scoring import Scorer
 from insight_server.batcher import MicroBatcher
@@ -29,7 +32,7 @@ from insight_server.config import CoreConfig
 from insight_server.episode_state import EpisodeState, PoolFn, StateKeys
 from insight_server.errors import Failure, ModelFailure, NonFiniteScore, ShuttingDown, classify
 from insight_server.model_holder import ModelHolder, ReloadResult
-from insight_server.payload import StepInput, check_id, check_task, step_features
+from insight_server.payload import StepInput, check_id, check_task, steps_features
 from insight_server.prometheus import Metrics
 
 log = logging.getLogger(__name__)
@@ -64,6 +67,20 @@ class EpisodeEnd:
     episode_id: str
     outcome: str  # one of OUTCOMES
     episode: EpisodeState
+
+
+@dataclass
+class _Pending:
+    """A step on its way through the batcher; its features are set when its batch is prepared
+    (`ScoringCore._prepare`, on the model thread)."""
+
+    step: StepInput
+    context: StepContext  # the episode's steps before it (what a context model reads)
+    features: Features | None = None
+
+    @property
+    def tokens(self) -> int:
+        return self.step.tokens
 
 
 def _sigmoid(x: float) -> float:
@@ -101,7 +118,8 @@ class ScoringCore:
         self.config = config
         self.keys = keys or StateKeys(secrets.token_bytes(32))
         self.batcher = MicroBatcher(metrics, config.max_batch, config.max_queue, config.batch_wait_s,
-                                    config.max_queue_per_robot, config.keep_warm_s, config.inline_gap_s)
+                                    config.max_queue_per_robot, config.keep_warm_s, config.inline_gap_s,
+                                    prepare=self._prepare)
         self.draining = False
         self.recorder = None  # an insight_server.recorder.Recorder when recording (--record DIR)
         for reason in OUT_OF_RANGE_REASONS:  # every series exists from the start, at 0
@@ -111,28 +129,28 @@ class ScoringCore:
     def score_step(self, step: StepInput, transport: str, received: float,
                    timeout_s: float | None = None) -> StepResult:
         """Score one step (blocking caller); `received` is time.perf_counter() when it arrived."""
-        scorer, feats, state, deadline = self._begin(step, timeout_s)
-        inputs = scorer.model_input(feats.values, state.context())
+        scorer, pending, state, deadline = self._begin(step, timeout_s)
         try:
-            logit = self.batcher.score(scorer, inputs, deadline, step.robot_id)
+            logit = self.batcher.score(scorer, pending, deadline, step.robot_id)
         except ModelFailure:  # fail-safe help follows, or the failure is the answer
             if not self.config.fail_safe:
                 raise
             logit = None
-        return self._count(step, transport, self._decide(step, scorer, feats, state, logit, received))
+        return self._count(step, transport, self._decide(step, scorer, pending.features, state, logit,
+                                                         received))
 
     async def score_step_async(self, step: StepInput, transport: str, received: float,
                                timeout_s: float | None = None) -> StepResult:
         """The same for the event loop: the model runs off the loop."""
-        scorer, feats, state, deadline = self._begin(step, timeout_s)
-        inputs = scorer.model_input(feats.values, state.context())
+        scorer, pending, state, deadline = self._begin(step, timeout_s)
         try:
-            logit = await self.batcher.score_async(scorer, inputs, deadline, step.robot_id)
+            logit = await self.batcher.score_async(scorer, pending, deadline, step.robot_id)
         except ModelFailure:  # fail-safe help follows, or the failure is the answer
             if not self.config.fail_safe:
                 raise
             logit = None
-        return self._count(step, transport, self._decide(step, scorer, feats, state, logit, received))
+        return self._count(step, transport, self._decide(step, scorer, pending.features, state, logit,
+                                                         received))
 
     async def score_steps_async(self, steps: Sequence[Any], transport: str, received: float,
                                 timeout_s: float | None = None,
@@ -152,7 +170,7 @@ class ScoringCore:
         scorer = self.models.current
         deadline = self._deadline(timeout_s)
         out: list[StepResult | Failure | None] = [None] * len(steps)
-        begun: list[tuple[int, StepInput, Any, EpisodeState]] = []
+        begun: list[tuple[int, StepInput, _Pending, EpisodeState]] = []
         work = []
         first: dict[tuple[str, str], int] = {}
         for i, raw in enumerate(steps):
@@ -163,21 +181,22 @@ class ScoringCore:
                     raise InsightError(f"steps[{i}]", "at most one step per robot and episode in a call",
                                        f"a second step of robot {step.robot_id!r} episode "
                                        f"{step.episode_id!r} (the first is steps[{earlier}])")
-                feats, state = self._open(step, scorer)
-                work.append((scorer, scorer.model_input(feats.values, state.context()), step.robot_id))
-                begun.append((i, step, feats, state))
+                state = self._open(step)
+                pending = _Pending(step, state.context())
+                work.append((scorer, pending, step.robot_id))
+                begun.append((i, step, pending, state))
             except Exception as e:  # classified and counted, as a unary refusal is
                 out[i] = self.failure(e)
         logits = await self.batcher.score_many_async(work, deadline)
-        for (i, step, feats, state), logit in zip(begun, logits, strict=True):
+        for (i, step, pending, state), logit in zip(begun, logits, strict=True):
             if isinstance(logit, ModelFailure) and self.config.fail_safe:
                 logit = None  # fail-safe help follows
             if isinstance(logit, Exception):  # overloaded, expired, the model's failure
                 out[i] = self.failure(logit)
                 continue
             try:
-                out[i] = self._count(step, transport, self._decide(step, scorer, feats, state, logit,
-                                                                   received))
+                out[i] = self._count(step, transport, self._decide(step, scorer, pending.features, state,
+                                                                   logit, received))
             except Exception as e:  # a non-finite score without the fail-safe
                 out[i] = self.failure(e)
         return out  # type: ignore[return-value] - every entry is set above
@@ -190,17 +209,30 @@ class ScoringCore:
 
     def _begin(self, step: StepInput, timeout_s: float | None):
         self._serving()
-        scorer = self.models.current
-        return (scorer, *self._open(step, scorer), self._deadline(timeout_s))
+        state = self._open(step)
+        return self.models.current, _Pending(step, state.context()), state, self._deadline(timeout_s)
 
     def _serving(self) -> None:
         if self.draining:
             raise ShuttingDown("server: expected to be serving, got draining (shutting down)")
 
-    def _open(self, step: StepInput, scorer: Scorer) -> tuple[Any, EpisodeState]:
-        """The step's features (validated) and its episode's state (checked)."""
-        feats = step_features(step, scorer.contract)
-        return feats, self.keys.open(step.episode_state, step.robot_id, step.episode_id, step.step_index)
+    def _open(self, step: StepInput) -> EpisodeState:
+        """The step's episode state (checked): the features come with its batch (`_prepare`)."""
+        return self.keys.open(step.episode_state, step.robot_id, step.episode_id, step.step_index)
+
+    @staticmethod
+    def _prepare(scorer: Scorer, pending: Sequence[_Pending]) -> list[np.ndarray | Exception]:
+        """The batcher's `prepare`: the features of a batch's steps in one pass (validated: a
+        refused payload's InsightError in its place), kept on each step for its decision, and
+        the model's input of each."""
+        out: list[np.ndarray | Exception] = []
+        for p, feats in zip(pending, steps_features([p.step for p in pending], scorer.contract), strict=True):
+            if isinstance(feats, Exception):
+                out.append(feats)
+                continue
+            p.features = feats
+            out.append(scorer.model_input(feats.values, p.context))
+        return out
 
     def _deadline(self, timeout_s: float | None) -> float:
         # The client's deadline when it is shorter; a call without one (or a long-lived stream,

@@ -27,7 +27,7 @@ from insight_core.features import features_from_topk
 from insight_core.research.synthetic import synthetic_features
 from insight_core.runtime import PARITY_TOLERANCE, RUNTIMES, has_bf16, package_key, parity_delta
 from insight_core.scoring import Scorer
-from insight_server.batcher import MicroBatcher
+from insight_server.batcher import MicroBatcher, Ready
 from insight_server.prometheus import Metrics
 
 pytestmark = pytest.mark.slow
@@ -114,7 +114,7 @@ def test_a_busy_fleet_is_batched_on_the_compiled_model(compiled: Scorer) -> None
         for _ in range(15):
             features = features_from_topk(top_k, compiled.contract).values  # as the servicer does
             features = compiled.model_input(features, StepContext())  # an episode's first step
-            await batcher.score_async(scorer, features, time.monotonic() + 60.0, name)
+            await batcher.score_async(scorer, Ready(features), time.monotonic() + 60.0, name)
 
     async def fleet() -> None:
         await asyncio.gather(*(robot(f"r{i}") for i in range(32)))

@@ -27,7 +27,7 @@ from insight_client.payload import features_request
 from insight_client.proto.insight.v1 import help_pb2_grpc as pb_grpc
 from insight_core.scoring import Scorer
 from insight_fleet.process import spawn_sidecar
-from insight_server.batcher import MicroBatcher
+from insight_server.batcher import MicroBatcher, Ready
 from insight_server.errors import Overloaded
 from insight_server.prometheus import Metrics
 
@@ -87,14 +87,14 @@ def test_batcher_is_fair_per_robot_and_buckets_by_tokens(checkpoint):
     b = MicroBatcher(Metrics(CollectorRegistry()), max_batch=4, max_queue=16, max_per_robot=3)
     with b._cv:  # the model thread cannot take a batch meanwhile (the condition's lock is reentrant)
         far = time.monotonic() + 30
-        flood = [b.submit(scorer, _step(i), far, "flooder") for i in range(3)]
+        flood = [b.submit(scorer, Ready(_step(i)), far, "flooder") for i in range(3)]
         with pytest.raises(Overloaded, match="flooder"):  # its own lane is full ...
-            b.submit(scorer, _step(9), far, "flooder")
-        others = [b.submit(scorer, _step(10 + i), far, f"r{i}") for i in range(3)]  # ... not the queue
-        long_ = b.submit(scorer, _step(20, tokens=60), far, "long")  # another token bucket
+            b.submit(scorer, Ready(_step(9)), far, "flooder")
+        others = [b.submit(scorer, Ready(_step(10 + i)), far, f"r{i}") for i in range(3)]  # ... not the queue
+        long_ = b.submit(scorer, Ready(_step(20, tokens=60)), far, "long")  # another token bucket
         first = b._take()
     assert [i.robot for i in first] == ["flooder", "r0", "r1", "r2"]  # one per robot in turn
-    assert all(abs(len(i.features) - 24) <= 16 for i in first)  # the 60-token step waits
+    assert all(abs(i.work.tokens - 24) <= 16 for i in first)  # the 60-token step waits
     for item in first:
         item.future.set_result(0.0)
     for fut in (*flood[1:], *others, long_):
@@ -122,8 +122,8 @@ def test_a_lone_step_runs_on_the_loop_and_a_crowd_on_the_model_thread(checkpoint
 
     async def run() -> str:
         far = time.monotonic() + 30
-        await b.score_async(scorer, _step(0), far, "r0")  # the first: lone, the model idle
-        await asyncio.gather(*(b.score_async(scorer, _step(i), far, f"r{i}") for i in range(1, 5)))
+        await b.score_async(scorer, Ready(_step(0)), far, "r0")  # the first: lone, the model idle
+        await asyncio.gather(*(b.score_async(scorer, Ready(_step(i)), far, f"r{i}") for i in range(1, 5)))
         return threading.current_thread().name
 
     try:
@@ -152,9 +152,9 @@ def test_steps_that_waited_behind_an_inline_pass_are_batched_not_inline(checkpoi
 
     async def run() -> str:
         far = time.monotonic() + 30
-        await asyncio.gather(*(b.score_async(scorer, _step(i), far, f"r{i}") for i in range(3)))
+        await asyncio.gather(*(b.score_async(scorer, Ready(_step(i)), far, f"r{i}") for i in range(3)))
         await asyncio.sleep(0.2)  # a pause longer than the gap: the next step is lone again
-        await b.score_async(scorer, _step(3), far, "r3")
+        await b.score_async(scorer, Ready(_step(3)), far, "r3")
         return threading.current_thread().name
 
     try:
@@ -175,7 +175,7 @@ def test_keep_warm_reruns_the_idle_model_uncounted_and_stops(checkpoint):
     scorer = _Watched(Scorer.from_checkpoint(checkpoint))
     b = MicroBatcher(Metrics(registry), keep_warm_s=0.01)
     try:
-        assert np.isfinite(b.score(scorer, _step(0), time.monotonic() + 30, "r0"))
+        assert np.isfinite(b.score(scorer, Ready(_step(0)), time.monotonic() + 30, "r0"))
         time.sleep(KEEP_WARM_FOR_S + 1.0)  # warm passes ran, then stopped
         passes = len(scorer.threads)
         time.sleep(1.0)
@@ -209,6 +209,50 @@ def test_cancelled_step_is_counted_as_deadline(checkpoint):
     finally:
         gated.gate.set()
         s.stop()
+
+
+def test_a_batch_with_one_bad_step_answers_the_others_and_refuses_that_one(checkpoint):
+    """The features of a batch are computed (and checked) in one pass on the model thread: a step
+    whose payload is refused there gets INVALID_ARGUMENT naming its field, and the rest of its
+    batch is scored, with the logits each step gets alone."""
+    from insight_client.payload import top_k_request
+
+    from .test_core import MODEL_THREAD, GatedScorer
+
+    rng = np.random.default_rng(5)
+    payloads = []
+    for _ in range(4):
+        top = -np.sort(-rng.normal(0.0, 3.0, (40, 30)), axis=1).astype(np.float32)
+        payloads.append((top, top[:, 0] + 2.0, np.full(40, 1.5, np.float32)))
+    payloads[2][0][9, 3] = np.nan  # r2's step: refused by the features' checks
+    gated = GatedScorer(Scorer.from_checkpoint(checkpoint))
+    s = serve(gated, config=MODEL_THREAD)
+    gated.armed = True
+    try:
+        with HelpClient(s.address, deadline_s=10.0) as c:
+            held = c.stub.ScoreStep.future(features_request(_step(1), "c0", "e", 0))
+            assert gated.entered.wait(5)  # the model is busy with c0
+            queued = [c.stub.ScoreStep.future(top_k_request(*p, f"r{i}", "e", 0), timeout=10)
+                      for i, p in enumerate(payloads)]
+            end = time.monotonic() + PROMPT_S
+            while s.core.batcher.waiting < 4:  # all four wait for the model: one batch
+                assert time.monotonic() < end, "the steps did not reach the queue"
+                time.sleep(0.01)
+            gated.gate.set()
+            assert held.result(timeout=10).step_index == 0
+            with pytest.raises(grpc.RpcError) as err:
+                queued[2].result(timeout=10)
+            together = [queued[i].result(timeout=10).logit for i in (0, 1, 3)]
+            alone = [c.stub.ScoreStep(top_k_request(*payloads[i], f"alone{i}", "e", 0), timeout=10).logit
+                     for i in (0, 1, 3)]
+    finally:
+        gated.gate.set()
+        s.stop()
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "top_k_logits" in err.value.details() and "NaN" in err.value.details(), err.value.details()
+    assert gated.batches[:2] == [1, 3]  # c0, then the batch without the refused step
+    assert together == pytest.approx(alone, abs=1e-5)
+    assert s.counter("insight_requests_rejected_total", reason="invalid_argument") == 1
 
 
 def test_malformed_request_is_invalid_argument_and_counted(served):
