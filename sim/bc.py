@@ -6,8 +6,10 @@ no pickle) and the FAST tokenizer's two files.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ log = logging.getLogger(__name__)
 POLICY_JSON = "policy.json"
 POLICY_WEIGHTS = "policy.safetensors"
 BUCKET_POOL = 8  # batches drawn and sorted together by `BCConfig.bucketed`
+RESUME_EVERY = 100  # behaviour-cloning steps between two saves of the training state
 
 
 @dataclass(frozen=True)
@@ -70,10 +73,16 @@ def _sequences(demos: Demonstrations, tok: FastTokenizer, config: PolicyConfig) 
 
 
 def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
-                 config: PolicyConfig | None = None) -> tuple[ActionTokenPolicy, dict]:
+                 config: PolicyConfig | None = None, resume: Path | None = None,
+                 save_every: int = RESUME_EVERY) -> tuple[ActionTokenPolicy, dict]:
     """Fit the policy by next-token cross-entropy; returns it (eval mode) and a training record.
 
     `config` defaults to `PolicyConfig` for the tokenizer's vocabulary and the observations' size.
+    With `resume`, the training state (weights, optimiser, schedule, batch order and random
+    generators, the step) is written there every `save_every` steps, and a training that finds
+    one for the same run (config, data and demonstrations alike) goes on from it: a build killed
+    mid-training loses at most `save_every` steps, and the policy is bit for bit the one an
+    uninterrupted training gives. The file is removed once the training is done.
     """
     torch.manual_seed(bc.seed)
     config = config or PolicyConfig(fast_vocab=tok.vocab_size, obs_dim=demos.obs.shape[1])
@@ -94,8 +103,25 @@ def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
     lengths = (targets >= 0).sum(1)  # (N,)
     pending: list[torch.Tensor] = []
     model.train()
-    t0, losses, padded = time.perf_counter(), [], 0
-    for step in range(bc.steps):
+    t0, losses, padded, start, earlier_s = time.perf_counter(), [], 0, 0, 0.0
+    run = _fingerprint(bc, config, obs, task, targets)
+    state = _load_resume(resume, run)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        gen.set_state(state["gen"])
+        torch.set_rng_state(state["rng"])
+        pending, losses, padded = list(state["pending"]), list(state["losses"]), int(state["padded"])
+        start, earlier_s = int(state["step"]), float(state["seconds"])
+        log.info("bc resumed at step %d/%d from %s", start, bc.steps, resume)
+    for step in range(start, bc.steps):
+        if resume is not None and step > start and step % save_every == 0:
+            _save_resume(resume, {"run": run, "step": step, "model": model.state_dict(),
+                                  "opt": opt.state_dict(), "sched": sched.state_dict(),
+                                  "gen": gen.get_state(), "rng": torch.get_rng_state(), "pending": pending,
+                                  "losses": losses, "padded": padded,
+                                  "seconds": earlier_s + time.perf_counter() - t0})
         if not bc.bucketed:
             idx = torch.randint(len(targets), (bc.batch_size,), generator=gen)
             length = targets.shape[1]
@@ -125,10 +151,48 @@ def train_policy(demos: Demonstrations, tok: FastTokenizer, bc: BCConfig,
         "mean_fast_tokens": float((targets >= 0).sum(1).float().mean()) - 5,
         **({"mean_batch_length": padded / bc.steps} if bc.bucketed else {}),
         "final_loss": float(np.mean(losses[-100:])),
-        "train_seconds": round(time.perf_counter() - t0, 1),
+        "train_seconds": round(earlier_s + time.perf_counter() - t0, 1),
         "expert_success": demos.expert_success,
     }
+    if resume is not None:
+        resume.unlink(missing_ok=True)
     return model, record
+
+
+def _fingerprint(bc: BCConfig, config: PolicyConfig, *data: torch.Tensor) -> str:
+    """What a training state belongs to: the hyperparameters, the policy's shape and the data."""
+    h = hashlib.sha256(json.dumps([to_dict(bc), to_dict(config)], sort_keys=True).encode())
+    for t in data:
+        h.update(t.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _load_resume(path: Path | None, run: str) -> dict | None:
+    """The saved training state at `path` if it is this run's (else None: it trains from step 0)."""
+    if path is None or not path.exists():
+        return None
+    state = torch.load(path, weights_only=True)  # tensors, numbers and lists only: no pickled code
+    if state.get("run") != run:
+        log.warning("bc: %s belongs to another training; starting from step 0", path)
+        return None
+    return state
+
+
+def _plain(x):
+    """`x` with numpy scalars (the schedule's learning rates) as Python numbers, so that the
+    state loads with `weights_only=True`."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return type(x)(_plain(v) for v in x)
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def _save_resume(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(_plain(state), tmp)
+    os.replace(tmp, path)  # a kill mid-write leaves the previous state whole
 
 
 def save_policy(folder: str | Path, model: ActionTokenPolicy, tok: FastTokenizer, record: dict) -> None:

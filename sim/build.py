@@ -10,7 +10,10 @@ Layout of `OUT/`:
 - `build.json`: the profile, sizes, seeds, package versions, wall times, per setting the policy's
   success rate and the label balance, and (`figures`) the FAST tokens per step, the decode-failure
   share and the single-feature signal.
-Every stage is skipped when its output exists, so re-running the command resumes a build.
+Every stage is skipped when its output exists, so re-running the command resumes a build; a
+policy's behaviour cloning saves its state every 100 steps (`policy*/bc_resume.pt`, removed when
+done) and goes on from it, to the same policy bit for bit. With `--workers` 2 or more the two
+policies of a `mixed` build train at once, one process each.
 """
 
 from __future__ import annotations
@@ -18,8 +21,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import multiprocessing as mp
 import platform
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -33,6 +38,7 @@ from insight_sim.signal import setting_figures
 from insight_sim.tasks import OOD_TASKS, SETTINGS, TRAIN_TASKS, check_tasks
 
 log = logging.getLogger(__name__)
+BC_RESUME = "bc_resume.pt"  # a policy folder's training state while it trains
 BUILD_JSON = "build.json"
 _PACKAGES = ("insight-sidecar", "metaworld", "mujoco", "gymnasium", "tokenizers", "torch", "numpy", "scipy")
 
@@ -191,7 +197,7 @@ def build_policy(cfg: BuildConfig, folder: Path, tasks: tuple[str, ...] = (),
                          n_layers=cfg.n_layers, d_ff=cfg.d_ff, max_fast_tokens=cfg.max_fast_tokens,
                          execute_steps=cfg.execute_steps, cached_decoding=cfg.cached_decoding)
     bc = BCConfig(steps=cfg.bc_steps, seed=seed, bucketed=cfg.bucketed_bc)
-    model, record = train_policy(demos, tok, bc, shape)
+    model, record = train_policy(demos, tok, bc, shape, resume=folder / BC_RESUME)
     save_policy(folder, model, tok, record)
     return record
 
@@ -227,18 +233,21 @@ def build(cfg: BuildConfig, out: str | Path, progress: bool = True) -> dict:
     times: dict[str, float] = {}
     policy = out / "policy"
     t0 = time.perf_counter()
-    if not (policy / POLICY_JSON).exists():
-        build_policy(cfg, policy)
-    times["policy_seconds"] = round(time.perf_counter() - t0, 1)
+    ood_policy = out / "policy_ood" if cfg.ood_policy_tasks else policy
+    jobs = [(policy, (), None)] + ([(ood_policy, cfg.ood_policy_tasks, cfg.seed + 1)]
+                                   if cfg.ood_policy_tasks else [])
+    todo = [job for job in jobs if not (job[0] / POLICY_JSON).exists()]
+    if len(todo) > 1 and cfg.workers > 1:  # independent trainings (own tasks, own seed): at once
+        with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+            for done in [pool.submit(build_policy, cfg, *job) for job in todo]:
+                done.result()
+    else:
+        for job in todo:
+            build_policy(cfg, *job)
+    times["policy_seconds"] = round(time.perf_counter() - t0, 1)  # both policies, where two
     training = json.loads((policy / POLICY_JSON).read_text())["training"]
-    ood_policy, ood_training = policy, None
-    if cfg.ood_policy_tasks:
-        ood_policy = out / "policy_ood"
-        t2 = time.perf_counter()
-        if not (ood_policy / POLICY_JSON).exists():
-            build_policy(cfg, ood_policy, cfg.ood_policy_tasks, cfg.seed + 1)
-        times["ood_policy_seconds"] = round(time.perf_counter() - t2, 1)
-        ood_training = json.loads((ood_policy / POLICY_JSON).read_text())["training"]
+    ood_training = (json.loads((ood_policy / POLICY_JSON).read_text())["training"]
+                    if cfg.ood_policy_tasks else None)
     settings = {}
     train_tasks = cfg.tasks or TRAIN_TASKS
     if cfg.ood_policy_tasks:

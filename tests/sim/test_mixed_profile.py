@@ -87,19 +87,23 @@ def _without(doc, keys: set[str]):
 
 
 def _records(folder: Path) -> dict[str, object]:
-    """Every JSON record of a build without its wall times and the policy folder's path."""
+    """Every JSON record of a build without its wall times, the policy folder's path and the
+    number of worker processes."""
     return {str(p.relative_to(folder)): _without(json.loads(p.read_text()),
-                                                   {"wall_times", "train_seconds", "policy"})
+                                                   {"wall_times", "train_seconds", "policy", "workers"})
             for p in sorted(folder.rglob("*.json")) if "parts" not in p.parts}
 
 
 @pytest.mark.slow
 @pytest.mark.heavy  # two small builds, each training two policies: 35-70 s each here
 def test_a_small_mixed_build_is_bit_identical_when_rebuilt(tmp_path: Path):
+    """Rebuilt with one worker (its two policies one after the other) instead of two (the
+    policies at once, one process each): the same files, bit for bit."""
     records = []
-    for name in ("a", "b"):
+    for name, workers in (("a", "2"), ("b", "1")):
         out = tmp_path / name
-        assert main(["sim", "build", "--profile", "mixed", "--small", "--out", str(out), "--quiet"]) == 0
+        assert main(["sim", "build", "--profile", "mixed", "--small", "--out", str(out), "--quiet",
+                     "--workers", workers]) == 0
         records.append((out, json.loads((out / "build.json").read_text())))
     (a, ra), (b, _) = records
     assert _digests(a) == _digests(b) and len(_digests(a)) >= 12
