@@ -60,7 +60,7 @@ from insight_core.models import ModelConfig, build_model
 from insight_core.research.datasets import write_dataset
 from insight_core.research.synthetic import synthetic_replay_dataset
 from insight_core.scoring import Scorer
-from insight_fleet.process import cpu_seconds, spawn_sidecar
+from insight_fleet.process import cpu_seconds, machine_ticks, spawn_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -295,9 +295,10 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
             print(json.dumps({"engine": engine, "robots": robots, "achieved_rate_hz": r["achieved_rate_hz"],
                               "error_count": r["error_count"], "latency_ms": r["latency_ms"]}))
         pids = [sc.proc.pid, *sc.worker_pids]
-        cpu0, metrics0 = cpu_seconds(pids), sc.metric_samples()
+        cpu0, metrics0, ticks0 = cpu_seconds(pids), sc.metric_samples(), machine_ticks()
         r = run_fleet(sc.grpc_address, data, args.throughput_robots, 1000.0, args.duration, "stream", tmp)
         cpu, metrics = cpu_seconds(pids) - cpu0, sc.metric_samples()
+        steal, ticks = (b - a for a, b in zip(ticks0, machine_ticks(), strict=True))
         grown = {k: v - metrics0.get(k, 0.0) for k, v in metrics.items()}
         passes, batched = grown.get("insight_batch_size_count", 0.0), grown.get("insight_batch_size_sum", 0.0)
         model_s = grown.get("insight_model_duration_seconds_sum", 0.0)  # an old engine may lack them
@@ -313,7 +314,9 @@ def measure_engine(engine: str, args, model: Path, data: str, tmp: Path) -> dict
                              # the forward passes it served (its /metrics): their sizes, their time
                              "forward_batches": _batch_counts(grown),
                              "mean_forward_batch": batched / max(passes, 1),
-                             "model_wall_ms_per_step": 1e3 * model_s / max(batched, 1)}
+                             "model_wall_ms_per_step": 1e3 * model_s / max(batched, 1),
+                             # the share of the run the VM's host gave to others (/proc/stat)
+                             "host_steal_share": steal / max(ticks, 1)}
         print(json.dumps({"engine": engine, "throughput": out["throughput"]}))
         out["rss_after_runs"] = rss()
         if engine == "v1":  # v1 has 16 handler threads: 16 idle streams already block it

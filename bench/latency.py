@@ -45,7 +45,7 @@ from insight_core.contract import DEFAULT_CONTRACT
 from insight_core.features import features_from_topk
 from insight_core.models import ModelConfig, build_model
 from insight_core.scoring import Scorer
-from insight_fleet.process import spawn_sidecar
+from insight_fleet.process import machine_ticks, spawn_sidecar
 from insight_server.model_holder import ModelHolder
 from insight_server.payload import StepInput
 from insight_server.prometheus import Metrics
@@ -219,6 +219,7 @@ def main() -> None:
         args.steps = 100
     torch.set_num_threads(args.torch_threads)
     load_before = os.getloadavg()[0]  # other work on the machine skews everything below
+    ticks0 = machine_ticks()
     rng = np.random.default_rng(0)
     steps = [payload(rng) for _ in range(32)]
     engines = {}
@@ -239,6 +240,7 @@ def main() -> None:
         compiled = Scorer.from_checkpoint(ckpt, runtime="compiled")
         local = in_process(scorer, compiled, steps, args.steps, args.rate_hz)
         local["grpc_echo_stream_round_trip"] = transport_floor(steps, args.steps, args.rate_hz)
+    steal, ticks = (b - a for a, b in zip(ticks0, machine_ticks(), strict=True))
     forward = local["model_forward"]["p50_ms"]
     echo, fwd = local["grpc_echo_stream_round_trip"]["p50_ms"], local["compiled_forward"]["p50_ms"]
     for e in engines.values():
@@ -260,7 +262,8 @@ def main() -> None:
         "command": " ".join(["python", "bench/latency.py", *sys.argv[1:]]),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-                    "load_average_1m_before": load_before},
+                    "load_average_1m_before": load_before,
+                    "host_steal_share": steal / max(ticks, 1)},  # the VM's host's other guests
         "engines": engines,
         "in_process": local,
     }

@@ -90,6 +90,14 @@ def cpu_seconds(pids: list[int]) -> float:
     return total / tick
 
 
+def machine_ticks() -> tuple[int, int]:
+    """(steal, total) ticks of all CPUs so far (Linux /proc/stat): the difference over a run,
+    steal / total, is the share of the run a virtual machine's host gave to others. A benchmark
+    records it beside its figures, so a run on a crowded host is read as one."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
 @contextlib.contextmanager
 def spawn_sidecar(model: str | Path | None, *flags: str, cpu: int | None = None,
                   v1_tree: str | Path | None = None) -> Iterator[SidecarProcess]:
