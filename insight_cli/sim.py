@@ -138,7 +138,7 @@ def _gather(args: argparse.Namespace) -> int:
     results = gather(runs, extra)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2) + "\n")
+    out.write_text(json.dumps(results, indent=1) + "\n")  # every row of every run: indent 1 keeps it small
     (out.parent / "f1_by_setting.md").write_text(f1_table(results))
     print(f"wrote {out} and {out.parent / 'f1_by_setting.md'} ({len(results['rows'])} rows)")
     return 0
