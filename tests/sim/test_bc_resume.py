@@ -10,7 +10,6 @@ import torch
 NO_SIM = "the sim extra is not installed (pip install 'insight-sidecar[sim]')"
 pytest.importorskip("tokenizers", reason=NO_SIM)
 
-from insight_sim import bc as bc_module  # noqa: E402
 from insight_sim.bc import BCConfig, train_policy  # noqa: E402
 from insight_sim.build import PI0FAST_LIKE  # noqa: E402
 from insight_sim.demos import Demonstrations  # noqa: E402
@@ -22,6 +21,23 @@ from .test_pi0fast_profile import smooth_chunks  # noqa: E402
 
 class Killed(Exception):
     """Stands for the process being killed mid-training (raised from inside a step)."""
+
+
+def train_until_killed(monkeypatch, step: int, *args, **kwargs) -> None:
+    """`train_policy(*args, **kwargs)`, killed inside step `step` (1-based: its gradient clip)."""
+    clip = torch.nn.utils.clip_grad_norm_
+    calls = [0]
+
+    def dies(*a, **k):
+        calls[0] += 1
+        if calls[0] == step:
+            raise Killed
+        return clip(*a, **k)
+
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", dies)
+    with pytest.raises(Killed):
+        train_policy(*args, **kwargs)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip)
 
 
 def setup(bucketed: bool):
@@ -39,19 +55,7 @@ def test_a_killed_training_resumes_to_the_same_policy_bit_for_bit(tmp_path, monk
     demos, tok, bc, shape = setup(bucketed)
     whole, whole_record = train_policy(demos, tok, bc, shape)
     resume = tmp_path / "bc_resume.pt"
-    clip = torch.nn.utils.clip_grad_norm_
-    calls = [0]
-
-    def dies_in_step_eleven(*args, **kwargs):
-        calls[0] += 1
-        if calls[0] == 11:
-            raise Killed
-        return clip(*args, **kwargs)
-
-    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", dies_in_step_eleven)
-    with pytest.raises(Killed):
-        train_policy(demos, tok, bc, shape, resume=resume, save_every=4)
-    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip)
+    train_until_killed(monkeypatch, 11, demos, tok, bc, shape, resume=resume, save_every=4)
     assert torch.load(resume, weights_only=True)["step"] == 8  # saved before steps 4 and 8
     torch.manual_seed(999)  # the global generator is restored from the state, whatever it holds now
     resumed, record = train_policy(demos, tok, bc, shape, resume=resume, save_every=4)
@@ -64,21 +68,8 @@ def test_a_killed_training_resumes_to_the_same_policy_bit_for_bit(tmp_path, monk
 def test_a_state_of_another_training_is_not_resumed(tmp_path, monkeypatch):
     demos, tok, bc, shape = setup(False)
     resume = tmp_path / "bc_resume.pt"
-    monkeypatch.setattr(bc_module, "RESUME_EVERY", 4)
     other = BCConfig(steps=14, batch_size=8, seed=4)  # another seed: another run
-    calls = [0]
-    clip = torch.nn.utils.clip_grad_norm_
-
-    def dies(*args, **kwargs):
-        calls[0] += 1
-        if calls[0] == 6:
-            raise Killed
-        return clip(*args, **kwargs)
-
-    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", dies)
-    with pytest.raises(Killed):
-        train_policy(demos, tok, other, shape, resume=resume, save_every=4)
-    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip)
+    train_until_killed(monkeypatch, 6, demos, tok, other, shape, resume=resume, save_every=4)
     assert resume.exists()
     fresh, _ = train_policy(demos, tok, bc, shape)
     got, _ = train_policy(demos, tok, bc, shape, resume=resume, save_every=4)
