@@ -116,13 +116,51 @@ def _valid(vec: np.ndarray) -> bool:
     return vec.size != 6 or np.linalg.norm(vec[:2] - vec[3:5]) >= _MIN_OBJ_GOAL_XY
 
 
-def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: bool) -> np.ndarray:
+class _Redrawn(Exception):
+    """The environment's reset asked for another start vector: it rejects the frozen one."""
+
+
+# Meta-World environments kept for `env_accepts` only, so that the check never touches the state
+# of an environment that rolls out episodes (one per task, per process).
+_CHECKERS = EnvCache()
+# An accepted reset reads the frozen start vector a fixed few times (twice in Meta-World v3: the
+# reset runs `reset_model` twice); one that rejects it re-draws forever.
+_MAX_READS_PER_RESET = 16
+
+
+def env_accepts(env_name: str, vec: np.ndarray) -> bool:
+    """Whether the task's own reset keeps the start vector `vec`. Some tasks re-draw a start they
+    reject by a rule of their own (sweep-into: the object 15 cm or more from its fixed goal, a
+    rule `_valid` does not see exactly), and with the vector frozen that re-draw never ends."""
+    env = _CHECKERS(env_name)
+    reads = [0]
+    frozen = np.asarray(vec, dtype=np.float64)
+
+    def read() -> np.ndarray:
+        reads[0] += 1
+        if reads[0] > _MAX_READS_PER_RESET:
+            raise _Redrawn
+        return frozen.copy()
+
+    env._last_rand_vec, env._freeze_rand_vec = frozen, True
+    env._get_state_rand_vec = read  # an instance attribute: the class's method is back below
+    try:
+        env.reset()
+        return True
+    except _Redrawn:
+        return False
+    finally:
+        del env._get_state_rand_vec
+
+
+def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: bool,
+          env_name: str) -> np.ndarray:
     width = high - low
     lo, hi = (low - _SHIFT_WIDEN * width, high + _SHIFT_WIDEN * width) if outside else (low, high)
     for _ in range(10_000):
         vec = rng.uniform(lo, hi)
         beyond = ((vec < low) | (vec > high)).any()
-        if _valid(vec) and (beyond or not outside):
+        if _valid(vec) and (beyond or not outside) and env_accepts(env_name, vec):
             return vec
     raise InsightError("reset range", "a drawable start state", f"box {low}..{high}")
 
@@ -138,7 +176,7 @@ def episode_spec(setting: str, index: int, rng: np.random.Generator, get_env,
     names = list(tasks) if tasks else env_names(setting)
     env_name = names[index % len(names)]
     space = get_env(env_name)._random_reset_space
-    vec = _draw(space.low, space.high, rng, outside=setting == "shift")
+    vec = _draw(space.low, space.high, rng, setting == "shift", env_name)
     offset = rng.uniform(-_HAND_OFFSET, _HAND_OFFSET, 3) if setting == "shift" else np.zeros(3)
     if tasks:
         task_id, instruction = names.index(env_name), env_name
