@@ -28,7 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--profile", choices=["default", "pi0fast-like", "mixed"], default="default",
                    help="default: (10, 4) chunks, scale 10, about 7 FAST tokens per step; pi0fast-like: "
                         "(30, 4) chunks of which 10 actions execute, scale 40, tens of tokens per step; "
-                        "mixed: (10, 4) chunks, scale 40, a 264-token BPE, every task both succeeds and "
+                        "mixed: (10, 4) chunks, scale 40, a 258-token BPE, every task both succeeds and "
                         "fails, ood by a second policy on other tasks")
     b.add_argument("--small", action="store_true",
                    help="a tiny build of the profile for tests (about a minute)")

@@ -142,14 +142,16 @@ PI0FAST_LIKE = BuildConfig(profile="pi0fast-like", horizon=30, fast_scale=40.0, 
 # telling success from failure is not telling the task. The default build's (10, 4) chunks, all
 # executed (its policy succeeds at 57-100 % per task), with pi0-FAST-like token counts from finer
 # quantisation (scale 40, FAST's characters over a 257-value range) and a small BPE vocabulary
-# (264: 8 merges over the 256 bytes, so tens of tokens per step; on expert chunks vocabulary 300 /
-# 280 / 270 gave a median of 16 / 19 / 21); relaxed decoding, cached decoding, bucketed BC as
-# pi0fast-like. The training tasks replace drawer-open (100 % in the default build, the only task
-# pi0fast-like solved) by sweep-into. The ood set is a different policy (seed + 1, its own
-# demonstrations) on four other tasks with their own instructions.
+# (258: 2 merges over the 256 bytes, so tens of tokens per step; the first full build's 264 gave
+# its policy's steps a median of 19 tokens, below the target's 23; a probe at 258 with 3,000 BC
+# steps gave 33-36 and every in-distribution task 37-70 %, docs/research.md); relaxed decoding,
+# cached decoding, bucketed BC as pi0fast-like; 3,000 BC steps. The training tasks replace
+# drawer-open (100 % in the default build, the only task pi0fast-like solved) by sweep-into.
+# The ood set is a different policy (seed + 1, its own demonstrations) on four other tasks with
+# their own instructions.
 MIXED = BuildConfig(profile="mixed", horizon=10, fast_scale=40.0, fast_min_token=-128, fast_max_token=128,
-                    fast_alphabet="unicode", fast_vocab=264, max_fast_tokens=96, fast_relaxed_decoding=True,
-                    cached_decoding=True, bucketed_bc=True,
+                    fast_alphabet="unicode", fast_vocab=258, max_fast_tokens=96, fast_relaxed_decoding=True,
+                    cached_decoding=True, bucketed_bc=True, bc_steps=3000,
                     tasks=("push-v3", "pick-place-v3", "door-open-v3", "sweep-into-v3"),
                     ood_policy_tasks=tuple(OOD_TASKS))
 PROFILES = {"default": BuildConfig(), "pi0fast-like": PI0FAST_LIKE, "mixed": MIXED}
