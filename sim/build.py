@@ -95,8 +95,13 @@ class BuildConfig:
     # second policy trained on their demonstrations with seed + 1 (`policy_ood/`); () for the
     # held-out tasks of OOD_TASKS run by the one policy with the nearest training task's instruction.
     ood_policy_tasks: tuple[str, ...] = ()
+    # How far the shift setting goes (`insight_sim.tasks.episode_spec`): 1 draws from half the
+    # reset range again on each side and starts the arm up to 5 cm off; 0.5 half of both.
+    shift_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0 < self.shift_scale <= 1:
+            raise InsightError("shift_scale", "a number in (0, 1]", self.shift_scale)
         if self.profile not in PROFILE_NAMES:
             raise InsightError("profile", f"one of {list(PROFILE_NAMES)}", self.profile)
         object.__setattr__(self, "tasks", check_tasks(self.tasks, "tasks"))
@@ -148,10 +153,11 @@ PI0FAST_LIKE = BuildConfig(profile="pi0fast-like", horizon=30, fast_scale=40.0, 
 # cached decoding, bucketed BC as pi0fast-like; 3,000 BC steps. The training tasks replace
 # drawer-open (100 % in the default build, the only task pi0fast-like solved) by sweep-into.
 # The ood set is a different policy (seed + 1, its own demonstrations) on four other tasks with
-# their own instructions.
+# their own instructions. The shift goes 0.6 as far as the other profiles' (`shift_scale`):
+# at 1.0 pick-place fell to 8.5 % under shift, below the target's 10 %.
 MIXED = BuildConfig(profile="mixed", horizon=10, fast_scale=40.0, fast_min_token=-128, fast_max_token=128,
                     fast_alphabet="unicode", fast_vocab=258, max_fast_tokens=96, fast_relaxed_decoding=True,
-                    cached_decoding=True, bucketed_bc=True, bc_steps=3000,
+                    cached_decoding=True, bucketed_bc=True, bc_steps=3000, shift_scale=0.6,
                     tasks=("push-v3", "pick-place-v3", "door-open-v3", "sweep-into-v3"),
                     ood_policy_tasks=tuple(OOD_TASKS))
 PROFILES = {"default": BuildConfig(), "pi0fast-like": PI0FAST_LIKE, "mixed": MIXED}
@@ -263,7 +269,7 @@ def build(cfg: BuildConfig, out: str | Path, progress: bool = True) -> dict:
         ccfg = CollectConfig(policy=str(ood_policy if other else policy), setting=setting,
                              episodes=getattr(cfg, setting), seed=cfg.seed, workers=cfg.workers,
                              shard_size=cfg.shard_size, budget=cfg.budget,
-                             tasks=cfg.ood_policy_tasks if other else cfg.tasks)
+                             tasks=cfg.ood_policy_tasks if other else cfg.tasks, shift_scale=cfg.shift_scale)
         settings[setting] = collect(ccfg, out, out / "datasets" / setting, common, progress=progress)
         times[f"{setting}_seconds"] = round(time.perf_counter() - t1, 1)
     times["total_seconds"] = round(time.perf_counter() - t0, 1)

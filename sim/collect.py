@@ -50,6 +50,8 @@ class CollectConfig:
     # The policy's own training tasks, each run with its own instruction (`insight_sim.tasks.
     # episode_spec`); () for the setting's default tasks and instructions.
     tasks: tuple[str, ...] = ()
+    # How far the shift setting goes (`insight_sim.tasks.episode_spec`; 1: the default).
+    shift_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.setting not in SETTINGS:
@@ -87,7 +89,7 @@ def _run_shard(job: tuple[CollectConfig, int, str, FeatureContract]) -> dict:
     episodes, summaries = [], []
     for i in range(first, min(first + cfg.shard_size, cfg.episodes)):
         rng = np.random.default_rng([cfg.seed, SETTINGS.index(cfg.setting), i])
-        spec = episode_spec(cfg.setting, i, rng, envs, cfg.tasks)
+        spec = episode_spec(cfg.setting, i, rng, envs, cfg.tasks, cfg.shift_scale)
         record, summary = run_episode(agent, envs(spec.env_name), spec, f"{cfg.setting}-{i:05d}",
                                       cfg.setting, _WORKER["policy_id"], RolloutConfig(cfg.budget), contract)
         episodes.append(record)

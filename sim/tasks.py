@@ -154,9 +154,9 @@ def env_accepts(env_name: str, vec: np.ndarray) -> bool:
 
 
 def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: bool,
-          env_name: str) -> np.ndarray:
-    width = high - low
-    lo, hi = (low - _SHIFT_WIDEN * width, high + _SHIFT_WIDEN * width) if outside else (low, high)
+          env_name: str, shift_scale: float = 1.0) -> np.ndarray:
+    width = (_SHIFT_WIDEN * shift_scale) * (high - low)
+    lo, hi = (low - width, high + width) if outside else (low, high)
     for _ in range(10_000):
         vec = rng.uniform(lo, hi)
         beyond = ((vec < low) | (vec > high)).any()
@@ -166,18 +166,20 @@ def _draw(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, outside: 
 
 
 def episode_spec(setting: str, index: int, rng: np.random.Generator, get_env,
-                 tasks: tuple[str, ...] = ()) -> EpisodeSpec:
+                 tasks: tuple[str, ...] = (), shift_scale: float = 1.0) -> EpisodeSpec:
     """The `index`-th episode of a setting (tasks in turn), drawn with `rng`.
 
     `get_env(env_name)` returns an environment of that task (only its reset range is read).
     `tasks`: the policy's own training tasks (default: the setting's, `env_names`), each run with
     its own instruction (task id = its index); `ood` then draws from the in-distribution ranges.
+    `shift_scale` scales how far `shift` goes: the widening of the box and the arm's offset.
     """
     names = list(tasks) if tasks else env_names(setting)
     env_name = names[index % len(names)]
     space = get_env(env_name)._random_reset_space
-    vec = _draw(space.low, space.high, rng, setting == "shift", env_name)
-    offset = rng.uniform(-_HAND_OFFSET, _HAND_OFFSET, 3) if setting == "shift" else np.zeros(3)
+    vec = _draw(space.low, space.high, rng, setting == "shift", env_name, shift_scale)
+    hand = _HAND_OFFSET * shift_scale
+    offset = rng.uniform(-hand, hand, 3) if setting == "shift" else np.zeros(3)
     if tasks:
         task_id, instruction = names.index(env_name), env_name
     else:

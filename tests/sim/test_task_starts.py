@@ -56,3 +56,24 @@ def test_the_finished_profiles_draw_the_same_starts(monkeypatch, profile):
                 specs += [episode_spec(setting, i, rng, envs, cfg.tasks) for i, rng in enumerate(rngs)]
             drawn[check] = specs
     assert drawn[True] == drawn[False]
+
+
+def test_shift_scale_narrows_the_shift_and_is_bounded():
+    """`shift_scale` 0.5: the shifted starts lie within a quarter of the range beyond it (not half),
+    still outside it, and the arm within 2.5 cm; the scale is refused outside (0, 1]."""
+    from insight_core.errors import InsightError
+    from insight_sim.build import BuildConfig
+
+    envs = EnvCache()
+    space = envs("push-v3")._random_reset_space
+    width = space.high - space.low
+    for i in range(0, 40, 4):  # push-v3 is every fourth episode
+        spec = episode_spec("shift", i, np.random.default_rng([0, 1, i]), envs, (), 0.5)
+        vec, hand = np.array(spec.rand_vec), np.array(spec.hand_offset)
+        assert spec.env_name == "push-v3"
+        reach = 0.25 * width + 1e-12
+        assert (vec >= space.low - reach).all() and (vec <= space.high + reach).all()
+        assert ((vec < space.low) | (vec > space.high)).any() and (np.abs(hand) <= 0.025).all()
+    for bad in (0.0, 1.5):
+        with pytest.raises(InsightError, match="shift_scale"):
+            BuildConfig(shift_scale=bad)
