@@ -392,16 +392,18 @@ class MicroBatcher:
             return [e] * len(works)
 
     def _score(self, items: list[_Item], scorer: Scorer) -> None:
-        inputs = self._prepared(scorer, [i.work for i in items])
-        for i, x in zip(items, inputs, strict=True):
+        ready = []
+        for i, x in zip(items, self._prepared(scorer, [i.work for i in items]), strict=True):
             if isinstance(x, Exception):  # its payload is refused; the others are scored
                 i.future.set_exception(x)
-        items = [i for i, x in zip(items, inputs, strict=True) if not isinstance(x, Exception)]
-        if not items:
+            else:
+                ready.append((i, x))
+        if not ready:
             return
+        items = [i for i, _ in ready]
         try:
             with self._model_lock:
-                logits = self._forward(scorer, [x for x in inputs if not isinstance(x, Exception)])
+                logits = self._forward(scorer, [x for _, x in ready])
         except ModelFailure as e:
             for i in items:
                 i.future.set_exception(e)
